@@ -1,0 +1,32 @@
+# Two commands on a fresh machine: `make run` serves the bundled model, `make test` runs the tests.
+# Both build on `make venv`, which creates or updates .venv (the CLI is then .venv/bin/uniad).
+PY ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+
+.PHONY: venv run test lint format clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml requirements.lock
+	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(VENV)/bin/pip install -q -c requirements.lock -e ".[train,dev]"
+	touch $(STAMP)
+
+run: venv
+	$(VENV)/bin/uniad serve
+
+test: venv
+	$(VENV)/bin/python -m pytest -q -ra
+
+lint: venv
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: venv
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

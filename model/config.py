@@ -1,0 +1,239 @@
+"""Typed model configurations: ``base`` (the paper), ``tiny`` (UniAD-tiny deployment), ``nano``.
+
+Only factories (``build_*`` functions) read a config; module constructors take explicit keyword
+arguments. A config is saved inside every checkpoint and every export manifest
+(``UniADConfig.to_dict`` / ``UniADConfig.from_dict``), so a model can always be rebuilt from
+the file it came in. This module imports no torch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from uniad.conventions import CLASSES, MAP_STUFF_CLASSES, MAP_THING_CLASSES, BEVGrid
+
+
+@dataclass
+class BackboneConfig:
+    depth: int = 101  # ResNet depth: 18, 34, 50, 101
+    base_width: int = 64  # channels of the stem / first stage (64 in torchvision ResNets)
+    out_stages: tuple[int, ...] = (2, 3, 4)  # ResNet stages fed to the FPN (C3, C4, C5)
+    frozen_stages: int = 1  # stem + stage 1 frozen, as the official config
+    norm_eval: bool = True  # BatchNorm in eval mode during training (official)
+
+
+@dataclass
+class NeckConfig:
+    out_channels: int = 256  # D
+    num_outs: int = 4  # FPN levels (one extra conv level on top of the last input in base)
+
+
+@dataclass
+class BEVConfig:
+    bev_h: int = 200  # grid rows (y)
+    bev_w: int = 200  # grid cols (x)
+    range_m: float = 51.2  # half extent of x and y
+    z_range: tuple[float, float] = (-5.0, 3.0)  # pillar height range in the ego frame, metres
+    num_points_in_pillar: int = 4  # Z anchors of spatial cross-attention
+    encoder_layers: int = 6
+    num_heads: int = 8
+    sca_points: int = 8  # sampling points per head per level (spatial cross-attention)
+    tsa_points: int = 4  # sampling points per head (temporal self-attention)
+    ffn_dim: int = 512
+    can_bus_dim: int = 18  # ego-motion / can-bus vector length (see docs/DESIGN.md)
+
+    def grid(self) -> BEVGrid:
+        r = self.range_m
+        return BEVGrid(-r, r, -r, r, self.bev_w, self.bev_h)
+
+
+@dataclass
+class TrackConfig:
+    num_det_queries: int = 900  # detection queries
+    track_capacity: int = 128  # fixed number of track-query slots in the runtime
+    decoder_layers: int = 6
+    num_heads: int = 8
+    points: int = 4
+    ffn_dim: int = 512
+    num_classes: int = len(CLASSES)
+    memory_bank_len: int = 4  # frames kept by the memory bank
+
+
+@dataclass
+class MapConfig:
+    num_thing_queries: int = 300
+    num_stuff_queries: int = len(MAP_STUFF_CLASSES)
+    num_thing_classes: int = len(MAP_THING_CLASSES)
+    location_layers: int = 6
+    mask_layers: int = 4
+    num_heads: int = 8
+    points: int = 4
+    ffn_dim: int = 512
+    mask_downsample: int = 1  # map masks at BEV resolution / this
+
+
+@dataclass
+class MotionConfig:
+    num_modes: int = 6  # K
+    steps: int = 12  # T
+    layers: int = 3
+    num_heads: int = 8
+    points: int = 4  # agent-goal deformable attention points
+    ffn_dim: int = 512
+    max_agents: int = 0  # 0: same as TrackConfig.track_capacity
+
+
+@dataclass
+class OccConfig:
+    steps: int = 5  # T_o
+    feat_downsample: int = 4  # dense occupancy features at BEV resolution / this
+    attn_downsample: int = 8  # pixel-agent attention at BEV resolution / this
+    num_heads: int = 8
+    ffn_dim: int = 2048
+    hidden_dim: int = 256
+    mask_threshold: float = 0.5
+
+
+@dataclass
+class PlannerConfig:
+    steps: int = 6  # T_p
+    layers: int = 3
+    num_heads: int = 8
+    ffn_dim: int = 512
+    num_commands: int = 3
+    bev_adapter_dim: int = 128
+
+
+@dataclass
+class OptimizerConfig:
+    """The inference-only collision optimizer (paper Eq. 9; numpy, uniad.planning)."""
+
+    lambda_coord: float = 1.0
+    lambda_obs: float = 5.0
+    sigma: float = 1.0
+    radius_m: float = 5.0  # d: occupied cells farther than this from a waypoint are ignored
+    iterations: int = 20
+
+
+@dataclass
+class UniADConfig:
+    name: str = "base"
+    embed_dims: int = 256  # D
+    image_size_hw: tuple[int, int] = (928, 1600)  # model input (H, W)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    neck: NeckConfig = field(default_factory=NeckConfig)
+    bev: BEVConfig = field(default_factory=BEVConfig)
+    track: TrackConfig = field(default_factory=TrackConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    occ: OccConfig = field(default_factory=OccConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+
+    def grid(self) -> BEVGrid:
+        return self.bev.grid()
+
+    @property
+    def max_agents(self) -> int:
+        return self.motion.max_agents or self.track.track_capacity
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> UniADConfig:
+        kwargs: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                continue
+            v = d[f.name]
+            sub = _SECTION_TYPES.get(f.name)
+            if sub is not None:
+                names = {sf.name for sf in dataclasses.fields(sub)}
+                v = sub(**{k: _tuple(x) for k, x in v.items() if k in names})
+            kwargs[f.name] = _tuple(v)
+        return cls(**kwargs)
+
+
+_SECTION_TYPES = {
+    "backbone": BackboneConfig,
+    "neck": NeckConfig,
+    "bev": BEVConfig,
+    "track": TrackConfig,
+    "map": MapConfig,
+    "motion": MotionConfig,
+    "occ": OccConfig,
+    "planner": PlannerConfig,
+    "optimizer": OptimizerConfig,
+}
+
+
+def _tuple(v: Any) -> Any:
+    return tuple(v) if isinstance(v, list) else v
+
+
+def base() -> UniADConfig:
+    """The paper's model (supplementary notation table); shapes match ``uniad_base_e2e.pth``."""
+    return UniADConfig(name="base")
+
+
+def tiny() -> UniADConfig:
+    """Comparable to the public UniAD-tiny deployment config (ResNet-50, one level, BEV 50 x 50)."""
+    return UniADConfig(
+        name="tiny",
+        embed_dims=256,
+        image_size_hw=(256, 416),
+        backbone=BackboneConfig(depth=50, out_stages=(4,)),
+        neck=NeckConfig(out_channels=256, num_outs=1),
+        bev=BEVConfig(bev_h=50, bev_w=50, encoder_layers=3),
+        track=TrackConfig(num_det_queries=900, track_capacity=128),
+        map=MapConfig(),
+        motion=MotionConfig(),
+        occ=OccConfig(feat_downsample=1, attn_downsample=2),
+        planner=PlannerConfig(),
+    )
+
+
+def nano() -> UniADConfig:
+    """The small model that trains on two CPU cores on the synthetic world and is shipped."""
+    return UniADConfig(
+        name="nano",
+        embed_dims=64,
+        image_size_hw=(128, 224),
+        backbone=BackboneConfig(depth=18, base_width=16, out_stages=(3,), frozen_stages=0),
+        neck=NeckConfig(out_channels=64, num_outs=1),
+        bev=BEVConfig(
+            bev_h=50,
+            bev_w=50,
+            encoder_layers=1,
+            num_heads=4,
+            num_points_in_pillar=4,
+            sca_points=4,
+            tsa_points=4,
+            ffn_dim=128,
+        ),
+        track=TrackConfig(
+            num_det_queries=64, track_capacity=32, decoder_layers=2, num_heads=4, ffn_dim=128
+        ),
+        map=MapConfig(
+            num_thing_queries=24, location_layers=2, mask_layers=1, num_heads=4, ffn_dim=128
+        ),
+        motion=MotionConfig(layers=2, num_heads=4, ffn_dim=128),
+        occ=OccConfig(
+            feat_downsample=2, attn_downsample=4, num_heads=4, ffn_dim=128, hidden_dim=64
+        ),
+        planner=PlannerConfig(layers=2, num_heads=4, ffn_dim=128, bev_adapter_dim=32),
+    )
+
+
+CONFIGS = {"base": base, "tiny": tiny, "nano": nano}
+
+
+def get_config(name: str) -> UniADConfig:
+    """The named config; raises with the known names otherwise."""
+    try:
+        return CONFIGS[name]()
+    except KeyError:
+        raise ValueError(f"unknown config {name!r}; expected one of {', '.join(CONFIGS)}") from None

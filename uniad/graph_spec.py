@@ -1,0 +1,164 @@
+"""The task graphs' named inputs and outputs, as functions of a config dict (torch-free).
+
+This is the contract between the PyTorch model (``model/graphs.py`` wraps one ``nn.Module``
+per graph whose ``forward`` takes the inputs in this order and returns the outputs in this
+order), the exporter (uses these names as ONNX ``input_names`` / ``output_names``) and the
+runtime (feeds and reads them by name). Shapes are fixed: batch 1, fixed query counts, masks
+for empty slots (1.0 = valid). All float tensors are float32; ``int64`` is marked.
+
+Symbols: D embed dims; H, W BEV rows (y) and cols (x); Hi, Wi model input image size;
+Nd detection queries; Nt track slots; Nq = Nd + Nt track candidates (detection queries
+first, then the track slots in slot order); C detection classes; L memory-bank length;
+M map thing queries; S map stuff queries; Hm, Wm map mask size; Na = Nt agents;
+K modes; T motion steps; To occupancy steps; Tp plan steps.
+Boxes ``*_box_code`` use ``uniad.conventions.BOX_CODE_FIELDS`` (x, y, z in metres in the
+current ego frame); ``*_boxes`` use ``BOX_FIELDS``. Reference points are in [0, 1]:
+(x - x_min) / (x_max - x_min), likewise y and z (z over ``bev.z_range``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+#: Graph names in execution order.
+GRAPHS: tuple[str, ...] = (
+    "bev_encoder",
+    "track",
+    "track_update",
+    "map",
+    "motion",
+    "occ",
+    "planner",
+)
+
+Spec = dict[str, list[tuple[str, tuple[int, ...], str]]]
+
+
+def symbols(cfg: dict[str, Any]) -> dict[str, int]:
+    """Numeric values of the shape symbols for a config dict (``UniADConfig.to_dict()``)."""
+    t, m, mo = cfg["track"], cfg["map"], cfg["motion"]
+    nt = int(t["track_capacity"])
+    return {
+        "D": int(cfg["embed_dims"]),
+        "H": int(cfg["bev"]["bev_h"]),
+        "W": int(cfg["bev"]["bev_w"]),
+        "Hi": int(cfg["image_size_hw"][0]),
+        "Wi": int(cfg["image_size_hw"][1]),
+        "Nd": int(t["num_det_queries"]),
+        "Nt": nt,
+        "Nq": int(t["num_det_queries"]) + nt,
+        "C": int(t["num_classes"]),
+        "L": int(t["memory_bank_len"]),
+        "M": int(m["num_thing_queries"]),
+        "S": int(m["num_stuff_queries"]),
+        "Hm": int(cfg["bev"]["bev_h"]) // int(m["mask_downsample"]),
+        "Wm": int(cfg["bev"]["bev_w"]) // int(m["mask_downsample"]),
+        "Na": int(mo.get("max_agents") or nt),
+        "K": int(mo["num_modes"]),
+        "T": int(mo["steps"]),
+        "To": int(cfg["occ"]["steps"]),
+        "Tp": int(cfg["planner"]["steps"]),
+        "CAN": int(cfg["bev"]["can_bus_dim"]),
+        "MC": int(m["num_thing_classes"]),
+    }
+
+
+def graph_specs(cfg: dict[str, Any]) -> dict[str, dict[str, list[tuple[str, tuple[int, ...], str]]]]:
+    """``{graph: {"inputs": [(name, shape, dtype)], "outputs": [...]}}`` for a config dict."""
+    s = symbols(cfg)
+    D, H, W = s["D"], s["H"], s["W"]
+    HW = H * W
+    f, i64 = "float32", "int64"
+    return {
+        "bev_encoder": {
+            "inputs": [
+                ("images", (1, 6, 3, s["Hi"], s["Wi"]), f),  # normalised RGB, CAMERAS order
+                ("ego2img", (1, 6, 4, 4), f),  # ego -> pixels of the model input size
+                ("prev_bev", (1, HW, D), f),  # previous frame's bev (zeros on a first frame)
+                ("prev_bev_valid", (1,), f),  # 1.0 if prev_bev is real, 0.0 on a first frame
+                ("prev2curr", (1, 4, 4), f),  # previous ego frame -> current ego frame
+                ("can_bus", (1, s["CAN"]), f),  # uniad.ego_motion.can_bus_vector
+            ],
+            "outputs": [("bev", (1, HW, D), f)],  # B, row-major over (H, W)
+        },
+        "track": {
+            "inputs": [
+                ("bev", (1, HW, D), f),
+                ("track_query", (1, s["Nt"], 2 * D), f),  # [query_pos | query] per slot
+                ("track_ref", (1, s["Nt"], 3), f),  # ego-motion compensated reference points
+                ("track_mask", (1, s["Nt"]), f),
+            ],
+            "outputs": [
+                ("cls_logits", (1, s["Nq"], s["C"]), f),
+                ("box_code", (1, s["Nq"], 10), f),
+                ("ref_points", (1, s["Nq"], 3), f),
+                ("query_feat", (1, s["Nq"], D), f),
+                ("query_pos", (1, s["Nq"], D), f),
+                ("sdc_box_code", (1, 1, 10), f),  # the ego vehicle's own box
+                ("sdc_query", (1, 1, D), f),  # ego query after the decoder
+            ],
+        },
+        "track_update": {  # memory bank + query interaction module (QIM) over the slots
+            "inputs": [
+                ("query_feat", (1, s["Nt"], D), f),
+                ("query_pos", (1, s["Nt"], D), f),
+                ("track_mask", (1, s["Nt"]), f),
+                ("memory", (1, s["Nt"], s["L"], D), f),  # past memory entries, newest last
+                ("memory_mask", (1, s["Nt"], s["L"]), f),
+            ],
+            "outputs": [
+                ("agent_queries", (1, s["Nt"], D), f),  # Q_A, memory-refined
+                ("next_track_query", (1, s["Nt"], 2 * D), f),  # QIM output for the next frame
+                ("memory_entry", (1, s["Nt"], D), f),  # what the runtime appends to memory
+            ],
+        },
+        "map": {
+            "inputs": [("bev", (1, HW, D), f)],
+            "outputs": [
+                ("map_queries", (1, s["M"], D), f),  # Q_M: thing queries after location decoder
+                ("map_cls_logits", (1, s["M"], s["MC"]), f),
+                ("map_boxes", (1, s["M"], 4), f),  # normalised (cx, cy, w, h) on the BEV grid
+                ("map_thing_masks", (1, s["M"], s["Hm"], s["Wm"]), f),  # logits
+                ("map_stuff_masks", (1, s["S"], s["Hm"], s["Wm"]), f),  # logits (drivable)
+            ],
+        },
+        "motion": {
+            "inputs": [
+                ("bev", (1, HW, D), f),
+                ("agent_queries", (1, s["Na"], D), f),
+                ("agent_boxes", (1, s["Na"], 9), f),  # BOX_FIELDS, current ego frame
+                ("agent_labels", (1, s["Na"]), i64),
+                ("agent_mask", (1, s["Na"]), f),
+                ("sdc_query", (1, 1, D), f),
+                ("sdc_box", (1, 1, 9), f),
+                ("map_queries", (1, s["M"], D), f),
+                ("map_boxes", (1, s["M"], 4), f),
+                ("map_mask", (1, s["M"]), f),
+            ],
+            "outputs": [
+                # row Na is the ego vehicle; x, y in metres, ego frame, absolute positions
+                ("traj", (1, s["Na"] + 1, s["K"], s["T"], 5), f),  # x, y, log sx, log sy, rho
+                ("traj_logits", (1, s["Na"] + 1, s["K"]), f),
+                ("motion_queries", (1, s["Na"] + 1, s["K"], D), f),
+            ],
+        },
+        "occ": {
+            "inputs": [
+                ("bev", (1, HW, D), f),
+                ("agent_queries", (1, s["Na"], D), f),
+                ("motion_queries", (1, s["Na"], s["K"], D), f),
+                ("agent_boxes", (1, s["Na"], 9), f),
+                ("agent_mask", (1, s["Na"]), f),
+            ],
+            "outputs": [("occ_logits", (1, s["Na"], s["To"], H, W), f)],  # instance occupancy
+        },
+        "planner": {
+            "inputs": [
+                ("bev", (1, HW, D), f),
+                ("sdc_query", (1, 1, D), f),
+                ("sdc_motion_queries", (1, s["K"], D), f),
+                ("command", (1,), i64),  # official index: 0 right, 1 left, 2 straight
+            ],
+            "outputs": [("plan", (1, s["Tp"], 2), f)],  # waypoints, ego frame, metres
+        },
+    }
