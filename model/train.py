@@ -112,7 +112,9 @@ def _set_rng_state(st: dict[str, Any]) -> None:
     random.setstate(st["python"])
 
 
-def collect_agent_trajectories(dataset: Any, scene_names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+def collect_agent_trajectories(
+    dataset: Any, scene_names: list[str]
+) -> tuple[np.ndarray, np.ndarray]:
     """Fully valid 12-step future trajectories of moving-class agents in their own frame.
 
     Returns (trajectories (N, T, 2) with x along the agent's heading, labels (N,)), the input
@@ -208,7 +210,9 @@ def run_training(args: argparse.Namespace) -> int:
         saved = ckpt.get("train_settings", {})
         for k in ("steps1", "steps2", "stage", "seed", "queue_len"):
             if k in saved and saved[k] != getattr(s, k):
-                print(f"--resume: keeping the checkpoint's {k}={saved[k]!r} (flag said {getattr(s, k)!r})")
+                print(
+                    f"--resume: keeping the checkpoint's {k}={saved[k]!r} (flag said {getattr(s, k)!r})"
+                )
                 setattr(s, k, saved[k])
         stages = _stages(s)
         model.load_state_dict(ckpt["model"])

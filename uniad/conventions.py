@@ -243,7 +243,18 @@ BOX_FIELDS: tuple[str, ...] = ("x", "y", "z", "w", "l", "h", "yaw", "vx", "vy")
 BOX_DIM = len(BOX_FIELDS)
 #: Column order of the model's box regression (the official UniAD code order):
 #: centre x, y in metres, log w, log l, centre z, log h, sin yaw, cos yaw, vx, vy.
-BOX_CODE_FIELDS: tuple[str, ...] = ("x", "y", "log_w", "log_l", "z", "log_h", "sin", "cos", "vx", "vy")
+BOX_CODE_FIELDS: tuple[str, ...] = (
+    "x",
+    "y",
+    "log_w",
+    "log_l",
+    "z",
+    "log_h",
+    "sin",
+    "cos",
+    "vx",
+    "vy",
+)
 BOX_CODE_DIM = len(BOX_CODE_FIELDS)
 
 

@@ -63,7 +63,9 @@ def symbols(cfg: dict[str, Any]) -> dict[str, int]:
     }
 
 
-def graph_specs(cfg: dict[str, Any]) -> dict[str, dict[str, list[tuple[str, tuple[int, ...], str]]]]:
+def graph_specs(
+    cfg: dict[str, Any],
+) -> dict[str, dict[str, list[tuple[str, tuple[int, ...], str]]]]:
     """``{graph: {"inputs": [(name, shape, dtype)], "outputs": [...]}}`` for a config dict."""
     s = symbols(cfg)
     D, H, W = s["D"], s["H"], s["W"]
