@@ -1,0 +1,153 @@
+"""What the machine is and what it can do: CPU facts and measured matmul peaks.
+
+The peaks are what the achieved GFLOP/s of each module is compared against. fp32 and bf16 are
+measured with torch's CPU matmul (oneDNN, AMX for bf16 where the CPU has it), int8 with an
+onnxruntime ``MatMulInteger`` graph (VNNI / AMX-int8 kernels where present) and fp32 with
+onnxruntime ``MatMul`` too, since onnxruntime is what the service runs.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import time
+from typing import Any
+
+import numpy as np
+
+
+def cpu_info() -> dict[str, Any]:
+    """CPU model, core count, ISA extensions that matter for inference."""
+    model, flags = platform.processor() or "unknown", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name") and model in ("", "unknown", platform.machine()):
+                    model = line.split(":", 1)[1].strip()
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    isa = [
+        f
+        for f in (
+            "avx2",
+            "avx512f",
+            "avx512_vnni",
+            "avx512_bf16",
+            "amx_bf16",
+            "amx_int8",
+            "amx_tile",
+        )
+        if f in flags
+    ]
+    mem_gib = None
+    try:
+        with open("/proc/meminfo") as f:
+            mem_gib = round(int(f.readline().split()[1]) / 2**20, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return {
+        "cpu": model,
+        "machine": platform.machine(),
+        "logical_cores": os.cpu_count(),
+        "affinity_cores": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else None,
+        "memory_gib": mem_gib,
+        "isa": isa,
+        "python": platform.python_version(),
+        "os": platform.platform(),
+    }
+
+
+def peak_rss_mib() -> float:
+    """Peak resident set size of this process so far, MiB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _time_best(fn, repeats: int) -> float:
+    fn()  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def torch_matmul_peak(
+    dtype: str, n: int = 2048, threads: int | None = None, repeats: int = 5
+) -> float | None:
+    """GFLOP/s of an n x n x n torch CPU matmul in ``dtype`` ("float32" or "bfloat16")."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    if threads:
+        torch.set_num_threads(threads)
+    dt = getattr(torch, dtype)
+    a = torch.randn(n, n).to(dt)
+    b = torch.randn(n, n).to(dt)
+    sec = _time_best(lambda: a @ b, repeats)
+    return 2.0 * n**3 / sec / 1e9
+
+
+def ort_matmul_peak(
+    kind: str, n: int = 1024, threads: int | None = None, repeats: int = 5
+) -> float | None:
+    """GFLOP/s (int8: GOP/s) of an onnxruntime MatMul ("float32") or MatMulInteger ("int8")."""
+    try:
+        import onnx
+        import onnxruntime as ort
+        from onnx import TensorProto, helper
+    except ImportError:
+        return None
+    if kind == "int8":
+        a_t, b_t, out_t, op = (
+            TensorProto.UINT8,
+            TensorProto.INT8,
+            TensorProto.INT32,
+            "MatMulInteger",
+        )
+        a = np.random.randint(0, 255, (n, n), dtype=np.uint8)
+        b = np.random.randint(-127, 127, (n, n), dtype=np.int8)
+    else:
+        a_t = b_t = out_t = TensorProto.FLOAT
+        op = "MatMul"
+        a = np.random.randn(n, n).astype(np.float32)
+        b = np.random.randn(n, n).astype(np.float32)
+    graph = helper.make_graph(
+        [helper.make_node(op, ["a", "b"], ["y"])],
+        "peak",
+        [
+            helper.make_tensor_value_info("a", a_t, [n, n]),
+            helper.make_tensor_value_info("b", b_t, [n, n]),
+        ],
+        [helper.make_tensor_value_info("y", out_t, [n, n])],
+    )
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = threads
+    sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    sec = _time_best(lambda: sess.run(None, {"a": a, "b": b}), repeats)
+    del onnx
+    return 2.0 * n**3 / sec / 1e9
+
+
+def measure_peaks(threads: int | None = None) -> dict[str, float | None]:
+    """Measured matmul peaks of this machine, GFLOP/s (int8 in GOP/s)."""
+    return {
+        "torch_fp32_gflops": _round(torch_matmul_peak("float32", threads=threads)),
+        "torch_bf16_gflops": _round(torch_matmul_peak("bfloat16", threads=threads)),
+        "ort_fp32_gflops": _round(ort_matmul_peak("float32", threads=threads)),
+        "ort_int8_gops": _round(ort_matmul_peak("int8", threads=threads)),
+    }
+
+
+def _round(x: float | None) -> float | None:
+    return None if x is None else round(x, 1)

@@ -1,0 +1,144 @@
+"""Percentiles, the markdown table and the latency breakdown chart of ``uniad bench``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def percentiles(samples_ms: list[float]) -> dict[str, float]:
+    """p50 / p90 / p99 (and mean, n) of latency samples in milliseconds."""
+    if not samples_ms:
+        return {
+            "p50": float("nan"),
+            "p90": float("nan"),
+            "p99": float("nan"),
+            "mean": float("nan"),
+            "n": 0,
+        }
+    a = np.asarray(samples_ms, dtype=np.float64)
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {
+        "p50": round(float(p50), 3),
+        "p90": round(float(p90), 3),
+        "p99": round(float(p99), 3),
+        "mean": round(float(a.mean()), 3),
+        "n": int(a.size),
+    }
+
+
+def _fmt(x: Any, nd: int = 1) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        if np.isnan(x):
+            return "-"
+        return f"{x:.{nd}f}"
+    return str(x)
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """The report as markdown: machine, per-module and end-to-end tables, service path."""
+    m = report["machine"]
+    lines = [
+        f"# uniad bench: config `{report['config']}`",
+        "",
+        f"Machine: {m.get('cpu')} ({m.get('logical_cores')} logical cores, {m.get('memory_gib')} GiB, "
+        f"ISA {', '.join(m.get('isa', []))}); threads {report.get('threads')}; "
+        f"{report.get('frames')} timed frames after {report.get('warmup')} warm-up frames of scene "
+        f"`{report.get('scene')}`.",
+        "",
+        "Matmul peaks measured on this machine: "
+        + ", ".join(f"{k} {_fmt(v)}" for k, v in report.get("peaks", {}).items()),
+        "",
+        "| module | GFLOPs | onnxruntime p50 / p90 / p99 ms | torch eager p50 / p90 / p99 ms | speed-up | ORT GFLOP/s | % of ORT fp32 peak |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    ort, tor = report.get("onnxruntime") or {}, report.get("torch") or {}
+    peak = report.get("peaks", {}).get("ort_fp32_gflops") or float("nan")
+    gfl = report.get("gflops", {})
+    names = list((ort.get("modules_ms") or {}).keys()) or list((tor.get("modules_ms") or {}).keys())
+    for name in [*names, "end_to_end"]:
+        o = (
+            ort.get("end_to_end_ms")
+            if name == "end_to_end"
+            else (ort.get("modules_ms") or {}).get(name)
+        )
+        t = (
+            tor.get("end_to_end_ms")
+            if name == "end_to_end"
+            else (tor.get("modules_ms") or {}).get(name)
+        )
+        g = sum(v for v in gfl.values() if v) if name == "end_to_end" else gfl.get(name)
+        su = (t["p50"] / o["p50"]) if (o and t and o["p50"] > 0) else None
+        ach = (g / (o["p50"] / 1000.0)) if (g and o and o["p50"] > 0) else None
+        lines.append(
+            f"| {name} | {_fmt(g, 2)} | "
+            + (f"{_fmt(o['p50'])} / {_fmt(o['p90'])} / {_fmt(o['p99'])}" if o else "-")
+            + " | "
+            + (f"{_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p99'])}" if t else "-")
+            + f" | {_fmt(su, 2)}x | {_fmt(ach)} | {_fmt(100 * ach / peak if ach else None)} |"
+        )
+    lines += [
+        "",
+        f"onnxruntime over torch eager (end to end p50): {_fmt(report.get('speedup_onnxruntime_over_torch'), 2)}x; "
+        f"peak RSS {_fmt(report.get('peak_rss_mib'))} MiB.",
+    ]
+    svc = report.get("service") or {}
+    if svc.get("runs"):
+        lines += [
+            "",
+            "## Service path",
+            "",
+            "| transport | images | streams | frames | lost | p50 / p90 / p99 ms | throughput fps | decode ms p50 | transport+JSON ms p50 |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in svc["runs"]:
+            lat = r["latency_ms"]
+            lines.append(
+                f"| {r['transport']} | {r['image_size']} | {r['streams']} | {r['frames']} | {r['lost']} | "
+                f"{_fmt(lat['p50'])} / {_fmt(lat['p90'])} / {_fmt(lat['p99'])} | {_fmt(r['throughput_fps'], 2)} | "
+                f"{_fmt(r.get('decode_ms_p50'))} | {_fmt(r.get('overhead_ms_p50'))} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def chart(report: dict[str, Any], path: Path) -> None:
+    """Stacked bar chart of per-module p50 latency, onnxruntime vs torch eager."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    labels, bottoms = [], []
+    series: dict[str, list[float]] = {}
+    for backend in ("onnxruntime", "torch"):
+        r = report.get(backend) or {}
+        mods = r.get("modules_ms") or {}
+        if not mods:
+            continue
+        labels.append(backend)
+        for name in mods:
+            series.setdefault(name, [])
+        for name in series:
+            series[name].append(float(mods.get(name, {}).get("p50", 0.0)))
+    if not labels:
+        plt.close(fig)
+        return
+    bottoms = [0.0] * len(labels)
+    cmap = plt.get_cmap("tab10")
+    for i, (name, vals) in enumerate(series.items()):
+        vals = vals + [0.0] * (len(labels) - len(vals))
+        ax.barh(labels, vals, left=bottoms, color=cmap(i % 10), label=name)
+        bottoms = [b + v for b, v in zip(bottoms, vals, strict=True)]
+    ax.set_xlabel("p50 latency per frame, ms")
+    ax.set_title(
+        f"uniad bench: {report['config']} on {report['machine'].get('cpu')}, {report.get('threads')} threads"
+    )
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.18))
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
