@@ -1,0 +1,441 @@
+"""BEV encoder (BEVFormer): learnable BEV queries refined by temporal self-attention over the
+previous BEV and spatial cross-attention into the six cameras; output ``bev`` = B in the paper.
+
+Differences from the official ``BEVFormerEncoder`` (same tensors, same math otherwise):
+
+* The previous BEV is aligned to the current ego frame by ``grid_sample`` with the rigid
+  ``prev2curr`` transform (the official code rotates the previous BEV and shifts the TSA
+  reference points by the can-bus translation); both queues therefore use the same reference
+  points.
+* ``prev_bev_valid`` (1.0 / 0.0 per sample) replaces ``prev_bev is None``: the TSA values are
+  ``[v * warped + (1 - v) * q_l, v * q_0 + (1 - v) * q_l]`` with ``q_0`` the encoder's input
+  queries and ``q_l`` the layer's input, which is exactly the official value in both cases
+  (history: ``[prev_bev, q_0]``; no history: ``[q_l, q_l]``), with one fixed-shape graph.
+* Spatial cross-attention computes every BEV query against every camera and weights the
+  per-camera results by the visibility mask (the official code gathers the visible queries per
+  camera, a data-dependent shape); the averaged result is the same.
+* Points are projected with ``ego2img`` (ego frame, not the LiDAR frame), see docs/DESIGN.md.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model.backbone import build_backbone
+from model.config import UniADConfig
+from model.deformable_attention import (
+    MSDeformableAttention3D,
+    MultiScaleDeformableAttention,
+    SpatialShapes,
+)
+from model.fpn import build_neck
+
+NUM_CAMS = 6
+EPS = 1e-5
+
+
+class FFN(nn.Module):
+    """mmcv ``FFN`` (``layers.0.0`` Linear, ReLU, ``layers.1`` Linear) with identity residual.
+
+    Forward: (..., D) -> (..., D) = x + layers(x).
+    """
+
+    def __init__(self, *, embed_dims: int, ffn_dim: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        self.layers = nn.Sequential(
+            nn.Sequential(
+                nn.Linear(embed_dims, ffn_dim), nn.ReLU(inplace=True), nn.Dropout(dropout)
+            ),
+            nn.Linear(ffn_dim, embed_dims),
+            nn.Dropout(dropout),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.layers(x)
+
+
+class LearnedPositionalEncoding(nn.Module):
+    """mmdet ``LearnedPositionalEncoding``: ``col_embed`` (W, D/2), ``row_embed`` (H, D/2).
+
+    Forward: () -> (1, H * W, D), row-major over (H, W), channels [col | row].
+    """
+
+    def __init__(self, *, num_feats: int, row_num_embed: int, col_num_embed: int) -> None:
+        super().__init__()
+        self.row_embed = nn.Embedding(row_num_embed, num_feats)
+        self.col_embed = nn.Embedding(col_num_embed, num_feats)
+        nn.init.uniform_(self.row_embed.weight)
+        nn.init.uniform_(self.col_embed.weight)
+
+    def forward(self) -> Tensor:
+        h, w = self.row_embed.num_embeddings, self.col_embed.num_embeddings
+        x = self.col_embed.weight[None, :, :].expand(h, w, -1)  # (H, W, D/2)
+        y = self.row_embed.weight[:, None, :].expand(h, w, -1)  # (H, W, D/2)
+        return torch.cat([x, y], dim=-1).reshape(1, h * w, -1)
+
+
+class SpatialCrossAttention(nn.Module):
+    """BEVFormer ``SpatialCrossAttention``: each BEV query attends to the cameras that see its
+    pillar; results are averaged over those cameras, then projected (``output_proj``).
+    """
+
+    def __init__(
+        self, *, embed_dims: int, num_heads: int, num_levels: int, num_points: int
+    ) -> None:
+        super().__init__()
+        self.deformable_attention = MSDeformableAttention3D(
+            embed_dims=embed_dims, num_heads=num_heads, num_levels=num_levels, num_points=num_points
+        )
+        self.output_proj = nn.Linear(embed_dims, embed_dims)
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def forward(
+        self,
+        query: Tensor,
+        value: Tensor,
+        query_pos: Tensor,
+        reference_points_cam: Tensor,
+        bev_mask: Tensor,
+        spatial_shapes: SpatialShapes,
+    ) -> Tensor:
+        """Args:
+            query: (B, Q, D) BEV queries (Q = H * W).
+            value: (B * 6, S, D) flattened camera features (camera-minor).
+            query_pos: (B, Q, D).
+            reference_points_cam: (B, 6, Q, Z, 2) pillar anchors in [0, 1] image coordinates.
+            bev_mask: (B, 6, Q, Z) float, 1 where the anchor projects inside the camera.
+
+        Returns:
+            (B, Q, D) = query + output_proj(mean over visible cameras).
+        """
+        b, nq, d = query.shape
+        ncam = reference_points_cam.shape[1]
+        q = (query + query_pos)[:, None].expand(b, ncam, nq, d).reshape(b * ncam, nq, d)
+        ref = reference_points_cam.reshape(b * ncam, nq, *reference_points_cam.shape[3:])
+        out = self.deformable_attention(q, value, ref, spatial_shapes).view(b, ncam, nq, d)
+        visible = (bev_mask.sum(-1) > 0).to(query.dtype)  # (B, 6, Q)
+        slots = (out * visible[..., None]).sum(1)  # (B, Q, D)
+        count = visible.sum(1).clamp(min=1.0)[..., None]  # (B, Q, 1)
+        return query + self.output_proj(slots / count)
+
+
+class BEVFormerLayer(nn.Module):
+    """One encoder layer: temporal self-attn, norm, spatial cross-attn, norm, FFN, norm.
+
+    ``attentions.0`` is the temporal self-attention (2 queues, 1 level), ``attentions.1`` the
+    spatial cross-attention, ``norms.0..2``, ``ffns.0`` as the official layer.
+    """
+
+    def __init__(
+        self,
+        *,
+        embed_dims: int,
+        num_heads: int,
+        num_levels: int,
+        tsa_points: int,
+        sca_points: int,
+        ffn_dim: int,
+    ) -> None:
+        super().__init__()
+        self.attentions = nn.ModuleList(
+            [
+                MultiScaleDeformableAttention(
+                    embed_dims=embed_dims,
+                    num_heads=num_heads,
+                    num_levels=1,
+                    num_points=tsa_points,
+                    num_queues=2,
+                ),
+                SpatialCrossAttention(
+                    embed_dims=embed_dims,
+                    num_heads=num_heads,
+                    num_levels=num_levels,
+                    num_points=sca_points,
+                ),
+            ]
+        )
+        self.norms = nn.ModuleList(nn.LayerNorm(embed_dims) for _ in range(3))
+        self.ffns = nn.ModuleList([FFN(embed_dims=embed_dims, ffn_dim=ffn_dim)])
+
+    def forward(
+        self,
+        query: Tensor,
+        tsa_value: Tensor,
+        bev_pos: Tensor,
+        ref_2d: Tensor,
+        bev_hw: tuple[int, int],
+        feats: Tensor,
+        reference_points_cam: Tensor,
+        bev_mask: Tensor,
+        spatial_shapes: SpatialShapes,
+    ) -> Tensor:
+        """query (B, HW, D), tsa_value (B * 2, HW, D) -> (B, HW, D)."""
+        x = self.attentions[0](query, tsa_value, ref_2d, [bev_hw], query_pos=bev_pos)
+        x = self.norms[0](x)
+        x = self.attentions[1](x, feats, bev_pos, reference_points_cam, bev_mask, spatial_shapes)
+        x = self.norms[1](x)
+        return self.norms[2](self.ffns[0](x))
+
+
+class BEVEncoder(nn.Module):
+    """BEVFormer encoder producing the BEV feature B.
+
+    Args:
+        embed_dims: D.
+        bev_h, bev_w: grid rows (y) and columns (x).
+        x_range, y_range, z_range: (min, max) metres of the grid in the ego frame.
+        image_size_hw: model input image size (pixels of ``ego2img``).
+        num_levels: image feature levels (FPN outputs).
+        num_layers, num_heads, num_points_in_pillar, sca_points, tsa_points, ffn_dim: as
+            ``model.config.BEVConfig``.
+        can_bus_dim: length of the can-bus vector.
+        num_cams: cameras (6).
+    """
+
+    def __init__(
+        self,
+        *,
+        embed_dims: int,
+        bev_h: int,
+        bev_w: int,
+        x_range: tuple[float, float],
+        y_range: tuple[float, float],
+        z_range: tuple[float, float],
+        image_size_hw: tuple[int, int],
+        num_levels: int,
+        num_layers: int,
+        num_heads: int,
+        num_points_in_pillar: int,
+        sca_points: int,
+        tsa_points: int,
+        ffn_dim: int,
+        can_bus_dim: int = 18,
+        num_cams: int = NUM_CAMS,
+    ) -> None:
+        super().__init__()
+        if sca_points % num_points_in_pillar:
+            raise ValueError(
+                f"sca_points {sca_points} must be a multiple of num_points_in_pillar "
+                f"{num_points_in_pillar} (each pillar anchor gets sca_points / Z points)"
+            )
+        self.embed_dims, self.bev_h, self.bev_w = embed_dims, bev_h, bev_w
+        self.x_range, self.y_range, self.z_range = tuple(x_range), tuple(y_range), tuple(z_range)
+        self.image_size_hw = tuple(image_size_hw)
+        self.num_levels, self.num_cams = num_levels, num_cams
+        self.bev_embedding = nn.Embedding(bev_h * bev_w, embed_dims)
+        self.positional_encoding = LearnedPositionalEncoding(
+            num_feats=embed_dims // 2, row_num_embed=bev_h, col_num_embed=bev_w
+        )
+        self.level_embeds = nn.Parameter(torch.empty(num_levels, embed_dims))
+        self.cams_embeds = nn.Parameter(torch.empty(num_cams, embed_dims))
+        nn.init.normal_(self.level_embeds)
+        nn.init.normal_(self.cams_embeds)
+        self.can_bus_mlp = nn.Sequential(
+            nn.Linear(can_bus_dim, embed_dims // 2),
+            nn.ReLU(inplace=True),
+            nn.Linear(embed_dims // 2, embed_dims),
+            nn.ReLU(inplace=True),
+        )
+        self.can_bus_mlp.add_module("norm", nn.LayerNorm(embed_dims))
+        self.encoder = nn.Module()
+        self.encoder.layers = nn.ModuleList(
+            BEVFormerLayer(
+                embed_dims=embed_dims,
+                num_heads=num_heads,
+                num_levels=num_levels,
+                tsa_points=tsa_points,
+                sca_points=sca_points,
+                ffn_dim=ffn_dim,
+            )
+            for _ in range(num_layers)
+        )
+        self.register_buffer("ref_2d", self._ref_2d(), persistent=False)  # (1, HW, 1, 2)
+        self.register_buffer("ref_3d", self._ref_3d(num_points_in_pillar), persistent=False)
+
+    def _ref_2d(self) -> Tensor:
+        ys = (torch.arange(self.bev_h, dtype=torch.float32) + 0.5) / self.bev_h
+        xs = (torch.arange(self.bev_w, dtype=torch.float32) + 0.5) / self.bev_w
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        return torch.stack([gx, gy], -1).reshape(1, -1, 1, 2)
+
+    def _ref_3d(self, z_anchors: int) -> Tensor:
+        """Pillar anchors in metres, ego frame: (Z, HW, 4) homogeneous."""
+        uv = self._ref_2d()[0, :, 0]  # (HW, 2)
+        x = uv[:, 0] * (self.x_range[1] - self.x_range[0]) + self.x_range[0]
+        y = uv[:, 1] * (self.y_range[1] - self.y_range[0]) + self.y_range[0]
+        zs = (torch.arange(z_anchors, dtype=torch.float32) + 0.5) / z_anchors
+        zs = zs * (self.z_range[1] - self.z_range[0]) + self.z_range[0]
+        hw = uv.shape[0]
+        pts = torch.stack(
+            [
+                x[None].expand(z_anchors, hw),
+                y[None].expand(z_anchors, hw),
+                zs[:, None].expand(z_anchors, hw),
+                torch.ones(z_anchors, hw),
+            ],
+            -1,
+        )
+        return pts
+
+    def project(self, ego2img: Tensor) -> tuple[Tensor, Tensor]:
+        """Pillar anchors into every camera.
+
+        Args:
+            ego2img: (B, 6, 4, 4) ego -> pixels of the model input size.
+
+        Returns:
+            reference_points_cam (B, 6, HW, Z, 2) in [0, 1] image coordinates (x / Wi, y / Hi)
+            and bev_mask (B, 6, HW, Z) float: 1 where depth > eps and the point is inside.
+        """
+        hi, wi = self.image_size_hw
+        # (B, 6, 1, 1, 4, 4) @ (1, 1, Z, HW, 4, 1) -> (B, 6, Z, HW, 4)
+        cam = (ego2img[:, :, None, None] @ self.ref_3d[None, None, :, :, :, None]).squeeze(-1)
+        depth = cam[..., 2:3]
+        xy = cam[..., 0:2] / depth.clamp(min=EPS)
+        xy = xy / torch.tensor([wi, hi], dtype=cam.dtype, device=cam.device)
+        mask = (
+            (depth[..., 0] > EPS)
+            & (xy[..., 0] > 0.0)
+            & (xy[..., 0] < 1.0)
+            & (xy[..., 1] > 0.0)
+            & (xy[..., 1] < 1.0)
+        )
+        return xy.permute(0, 1, 3, 2, 4), mask.permute(0, 1, 3, 2).to(cam.dtype)
+
+    def warp_prev_bev(self, prev_bev: Tensor, prev2curr: Tensor) -> Tensor:
+        """Resample the previous BEV on the current grid.
+
+        Args:
+            prev_bev: (B, HW, D) in the previous ego frame.
+            prev2curr: (B, 4, 4) rigid transform previous ego -> current ego.
+
+        Returns:
+            (B, HW, D): for each current cell centre, the previous BEV bilinearly sampled where
+            that point was in the previous frame (zeros outside the previous grid).
+        """
+        b, hw, d = prev_bev.shape
+        rot, trans = prev2curr[:, :3, :3], prev2curr[:, :3, 3:]
+        # inverse of a rigid transform (no matrix inverse op needed in ONNX): R^T (p - t)
+        pts = self.ref_3d[0, :, :3].T[None]  # (1, 3, HW) current cell centres (z unused)
+        prev_pts = rot.transpose(1, 2) @ (pts - trans)  # (B, 3, HW)
+        gx = (prev_pts[:, 0] - self.x_range[0]) / (self.x_range[1] - self.x_range[0]) * 2 - 1
+        gy = (prev_pts[:, 1] - self.y_range[0]) / (self.y_range[1] - self.y_range[0]) * 2 - 1
+        grid = torch.stack([gx, gy], -1).view(b, self.bev_h, self.bev_w, 2)
+        img = prev_bev.transpose(1, 2).reshape(b, d, self.bev_h, self.bev_w)
+        out = F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        return out.flatten(2).transpose(1, 2)
+
+    def flatten_feats(self, feats: list[Tensor]) -> tuple[Tensor, SpatialShapes]:
+        """[(B, 6, D, h, w)] -> values (B * 6, S, D) with camera and level embeddings."""
+        flat, shapes = [], []
+        for lvl, f in enumerate(feats):
+            b, n, d, h, w = f.shape
+            x = f.flatten(3).transpose(2, 3)  # (B, 6, hw, D)
+            x = x + self.cams_embeds[None, :n, None, :] + self.level_embeds[None, None, lvl]
+            flat.append(x)
+            shapes.append((h, w))
+        value = torch.cat(flat, dim=2)
+        return value.reshape(value.shape[0] * value.shape[1], value.shape[2], -1), shapes
+
+    def forward(
+        self,
+        feats: list[Tensor],
+        ego2img: Tensor,
+        prev_bev: Tensor,
+        prev_bev_valid: Tensor,
+        prev2curr: Tensor,
+        can_bus: Tensor,
+    ) -> Tensor:
+        """Compute the BEV feature B.
+
+        Args:
+            feats: ``num_levels`` maps (B, 6, D, h, w), cameras in ``CAMERAS`` order.
+            ego2img: (B, 6, 4, 4).
+            prev_bev: (B, HW, D) previous frame's BEV (anything finite when invalid).
+            prev_bev_valid: (B,) 1.0 if ``prev_bev`` is real, 0.0 on a first frame.
+            prev2curr: (B, 4, 4) previous ego frame -> current ego frame.
+            can_bus: (B, 18) ``uniad.ego_motion.can_bus_vector``.
+
+        Returns:
+            bev: (B, HW, D), row-major over (H, W).
+        """
+        if len(feats) != self.num_levels:
+            raise ValueError(
+                f"BEVEncoder expects {self.num_levels} feature levels, got {len(feats)}"
+            )
+        b = ego2img.shape[0]
+        hw = self.bev_h * self.bev_w
+        q0 = self.bev_embedding.weight[None].expand(b, hw, -1)
+        q0 = q0 + self.can_bus_mlp(can_bus)[:, None, :]  # (B, HW, D)
+        bev_pos = self.positional_encoding().expand(b, -1, -1)
+        ref_2d = self.ref_2d.expand(b, -1, -1, -1)
+        value, shapes = self.flatten_feats(feats)
+        ref_cam, bev_mask = self.project(ego2img)
+        v = prev_bev_valid.to(q0.dtype).view(b, 1, 1)
+        warped = self.warp_prev_bev(prev_bev, prev2curr)
+        x = q0
+        for layer in self.encoder.layers:
+            prev = v * warped + (1 - v) * x
+            curr = v * q0 + (1 - v) * x
+            tsa_value = torch.stack([prev, curr], 1).reshape(b * 2, hw, -1)  # queue-major
+            x = layer(
+                x,
+                tsa_value,
+                bev_pos,
+                ref_2d,
+                (self.bev_h, self.bev_w),
+                value,
+                ref_cam,
+                bev_mask,
+                shapes,
+            )
+        return x
+
+
+class ImageEncoder(nn.Module):
+    """Backbone + FPN over the six cameras.
+
+    Forward: images (B, 6, 3, Hi, Wi) normalised RGB -> list of ``num_outs`` maps
+    (B, 6, D, h, w).
+    """
+
+    def __init__(self, *, backbone: nn.Module, neck: nn.Module) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.neck = neck
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        b, n = images.shape[:2]
+        feats = self.neck(self.backbone(images.flatten(0, 1)))
+        return [f.view(b, n, *f.shape[1:]) for f in feats]
+
+
+def build_image_encoder(cfg: UniADConfig) -> ImageEncoder:
+    """Backbone + neck of a config (``img_backbone`` / ``img_neck`` in the official model)."""
+    backbone = build_backbone(cfg)
+    return ImageEncoder(backbone=backbone, neck=build_neck(cfg, backbone.out_channels))
+
+
+def build_bev_encoder(cfg: UniADConfig) -> BEVEncoder:
+    """The BEV encoder of a config (``cfg.bev``, ``cfg.neck.num_outs`` levels)."""
+    c, g = cfg.bev, cfg.grid()
+    return BEVEncoder(
+        embed_dims=cfg.embed_dims,
+        bev_h=c.bev_h,
+        bev_w=c.bev_w,
+        x_range=(g.x_min, g.x_max),
+        y_range=(g.y_min, g.y_max),
+        z_range=tuple(c.z_range),
+        image_size_hw=tuple(cfg.image_size_hw),
+        num_levels=cfg.neck.num_outs,
+        num_layers=c.encoder_layers,
+        num_heads=c.num_heads,
+        num_points_in_pillar=c.num_points_in_pillar,
+        sca_points=c.sca_points,
+        tsa_points=c.tsa_points,
+        ffn_dim=c.ffn_dim,
+        can_bus_dim=c.can_bus_dim,
+    )

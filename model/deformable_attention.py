@@ -1,0 +1,298 @@
+"""Multi-scale deformable attention (Deformable DETR) in plain PyTorch, built on ``grid_sample``.
+
+The official model runs mmcv's CUDA kernel ``MultiScaleDeformableAttnFunction``; the same math is
+bilinear sampling of each value level at ``sampling_locations`` followed by a weighted sum over
+levels and points, which ``F.grid_sample(align_corners=False, padding_mode="zeros")`` computes
+with standard ONNX operators (``GridSample``, opset >= 16). A location ``u`` in [0, 1] maps to the
+feature pixel ``u * W - 0.5``, exactly as the kernel; samples outside the map read zeros.
+
+``ms_deform_attn_naive`` is a loop-based reference (explicit bilinear interpolation) that the tests
+compare against; it is slow and only for tests.
+
+Modules (parameter names as mmcv's, so the official tensors map 1:1):
+
+* ``MultiScaleDeformableAttention``: ``sampling_offsets``, ``attention_weights``, ``value_proj``,
+  ``output_proj``. ``num_queues > 1`` gives BEVFormer's temporal self-attention layout (several
+  value "queues", the query is the concatenation of the queues' queries, outputs averaged over
+  the queues). Reference points are (B, Q, L, 2) centres or (B, Q, L, 4) boxes (cx, cy, w, h).
+* ``MSDeformableAttention3D``: BEVFormer's spatial cross-attention core: no ``output_proj``,
+  reference points (B, Q, Z, 2) with Z pillar anchors sharing the points of a head.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+SpatialShapes = list[tuple[int, int]]
+
+
+def ms_deform_attn(
+    value: Tensor,
+    spatial_shapes: SpatialShapes,
+    sampling_locations: Tensor,
+    attention_weights: Tensor,
+) -> Tensor:
+    """Deformable attention core.
+
+    Args:
+        value: (B, S, nH, Dh) with S = sum(h * w) over ``spatial_shapes``, levels concatenated.
+        spatial_shapes: [(h, w)] per level (python ints: shapes are static for export).
+        sampling_locations: (B, Q, nH, L, P, 2) in [0, 1], (x, y) order.
+        attention_weights: (B, Q, nH, L, P), normalised over (L, P) by the caller.
+
+    Returns:
+        (B, Q, nH * Dh).
+    """
+    b, _, nh, dh = value.shape
+    _, q, _, nl, npnt, _ = sampling_locations.shape
+    if nl != len(spatial_shapes):
+        raise ValueError(f"sampling_locations has {nl} levels but spatial_shapes {spatial_shapes}")
+    sizes = [h * w for h, w in spatial_shapes]
+    if sum(sizes) != value.shape[1]:
+        raise ValueError(f"value has {value.shape[1]} tokens, spatial_shapes sum to {sum(sizes)}")
+    value_list = value.split(sizes, dim=1)
+    grids = 2.0 * sampling_locations - 1.0  # grid_sample coordinates in [-1, 1]
+    sampled = []
+    for lvl, (h, w) in enumerate(spatial_shapes):
+        # (B, h*w, nH, Dh) -> (B*nH, Dh, h, w)
+        v = value_list[lvl].permute(0, 2, 3, 1).reshape(b * nh, dh, h, w)
+        # (B, Q, nH, P, 2) -> (B*nH, Q, P, 2)
+        g = grids[:, :, :, lvl].permute(0, 2, 1, 3, 4).reshape(b * nh, q, npnt, 2)
+        sampled.append(
+            F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+        )  # (B*nH, Dh, Q, P)
+    stacked = torch.stack(sampled, dim=-2).flatten(-2)  # (B*nH, Dh, Q, L*P)
+    # (B, Q, nH, L, P) -> (B*nH, 1, Q, L*P)
+    w_ = attention_weights.permute(0, 2, 1, 3, 4).reshape(b * nh, 1, q, nl * npnt)
+    out = (stacked * w_).sum(-1)  # (B*nH, Dh, Q)
+    return out.view(b, nh * dh, q).transpose(1, 2).contiguous()
+
+
+def ms_deform_attn_naive(
+    value: Tensor,
+    spatial_shapes: SpatialShapes,
+    sampling_locations: Tensor,
+    attention_weights: Tensor,
+) -> Tensor:
+    """Reference implementation of ``ms_deform_attn`` with explicit bilinear interpolation.
+
+    Same arguments and result as ``ms_deform_attn``; loops in python over every sample (tests only).
+    """
+    b, _, nh, dh = value.shape
+    _, q, _, nl, npnt, _ = sampling_locations.shape
+    out = value.new_zeros(b, q, nh, dh)
+    starts = [0]
+    for h, w in spatial_shapes:
+        starts.append(starts[-1] + h * w)
+    for bi in range(b):
+        for lvl, (h, w) in enumerate(spatial_shapes):
+            fmap = value[bi, starts[lvl] : starts[lvl + 1]].view(h, w, nh, dh)
+            for qi in range(q):
+                for hi in range(nh):
+                    for pi in range(npnt):
+                        x = float(sampling_locations[bi, qi, hi, lvl, pi, 0]) * w - 0.5
+                        y = float(sampling_locations[bi, qi, hi, lvl, pi, 1]) * h - 0.5
+                        x0, y0 = math.floor(x), math.floor(y)
+                        acc = value.new_zeros(dh)
+                        for yy in (y0, y0 + 1):
+                            for xx in (x0, x0 + 1):
+                                if 0 <= yy < h and 0 <= xx < w:
+                                    wt = (1 - abs(x - xx)) * (1 - abs(y - yy))
+                                    acc = acc + wt * fmap[yy, xx, hi]
+                        out[bi, qi, hi] += attention_weights[bi, qi, hi, lvl, pi] * acc
+    return out.view(b, q, nh * dh)
+
+
+class MultiScaleDeformableAttention(nn.Module):
+    """mmcv ``MultiScaleDeformableAttention`` (and BEVFormer ``TemporalSelfAttention`` layout).
+
+    Args:
+        embed_dims: D.
+        num_heads: nH (D must be divisible by it).
+        num_levels: L value levels.
+        num_points: P sampling points per head and level.
+        num_queues: value queues (1: plain deformable attention; 2: BEVFormer temporal
+            self-attention over [previous BEV, current queries]); the offset/weight heads see the
+            queues' queries concatenated (num_queues * D) and predict per-queue samples.
+    """
+
+    def __init__(
+        self,
+        *,
+        embed_dims: int,
+        num_heads: int,
+        num_levels: int,
+        num_points: int,
+        num_queues: int = 1,
+    ) -> None:
+        super().__init__()
+        if embed_dims % num_heads:
+            raise ValueError(f"embed_dims {embed_dims} is not divisible by num_heads {num_heads}")
+        self.embed_dims, self.num_heads = embed_dims, num_heads
+        self.num_levels, self.num_points, self.num_queues = num_levels, num_points, num_queues
+        qd = embed_dims * num_queues
+        self.sampling_offsets = nn.Linear(qd, num_queues * num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(qd, num_queues * num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(embed_dims, embed_dims)
+        self.output_proj = nn.Linear(embed_dims, embed_dims)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """mmcv's initialisation: points fanned out on a circle per head, uniform weights."""
+        nn.init.zeros_(self.sampling_offsets.weight)
+        thetas = torch.arange(self.num_heads, dtype=torch.float32) * (
+            2.0 * math.pi / self.num_heads
+        )
+        grid = torch.stack([thetas.cos(), thetas.sin()], -1)
+        grid = grid / grid.abs().max(-1, keepdim=True)[0]  # (nH, 2)
+        grid = grid.view(self.num_heads, 1, 1, 1, 2).repeat(
+            1, self.num_queues, self.num_levels, self.num_points, 1
+        )
+        for i in range(self.num_points):
+            grid[:, :, :, i, :] *= i + 1
+        # bias layout (nH, queues, L, P, 2) as the official view (B, Q, nH, queues, L, P, 2)
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(grid.reshape(-1))
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+        nn.init.xavier_uniform_(self.value_proj.weight)
+        nn.init.zeros_(self.value_proj.bias)
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def sampling(
+        self, query: Tensor, reference_points: Tensor, spatial_shapes: SpatialShapes
+    ) -> tuple[Tensor, Tensor]:
+        """Sampling locations and weights for every queue.
+
+        Args:
+            query: (B, Q, num_queues * D) with position already added.
+            reference_points: (B, Q, L, 2) or (B, Q, L, 4), normalised.
+
+        Returns:
+            locations (B * num_queues, Q, nH, L, P, 2) and weights (B * num_queues, Q, nH, L, P),
+            queue-major inside each batch element (b0q0, b0q1, ...), as the official layout.
+        """
+        b, nq, _ = query.shape
+        nh, nl, npnt, nqu = self.num_heads, self.num_levels, self.num_points, self.num_queues
+        off = self.sampling_offsets(query).view(b, nq, nh, nqu, nl, npnt, 2)
+        wts = self.attention_weights(query).view(b, nq, nh, nqu, nl * npnt).softmax(-1)
+        wts = wts.view(b, nq, nh, nqu, nl, npnt)
+        # (B, Q, nH, queues, ...) -> (B * queues, Q, nH, ...)
+        off = off.permute(0, 3, 1, 2, 4, 5, 6).reshape(b * nqu, nq, nh, nl, npnt, 2)
+        wts = wts.permute(0, 3, 1, 2, 4, 5).reshape(b * nqu, nq, nh, nl, npnt)
+        ref = reference_points.repeat_interleave(nqu, dim=0) if nqu > 1 else reference_points
+        if ref.shape[-1] == 2:
+            norm = torch.tensor(
+                [[w, h] for h, w in spatial_shapes], dtype=query.dtype, device=query.device
+            )  # (L, 2)
+            loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
+        elif ref.shape[-1] == 4:
+            loc = ref[:, :, None, :, None, :2] + off / npnt * ref[:, :, None, :, None, 2:] * 0.5
+        else:
+            raise ValueError(f"reference_points must end in 2 or 4, got {tuple(ref.shape)}")
+        return loc, wts
+
+    def forward(
+        self,
+        query: Tensor,
+        value: Tensor,
+        reference_points: Tensor,
+        spatial_shapes: SpatialShapes,
+        query_pos: Tensor | None = None,
+        identity: Tensor | None = None,
+    ) -> Tensor:
+        """Deformable attention with residual.
+
+        Args:
+            query: (B, Q, D).
+            value: (B * num_queues, S, D), queue-major per batch element (for temporal
+                self-attention: [prev_bev_b0, queries_b0, prev_bev_b1, ...]).
+            reference_points: (B, Q, L, 2 | 4) in [0, 1].
+            spatial_shapes: [(h, w)] per level of ``value``.
+            query_pos: (B, Q, D) added to the query (not to the residual).
+            identity: residual (default: ``query``).
+
+        Returns:
+            (B, Q, D) = identity + output_proj(attention).
+        """
+        identity = query if identity is None else identity
+        if query_pos is not None:
+            query = query + query_pos
+        b, nq, d = query.shape
+        if self.num_queues > 1:
+            # the official TSA query: [value of queue 0 (previous BEV), query]
+            q_in = torch.cat([value.view(b, self.num_queues, -1, d)[:, 0], query], dim=-1)
+        else:
+            q_in = query
+        loc, wts = self.sampling(q_in, reference_points, spatial_shapes)
+        v = self.value_proj(value).view(b * self.num_queues, value.shape[1], self.num_heads, -1)
+        out = ms_deform_attn(v, spatial_shapes, loc, wts)  # (B * queues, Q, D)
+        out = out.view(b, self.num_queues, nq, d).mean(1)
+        return identity + self.output_proj(out)
+
+
+class MSDeformableAttention3D(nn.Module):
+    """BEVFormer's ``MSDeformableAttention3D``: pillar anchors share each head's points.
+
+    Points per head and level P are split over the Z anchors of a pillar (P % Z == 0): anchor z
+    gets P / Z points around its projection. No output projection (the spatial cross-attention
+    applies one after averaging over cameras).
+    """
+
+    def __init__(
+        self, *, embed_dims: int, num_heads: int, num_levels: int, num_points: int
+    ) -> None:
+        super().__init__()
+        if embed_dims % num_heads:
+            raise ValueError(f"embed_dims {embed_dims} is not divisible by num_heads {num_heads}")
+        self.embed_dims, self.num_heads = embed_dims, num_heads
+        self.num_levels, self.num_points = num_levels, num_points
+        self.sampling_offsets = nn.Linear(embed_dims, num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(embed_dims, num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(embed_dims, embed_dims)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.zeros_(self.sampling_offsets.weight)
+        thetas = torch.arange(self.num_heads, dtype=torch.float32) * (
+            2.0 * math.pi / self.num_heads
+        )
+        grid = torch.stack([thetas.cos(), thetas.sin()], -1)
+        grid = grid / grid.abs().max(-1, keepdim=True)[0]
+        grid = grid.view(self.num_heads, 1, 1, 2).repeat(1, self.num_levels, self.num_points, 1)
+        for i in range(self.num_points):
+            grid[:, :, i, :] *= i + 1
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(grid.reshape(-1))
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+        nn.init.xavier_uniform_(self.value_proj.weight)
+        nn.init.zeros_(self.value_proj.bias)
+
+    def forward(
+        self, query: Tensor, value: Tensor, reference_points: Tensor, spatial_shapes: SpatialShapes
+    ) -> Tensor:
+        """Args: query (N, Q, D) with position added; value (N, S, D); reference_points
+        (N, Q, Z, 2) in [0, 1] (image coordinates of the pillar anchors). Returns (N, Q, D)."""
+        n, nq, _ = query.shape
+        nh, nl, npnt = self.num_heads, self.num_levels, self.num_points
+        z = reference_points.shape[2]
+        if npnt % z:
+            raise ValueError(f"num_points {npnt} must be a multiple of the {z} pillar anchors")
+        off = self.sampling_offsets(query).view(n, nq, nh, nl, npnt, 2)
+        wts = self.attention_weights(query).view(n, nq, nh, nl * npnt).softmax(-1)
+        wts = wts.view(n, nq, nh, nl, npnt)
+        norm = torch.tensor(
+            [[w, h] for h, w in spatial_shapes], dtype=query.dtype, device=query.device
+        )
+        off = off / norm[None, None, None, :, None, :]
+        off = off.view(n, nq, nh, nl, npnt // z, z, 2)
+        loc = reference_points[:, :, None, None, None, :, :] + off
+        loc = loc.view(n, nq, nh, nl, npnt, 2)
+        v = self.value_proj(value).view(n, value.shape[1], nh, -1)
+        return ms_deform_attn(v, spatial_shapes, loc, wts)

@@ -1,0 +1,90 @@
+"""Feature pyramid network (mmdet ``FPN``, ``add_extra_convs='on_output'``).
+
+Parameter names ``lateral_convs.N.conv`` and ``fpn_convs.N.conv`` as mmdet's ``ConvModule`` (no
+norm, with bias), so the official ``img_neck.*`` tensors map 1:1.
+"""
+
+from __future__ import annotations
+
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model.config import UniADConfig
+
+
+class ConvModule(nn.Module):
+    """A bare convolution under the attribute ``conv`` (mmcv's ``ConvModule`` without norm/act)."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        stride: int = 1,
+        padding: int = 0,
+    ) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.conv(x)
+
+
+class FPN(nn.Module):
+    """Top-down FPN with ``num_outs - len(in_channels)`` extra stride-2 levels on the last output.
+
+    Args:
+        in_channels: channels of the backbone maps (finest first).
+        out_channels: D of every output level.
+        num_outs: output levels (>= len(in_channels)).
+        relu_before_extra_convs: apply ReLU before each extra conv (the official config does).
+
+    Forward: list of (N, C_i, h_i, w_i) -> list of ``num_outs`` maps (N, D, h, w), finest first.
+    """
+
+    def __init__(
+        self,
+        *,
+        in_channels: list[int],
+        out_channels: int,
+        num_outs: int,
+        relu_before_extra_convs: bool = True,
+    ) -> None:
+        super().__init__()
+        if num_outs < len(in_channels):
+            raise ValueError(f"num_outs {num_outs} is smaller than the {len(in_channels)} inputs")
+        self.num_ins, self.num_outs = len(in_channels), num_outs
+        self.relu_before_extra_convs = relu_before_extra_convs
+        self.lateral_convs = nn.ModuleList(ConvModule(c, out_channels, 1) for c in in_channels)
+        convs = [ConvModule(out_channels, out_channels, 3, padding=1) for _ in in_channels]
+        convs += [
+            ConvModule(out_channels, out_channels, 3, 2, 1) for _ in range(num_outs - self.num_ins)
+        ]
+        self.fpn_convs = nn.ModuleList(convs)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, feats: list[Tensor]) -> list[Tensor]:
+        if len(feats) != self.num_ins:
+            raise ValueError(f"FPN expects {self.num_ins} feature maps, got {len(feats)}")
+        laterals = [conv(f) for conv, f in zip(self.lateral_convs, feats, strict=True)]
+        for i in range(self.num_ins - 1, 0, -1):
+            laterals[i - 1] = laterals[i - 1] + F.interpolate(
+                laterals[i], size=laterals[i - 1].shape[-2:], mode="nearest"
+            )
+        outs = [self.fpn_convs[i](laterals[i]) for i in range(self.num_ins)]
+        for i in range(self.num_ins, self.num_outs):
+            x = outs[-1].relu() if self.relu_before_extra_convs else outs[-1]
+            outs.append(self.fpn_convs[i](x))
+        return outs
+
+
+def build_neck(cfg: UniADConfig, in_channels: list[int]) -> FPN:
+    """The FPN of a config for backbone maps with ``in_channels``."""
+    return FPN(
+        in_channels=list(in_channels),
+        out_channels=cfg.neck.out_channels,
+        num_outs=cfg.neck.num_outs,
+    )
