@@ -72,6 +72,9 @@ class MapConfig:
     points: int = 4
     ffn_dim: int = 512
     mask_downsample: int = 1  # map masks at BEV resolution / this
+    encoder_layers: int = 6  # Panoptic SegFormer's own deformable encoder over the BEV
+    stuff_mask_layers: int = 6  # stuff mask decoder blocks (the thing decoder has mask_layers)
+    attn_levels: int = 4  # official deformable attention level count (all on the one BEV level)
 
 
 @dataclass
@@ -218,7 +221,14 @@ def nano() -> UniADConfig:
             num_det_queries=64, track_capacity=32, decoder_layers=2, num_heads=4, ffn_dim=128
         ),
         map=MapConfig(
-            num_thing_queries=24, location_layers=2, mask_layers=1, num_heads=4, ffn_dim=128
+            num_thing_queries=24,
+            location_layers=2,
+            mask_layers=1,
+            num_heads=4,
+            ffn_dim=128,
+            encoder_layers=1,
+            stuff_mask_layers=1,
+            attn_levels=1,
         ),
         motion=MotionConfig(layers=2, num_heads=4, ffn_dim=128),
         occ=OccConfig(
