@@ -1,0 +1,319 @@
+"""TrackFormer: joint detection and tracking queries decoded on the BEV (UniAD Sec. 3.1).
+
+Queries: ``Nd`` detection queries and one ego-vehicle ("sdc") query, learned as
+``query_embedding`` (Nd + 1, 2D) = [query_pos | query] per row (the official
+``query_embedding.weight`` [901, 512]; the last row is the ego query), plus ``Nt`` track
+queries from the previous frame (fixed slots with a mask). Initial reference points of the
+learned queries are ``reference_points(query_pos)`` (official top-level ``reference_points``).
+
+The decoder (official ``DetectionTransformerDecoder``) has ``decoder_layers`` layers of
+self-attention among all queries (empty slots masked out of the keys), deformable
+cross-attention on the BEV (one level) and an FFN, each followed by LayerNorm. After every
+layer the per-layer ``reg_branches`` refine the reference points in inverse-sigmoid space
+(x, y from box-code channels 0-1, z from channel 4), as BEVFormer does, and the
+``cls_branches`` score the queries. The box code is ``uniad.conventions.BOX_CODE_FIELDS`` with
+x, y, z in metres of the current ego frame (the normalised refined reference points scaled to
+the BEV range). The ego query goes through the same decoder and branches (the official model has
+no separate ego branches); its box is the ego vehicle's own box.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model.deformable_attention import MultiScaleDeformableAttention
+
+#: Additive attention bias of a masked key (finite, so a fully masked row stays NaN-free).
+MASK_BIAS = -1e9
+
+
+def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
+    """logit(x) with x clamped to [eps, 1 - eps] (mmdet's ``inverse_sigmoid``)."""
+    x = x.clamp(0.0, 1.0)
+    return torch.log(x.clamp(min=eps) / (1.0 - x).clamp(min=eps))
+
+
+def key_bias(mask: Tensor) -> Tensor:
+    """(B, S) float mask (1 = valid key) -> (B, 1, 1, S) additive attention bias."""
+    return ((1.0 - mask) * MASK_BIAS)[:, None, None, :]
+
+
+class MultiheadAttention(nn.Module):
+    """Batch-first multi-head attention with ``torch.nn.MultiheadAttention``'s parameter names.
+
+    ``in_proj_weight`` (3D, D), ``in_proj_bias`` (3D,), ``out_proj`` Linear(D, D), so official
+    ``nn.MultiheadAttention`` tensors load unchanged. Written with matmul + softmax (no fused
+    kernels) so it exports to ONNX exactly; key masks are additive biases.
+    """
+
+    def __init__(self, embed_dims: int, num_heads: int) -> None:
+        super().__init__()
+        if embed_dims % num_heads:
+            raise ValueError(f"embed_dims {embed_dims} is not divisible by num_heads {num_heads}")
+        self.embed_dims, self.num_heads = embed_dims, num_heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * embed_dims, embed_dims))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * embed_dims))
+        self.out_proj = nn.Linear(embed_dims, embed_dims)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(
+        self, query: Tensor, key: Tensor, value: Tensor, key_mask: Tensor | None = None
+    ) -> Tensor:
+        """query (B, Lq, D), key / value (B, Lk, D), key_mask (B, Lk) 1 = valid -> (B, Lq, D)."""
+        b, lq, d = query.shape
+        lk = key.shape[1]
+        h, dh = self.num_heads, d // self.num_heads
+        w_q, w_k, w_v = self.in_proj_weight.chunk(3, dim=0)
+        b_q, b_k, b_v = self.in_proj_bias.chunk(3, dim=0)
+        q = F.linear(query, w_q, b_q).view(b, lq, h, dh).transpose(1, 2)  # (B, h, Lq, dh)
+        k = F.linear(key, w_k, b_k).view(b, lk, h, dh).transpose(1, 2)  # (B, h, Lk, dh)
+        v = F.linear(value, w_v, b_v).view(b, lk, h, dh).transpose(1, 2)
+        logits = torch.matmul(q, k.transpose(-2, -1)) * (1.0 / math.sqrt(dh))  # (B, h, Lq, Lk)
+        if key_mask is not None:
+            logits = logits + key_bias(key_mask)
+        out = torch.matmul(logits.softmax(-1), v)  # (B, h, Lq, dh)
+        return self.out_proj(out.transpose(1, 2).reshape(b, lq, d))
+
+
+class TrackDecoderLayer(nn.Module):
+    """Self-attention, deformable cross-attention on the BEV, FFN; post-norm (official order)."""
+
+    def __init__(self, *, embed_dims: int, num_heads: int, num_points: int, ffn_dim: int) -> None:
+        super().__init__()
+        self.self_attn = MultiheadAttention(embed_dims, num_heads)
+        self.cross_attn = MultiScaleDeformableAttention(
+            embed_dims=embed_dims, num_heads=num_heads, num_levels=1, num_points=num_points
+        )
+        self.ffn = nn.Sequential(
+            nn.Linear(embed_dims, ffn_dim), nn.ReLU(inplace=True), nn.Linear(ffn_dim, embed_dims)
+        )
+        self.norm1 = nn.LayerNorm(embed_dims)
+        self.norm2 = nn.LayerNorm(embed_dims)
+        self.norm3 = nn.LayerNorm(embed_dims)
+
+    def forward(
+        self,
+        query: Tensor,
+        query_pos: Tensor,
+        key_mask: Tensor,
+        bev: Tensor,
+        bev_hw: tuple[int, int],
+        ref_xy: Tensor,
+    ) -> Tensor:
+        """query / query_pos (B, Q, D), key_mask (B, Q), bev (B, H*W, D), ref_xy (B, Q, 2)."""
+        qk = query + query_pos
+        query = self.norm1(query + self.self_attn(qk, qk, query, key_mask))
+        query = self.norm2(
+            self.cross_attn(query, bev, ref_xy[:, :, None, :], [bev_hw], query_pos=query_pos)
+        )
+        return self.norm3(query + self.ffn(query))
+
+
+def _cls_branch(d: int, num_classes: int) -> nn.Sequential:
+    # official: (Linear, LayerNorm, ReLU) x 2, Linear
+    return nn.Sequential(
+        nn.Linear(d, d),
+        nn.LayerNorm(d),
+        nn.ReLU(inplace=True),
+        nn.Linear(d, d),
+        nn.LayerNorm(d),
+        nn.ReLU(inplace=True),
+        nn.Linear(d, num_classes),
+    )
+
+
+def _reg_branch(d: int, out: int) -> nn.Sequential:
+    # official: (Linear, ReLU) x 2, Linear
+    return nn.Sequential(
+        nn.Linear(d, d),
+        nn.ReLU(inplace=True),
+        nn.Linear(d, d),
+        nn.ReLU(inplace=True),
+        nn.Linear(d, out),
+    )
+
+
+class TrackFormer(nn.Module):
+    """Detection + track + ego queries decoded on the BEV, with iterative box refinement.
+
+    Args:
+        embed_dims: D.
+        num_det_queries: Nd (the ego query is one more row of ``query_embedding``).
+        num_classes: C.
+        decoder_layers, num_heads, num_points, ffn_dim: decoder sizes.
+        bev_hw: (H, W) of the BEV the decoder reads.
+        pc_range: (x_min, y_min, z_min, x_max, y_max, z_max) in metres; reference points are
+            normalised over it.
+        past_steps, fut_steps: the official auxiliary per-query trajectory head
+            (``past_traj_reg_branches``) predicts (past_steps + fut_steps) (x, y) offsets of the
+            agent from its current centre (training-only supervision).
+    """
+
+    def __init__(
+        self,
+        *,
+        embed_dims: int,
+        num_det_queries: int,
+        num_classes: int,
+        decoder_layers: int,
+        num_heads: int,
+        num_points: int,
+        ffn_dim: int,
+        bev_hw: tuple[int, int],
+        pc_range: tuple[float, float, float, float, float, float],
+        past_steps: int = 4,
+        fut_steps: int = 4,
+    ) -> None:
+        super().__init__()
+        d = embed_dims
+        self.embed_dims, self.num_det_queries, self.num_classes = d, num_det_queries, num_classes
+        self.bev_hw = (int(bev_hw[0]), int(bev_hw[1]))
+        self.past_steps, self.fut_steps = past_steps, fut_steps
+        self.register_buffer(
+            "pc_range", torch.tensor(pc_range, dtype=torch.float32), persistent=False
+        )
+        self.query_embedding = nn.Embedding(num_det_queries + 1, 2 * d)
+        self.reference_points = nn.Linear(d, 3)
+        self.layers = nn.ModuleList(
+            TrackDecoderLayer(
+                embed_dims=d, num_heads=num_heads, num_points=num_points, ffn_dim=ffn_dim
+            )
+            for _ in range(decoder_layers)
+        )
+        self.cls_branches = nn.ModuleList(
+            _cls_branch(d, num_classes) for _ in range(decoder_layers)
+        )
+        self.reg_branches = nn.ModuleList(_reg_branch(d, 10) for _ in range(decoder_layers))
+        self.past_traj_reg_branches = nn.ModuleList(
+            _reg_branch(d, (past_steps + fut_steps) * 2) for _ in range(decoder_layers)
+        )
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Official init: xavier reference head, focal-loss prior (0.01) on the class bias."""
+        nn.init.xavier_uniform_(self.reference_points.weight)
+        nn.init.zeros_(self.reference_points.bias)
+        bias = -math.log((1 - 0.01) / 0.01)
+        for br in self.cls_branches:
+            nn.init.constant_(br[-1].bias, bias)
+
+    # --- coordinates -----------------------------------------------------------------------
+    def denormalize(self, ref: Tensor) -> Tensor:
+        """(..., 3) reference points in [0, 1] -> (..., 3) metres in the ego frame."""
+        lo, hi = self.pc_range[:3], self.pc_range[3:]
+        return ref * (hi - lo) + lo
+
+    def normalize(self, xyz: Tensor) -> Tensor:
+        """(..., 3) metres in the ego frame -> (..., 3) reference points in [0, 1] (unclamped)."""
+        lo, hi = self.pc_range[:3], self.pc_range[3:]
+        return (xyz - lo) / (hi - lo)
+
+    # --- forward ---------------------------------------------------------------------------
+    def forward(
+        self,
+        bev: Tensor,
+        track_query: Tensor,
+        track_ref: Tensor,
+        track_mask: Tensor,
+        return_aux: bool = False,
+    ) -> dict[str, Tensor | list[dict[str, Tensor]]]:
+        """Decode detection, track and ego queries (the ``track`` graph).
+
+        Args:
+            bev: (B, H*W, D) the BEV feature B, row-major over (H, W).
+            track_query: (B, Nt, 2D) [query_pos | query] per track slot.
+            track_ref: (B, Nt, 3) slot reference points in [0, 1] (ego-motion compensated).
+            track_mask: (B, Nt) 1.0 for a live slot.
+            return_aux: also return every decoder layer's outputs under ``"aux"`` (training).
+
+        Returns (Nq = Nd + Nt candidates, detection queries first, then the slots):
+            cls_logits (B, Nq, C); box_code (B, Nq, 10) BOX_CODE_FIELDS, metres;
+            ref_points (B, Nq, 3) refined reference points in [0, 1];
+            query_feat (B, Nq, D) decoder output embeddings; query_pos (B, Nq, D) input
+            positional queries; sdc_box_code (B, 1, 10); sdc_query (B, 1, D) the ego query's
+            output embedding; past_traj (B, Nq + 1, past + fut, 2) the auxiliary trajectory
+            offsets (ego last). With ``return_aux``: ``aux`` = per layer
+            ``{"cls_logits", "box_code", "past_traj"}`` over all Nq + 1 queries (ego last).
+        """
+        b, nt = track_query.shape[:2]
+        d, nd = self.embed_dims, self.num_det_queries
+        emb = self.query_embedding.weight  # (Nd + 1, 2D) = [pos | feat]
+        learned_pos, learned_feat = emb[:, :d], emb[:, d:]
+        learned_ref = self.reference_points(learned_pos)  # (Nd + 1, 3) logits
+        # order: [detection (Nd), slots (Nt), ego (1)]
+        query_pos = torch.cat(
+            [
+                learned_pos[:nd].expand(b, nd, d),
+                track_query[..., :d],
+                learned_pos[nd:].expand(b, 1, d),
+            ],
+            dim=1,
+        )  # (B, Nq + 1, D)
+        query = torch.cat(
+            [
+                learned_feat[:nd].expand(b, nd, d),
+                track_query[..., d:],
+                learned_feat[nd:].expand(b, 1, d),
+            ],
+            dim=1,
+        )
+        ref_logit = torch.cat(
+            [
+                learned_ref[:nd].expand(b, nd, 3),
+                inverse_sigmoid(track_ref),
+                learned_ref[nd:].expand(b, 1, 3),
+            ],
+            dim=1,
+        )  # (B, Nq + 1, 3)
+        ones = track_mask.new_ones(b, nd)
+        key_mask = torch.cat([ones, track_mask, ones[:, :1]], dim=1)  # (B, Nq + 1)
+
+        ref = ref_logit.sigmoid()
+        aux: list[dict[str, Tensor]] = []
+        cls = box = new_ref = past = query
+        for lid, layer in enumerate(self.layers):
+            query = layer(query, query_pos, key_mask, bev, self.bev_hw, ref[..., :2])
+            cls = self.cls_branches[lid](query)  # (B, Nq + 1, C)
+            tmp = self.reg_branches[lid](query)  # (B, Nq + 1, 10)
+            ref_in = inverse_sigmoid(ref)
+            new_ref = torch.cat(
+                [tmp[..., 0:2] + ref_in[..., 0:2], tmp[..., 4:5] + ref_in[..., 2:3]], dim=-1
+            ).sigmoid()  # (B, Nq + 1, 3)
+            xyz = self.denormalize(new_ref)
+            box = torch.cat([xyz[..., 0:2], tmp[..., 2:4], xyz[..., 2:3], tmp[..., 5:10]], dim=-1)
+            past = self.past_traj_reg_branches[lid](query).view(
+                b, -1, self.past_steps + self.fut_steps, 2
+            )
+            if return_aux:
+                aux.append({"cls_logits": cls, "box_code": box, "past_traj": past})
+            ref = new_ref.detach()  # refinement is not back-propagated across layers (BEVFormer)
+        nq = nd + nt
+        out: dict[str, Tensor | list[dict[str, Tensor]]] = {
+            "cls_logits": cls[:, :nq],
+            "box_code": box[:, :nq],
+            "ref_points": new_ref[:, :nq],
+            "query_feat": query[:, :nq],
+            "query_pos": query_pos[:, :nq],
+            "sdc_box_code": box[:, nq:],
+            "sdc_query": query[:, nq:],
+            "past_traj": past,
+        }
+        if return_aux:
+            out["aux"] = aux
+        return out
+
+
+def compensate_refs(ref: Tensor, prev2curr: Tensor, track: TrackFormer) -> Tensor:
+    """Move reference points from the previous ego frame into the current one.
+
+    ref (B, N, 3) in [0, 1] over ``track.pc_range``, prev2curr (B, 4, 4) -> (B, N, 3) in
+    [0, 1] (clamped). The training twin of the runtime's numpy compensation.
+    """
+    xyz = track.denormalize(ref)  # (B, N, 3) metres, previous ego frame
+    xyz = torch.einsum("bij,bnj->bni", prev2curr[:, :3, :3], xyz) + prev2curr[:, None, :3, 3]
+    return track.normalize(xyz).clamp(0.0, 1.0)
