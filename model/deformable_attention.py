@@ -212,8 +212,9 @@ class MultiScaleDeformableAttention(nn.Module):
             query: (B, Q, D).
             value: (B * num_queues, S, D), queue-major per batch element (for temporal
                 self-attention: [prev_bev_b0, queries_b0, prev_bev_b1, ...]).
-            reference_points: (B, Q, L, 2 | 4) in [0, 1].
-            spatial_shapes: [(h, w)] per level of ``value``.
+            reference_points: (B, Q, L, 2 | 4) in [0, 1] (L may be 1: broadcast to levels).
+            spatial_shapes: [(h, w)] per level of ``value``; a single level with
+                ``num_levels > 1`` means every level samples that one map.
             query_pos: (B, Q, D) added to the query (not to the residual).
             identity: residual (default: ``query``).
 
@@ -229,7 +230,14 @@ class MultiScaleDeformableAttention(nn.Module):
             q_in = torch.cat([value.view(b, self.num_queues, -1, d)[:, 0], query], dim=-1)
         else:
             q_in = query
-        loc, wts = self.sampling(q_in, reference_points, spatial_shapes)
+        shared = len(spatial_shapes) == 1 and self.num_levels > 1
+        shapes = spatial_shapes * self.num_levels if shared else spatial_shapes
+        loc, wts = self.sampling(q_in, reference_points, shapes)
+        if shared:
+            # the official map head's attention has L = 4 levels on a single BEV level: every
+            # level samples that one map, i.e. L * P points on one level
+            loc = loc.flatten(3, 4).unsqueeze(3)  # (N, Q, nH, 1, L * P, 2)
+            wts = wts.flatten(3, 4).unsqueeze(3)
         v = self.value_proj(value).view(b * self.num_queues, value.shape[1], self.num_heads, -1)
         out = ms_deform_attn(v, spatial_shapes, loc, wts)  # (B * queues, Q, D)
         out = out.view(b, self.num_queues, nq, d).mean(1)

@@ -1,0 +1,486 @@
+"""MapFormer (Panoptic SegFormer on the BEV, the official ``seg_head``).
+
+Flow, as the official ``PansegformerHead``:
+
+1. A deformable encoder refines the BEV B with a sine positional encoding (``transformer.encoder``).
+2. The location decoder (``transformer.decoder``, Deformable DETR with box refinement) turns M
+   thing queries into class logits and boxes (normalised cx, cy, w, h on the BEV grid); its last
+   layer's queries are Q_M (``map_queries``), what MotionFormer attends to.
+3. Mask decoders (``things_mask_head``, ``stuff_mask_head``): queries attend to the encoded BEV;
+   each block's attention maps (one per head) are mixed by two small linears into one mask per
+   query, the last one by ``attnen``.
+
+Sub-module names follow the official tensors (``transformer.encoder.layers.N``,
+``transformer.decoder.layers.N``, ``transformer.level_embeds``, ``transformer.reference_points``,
+``query_embedding``, ``stuff_query``, ``cls_branches``, ``reg_branches``, ``reg_branches2``,
+``cls_thing_branches``, ``cls_stuff_branches``, ``things_mask_head``, ``stuff_mask_head``).
+Documented differences (docs/MODEL.md): the final mask activation (the official applies ReLU and
+thresholds the raw value at 0.5; we output logits, threshold sigmoid at 0.5); the official
+attention has 4 levels on one BEV level, read by the CUDA kernel with 1-level strides, here all
+4 levels sample the BEV (``attn_levels``); the unused official ``seg_head.bev_embedding`` is absent.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model.bev_encoder import FFN
+from model.config import UniADConfig
+from model.deformable_attention import MultiScaleDeformableAttention
+
+
+def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
+    """log(x / (1 - x)) with clamping (mmdet's ``inverse_sigmoid``)."""
+    x = x.clamp(0.0, 1.0)
+    return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
+
+
+def sine_positional_encoding(h: int, w: int, num_feats: int, offset: float = -0.5) -> Tensor:
+    """mmdet ``SinePositionalEncoding(normalize=True, offset=-0.5)`` of an unpadded map.
+
+    Returns (1, H * W, 2 * num_feats), channels [y | x], row-major over (H, W).
+    """
+    scale, eps, temperature = 2 * math.pi, 1e-6, 10000
+    y = torch.arange(1, h + 1, dtype=torch.float32)[:, None].expand(h, w)
+    x = torch.arange(1, w + 1, dtype=torch.float32)[None, :].expand(h, w)
+    y = (y + offset) / (h + eps) * scale
+    x = (x + offset) / (w + eps) * scale
+    dim_t = torch.arange(num_feats, dtype=torch.float32)
+    dim_t = temperature ** (2 * (dim_t // 2) / num_feats)
+    px, py = x[..., None] / dim_t, y[..., None] / dim_t  # (H, W, F)
+    px = torch.stack([px[..., 0::2].sin(), px[..., 1::2].cos()], dim=-1).flatten(2)
+    py = torch.stack([py[..., 0::2].sin(), py[..., 1::2].cos()], dim=-1).flatten(2)
+    return torch.cat([py, px], dim=-1).reshape(1, h * w, 2 * num_feats)
+
+
+class MultiheadAttention(nn.Module):
+    """mmcv ``MultiheadAttention`` wrapper (``attn`` = ``nn.MultiheadAttention``) with residual.
+
+    Forward: query (B, Q, D), query_pos (B, Q, D) -> (B, Q, D); keys = query + pos,
+    values = query.
+    """
+
+    def __init__(self, *, embed_dims: int, num_heads: int) -> None:
+        super().__init__()
+        self.attn = nn.MultiheadAttention(embed_dims, num_heads, batch_first=True)
+
+    def forward(self, query: Tensor, query_pos: Tensor | None = None) -> Tensor:
+        qk = query if query_pos is None else query + query_pos
+        return query + self.attn(qk, qk, query, need_weights=False)[0]
+
+
+class DeformableEncoderLayer(nn.Module):
+    """Deformable self-attention over the BEV, norm, FFN, norm (``attentions.0``, ``norms``)."""
+
+    def __init__(
+        self, *, embed_dims: int, num_heads: int, num_levels: int, num_points: int, ffn_dim: int
+    ) -> None:
+        super().__init__()
+        self.attentions = nn.ModuleList(
+            [
+                MultiScaleDeformableAttention(
+                    embed_dims=embed_dims,
+                    num_heads=num_heads,
+                    num_levels=num_levels,
+                    num_points=num_points,
+                )
+            ]
+        )
+        self.norms = nn.ModuleList(nn.LayerNorm(embed_dims) for _ in range(2))
+        self.ffns = nn.ModuleList([FFN(embed_dims=embed_dims, ffn_dim=ffn_dim)])
+
+    def forward(self, x: Tensor, pos: Tensor, ref: Tensor, hw: tuple[int, int]) -> Tensor:
+        """x (B, HW, D), pos (B, HW, D), ref (B, HW, 1, 2) -> (B, HW, D)."""
+        x = self.norms[0](self.attentions[0](x, x, ref, [hw], query_pos=pos))
+        return self.norms[1](self.ffns[0](x))
+
+
+class DeformableDecoderLayer(nn.Module):
+    """Self-attention, norm, deformable cross-attention on the BEV, norm, FFN, norm."""
+
+    def __init__(
+        self, *, embed_dims: int, num_heads: int, num_levels: int, num_points: int, ffn_dim: int
+    ) -> None:
+        super().__init__()
+        self.attentions = nn.ModuleList(
+            [
+                MultiheadAttention(embed_dims=embed_dims, num_heads=num_heads),
+                MultiScaleDeformableAttention(
+                    embed_dims=embed_dims,
+                    num_heads=num_heads,
+                    num_levels=num_levels,
+                    num_points=num_points,
+                ),
+            ]
+        )
+        self.norms = nn.ModuleList(nn.LayerNorm(embed_dims) for _ in range(3))
+        self.ffns = nn.ModuleList([FFN(embed_dims=embed_dims, ffn_dim=ffn_dim)])
+
+    def forward(
+        self, q: Tensor, pos: Tensor, memory: Tensor, ref: Tensor, hw: tuple[int, int]
+    ) -> Tensor:
+        """q, pos (B, M, D); memory (B, HW, D); ref (B, M, 1, 2 | 4) -> (B, M, D)."""
+        q = self.norms[0](self.attentions[0](q, pos))
+        q = self.norms[1](self.attentions[1](q, memory, ref, [hw], query_pos=pos))
+        return self.norms[2](self.ffns[0](q))
+
+
+class SegTransformer(nn.Module):
+    """The official ``SegDeformableTransformer``: encoder + location decoder with box refinement."""
+
+    def __init__(
+        self,
+        *,
+        embed_dims: int,
+        num_heads: int,
+        num_levels: int,
+        num_points: int,
+        ffn_dim: int,
+        encoder_layers: int,
+        decoder_layers: int,
+    ) -> None:
+        super().__init__()
+        kw = dict(
+            embed_dims=embed_dims,
+            num_heads=num_heads,
+            num_levels=num_levels,
+            num_points=num_points,
+            ffn_dim=ffn_dim,
+        )
+        self.encoder = nn.Module()
+        self.encoder.layers = nn.ModuleList(
+            DeformableEncoderLayer(**kw) for _ in range(encoder_layers)
+        )
+        self.decoder = nn.Module()
+        self.decoder.layers = nn.ModuleList(
+            DeformableDecoderLayer(**kw) for _ in range(decoder_layers)
+        )
+        self.level_embeds = nn.Parameter(torch.empty(num_levels, embed_dims))
+        self.reference_points = nn.Linear(embed_dims, 2)
+        nn.init.normal_(self.level_embeds)
+        nn.init.xavier_uniform_(self.reference_points.weight)
+        nn.init.zeros_(self.reference_points.bias)
+
+
+class Mlp(nn.Module):
+    """timm ``Mlp``: fc1, GELU, fc2."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class SelfAttention(nn.Module):
+    """Plain multi-head self-attention (``qkv``, ``proj``) of the stuff mask decoder."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, dim * 3)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, n, c = x.shape
+        qkv = (
+            self.qkv(x).reshape(b, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
+        )
+        q, k, v = qkv[0], qkv[1], qkv[2]  # (B, nH, N, Ch)
+        out = ((q @ k.transpose(-2, -1)) * (c // self.num_heads) ** -0.5).softmax(-1) @ v
+        return self.proj(out.transpose(1, 2).reshape(b, n, c))
+
+
+class MaskAttention(nn.Module):
+    """Cross-attention whose per-head attention logits also give a mask per query.
+
+    ``linear_l1`` (nH -> nH, ReLU) and ``linear`` (nH -> 1) mix the heads' scaled dot products
+    q.k over the BEV positions into one mask logit per (query, position). ``with_value=False`` is
+    the official ``AttentionTail`` (mask only: no ``v`` / ``proj``).
+    """
+
+    def __init__(self, dim: int, num_heads: int, with_value: bool = True) -> None:
+        super().__init__()
+        self.num_heads, self.scale = num_heads, (dim // num_heads) ** -0.5
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        if with_value:
+            self.v = nn.Linear(dim, dim)
+            self.proj = nn.Linear(dim, dim)
+        self.linear_l1 = nn.Sequential(nn.Linear(num_heads, num_heads), nn.ReLU())
+        self.linear = nn.Sequential(nn.Linear(num_heads, 1))
+        for p in self.parameters():
+            if p.dim() > 1:
+                nn.init.xavier_uniform_(p)
+
+    def forward(
+        self, query: Tensor, key: Tensor, value: Tensor | None = None
+    ) -> tuple[Tensor | None, Tensor]:
+        """query (B, N, D), key/value (B, L, D) -> (updated (B, N, D) or None, mask (B, N, L))."""
+        b, n, c = query.shape
+        nh = self.num_heads
+        q = self.q(query).view(b, n, nh, c // nh).transpose(1, 2)  # (B, nH, N, Ch)
+        k = self.k(key).view(b, -1, nh, c // nh).transpose(1, 2)  # (B, nH, L, Ch)
+        attn = (q @ k.transpose(-2, -1)) * self.scale  # (B, nH, N, L)
+        mask = self.linear(self.linear_l1(attn.permute(0, 2, 3, 1))).squeeze(-1)  # (B, N, L)
+        if value is None or not hasattr(self, "v"):
+            return None, mask
+        v = self.v(value).view(b, -1, nh, c // nh).transpose(1, 2)
+        x = (attn.softmax(-1) @ v).transpose(1, 2).reshape(b, n, c)
+        return self.proj(x), mask
+
+
+class MaskBlock(nn.Module):
+    """Official ``Block``: [self-attn, norm3], mask attention, head_norm1, MLP, head_norm2."""
+
+    def __init__(self, dim: int, num_heads: int, self_attn: bool) -> None:
+        super().__init__()
+        self.has_self_attn = self_attn
+        self.head_norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.attn = MaskAttention(dim, num_heads)
+        self.head_norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.mlp = Mlp(dim, 4 * dim)
+        if self_attn:
+            self.self_attention = SelfAttention(dim, num_heads)
+            self.norm3 = nn.LayerNorm(dim, eps=1e-6)
+
+    def forward(self, query: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
+        if self.has_self_attn:
+            query = self.norm3(query + self.self_attention(query))
+        x, mask = self.attn(query, memory, memory)
+        assert x is not None
+        query = self.head_norm1(query + x)
+        query = self.head_norm2(query + self.mlp(query))
+        return query, mask
+
+
+class MaskHead(nn.Module):
+    """Official ``SegMaskHead``: ``blocks`` then ``attnen`` (the final mask).
+
+    Forward: query (B, N, D), query_pos (B, N, D) or None, memory (B, L, D) ->
+    (final mask logits (B, N, L), per-block masks [(B, N, L)], per-block queries [(B, N, D)]).
+    """
+
+    def __init__(self, *, dim: int, num_heads: int, num_layers: int, self_attn: bool) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList(MaskBlock(dim, num_heads, self_attn) for _ in range(num_layers))
+        self.attnen = MaskAttention(dim, num_heads, with_value=False)
+
+    def forward(
+        self, query: Tensor, query_pos: Tensor | None, memory: Tensor
+    ) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+        masks, queries = [], []
+        for block in self.blocks:
+            # the official block input is query + pos (the position stays in the residual)
+            query, mask = block(query if query_pos is None else query + query_pos, memory)
+            masks.append(mask)
+            queries.append(query)
+        _, final = self.attnen(query if query_pos is None else query + query_pos, memory)
+        return final, masks, queries
+
+
+def _reg_branch(dim: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 4)
+    )
+
+
+class MapFormer(nn.Module):
+    """Panoptic SegFormer map head on the BEV.
+
+    Args:
+        embed_dims: D.
+        bev_h, bev_w: BEV grid (H rows, W cols).
+        num_thing_queries: M; num_stuff_queries: S; num_thing_classes: MC.
+        encoder_layers, location_layers, mask_layers, stuff_mask_layers: layer counts.
+        num_heads, num_points, ffn_dim: attention sizes.
+        attn_levels: deformable-attention level count (all sample the one BEV level).
+        mask_downsample: masks are average-pooled by this factor (Hm = H / factor).
+    """
+
+    def __init__(
+        self,
+        *,
+        embed_dims: int,
+        bev_h: int,
+        bev_w: int,
+        num_thing_queries: int,
+        num_stuff_queries: int,
+        num_thing_classes: int,
+        encoder_layers: int,
+        location_layers: int,
+        mask_layers: int,
+        stuff_mask_layers: int,
+        num_heads: int,
+        num_points: int,
+        ffn_dim: int,
+        attn_levels: int = 1,
+        mask_downsample: int = 1,
+    ) -> None:
+        super().__init__()
+        if bev_h % mask_downsample or bev_w % mask_downsample:
+            raise ValueError(
+                f"BEV {bev_h}x{bev_w} is not divisible by mask_downsample {mask_downsample}"
+            )
+        d = embed_dims
+        self.embed_dims, self.bev_h, self.bev_w = d, bev_h, bev_w
+        self.num_stuff, self.mask_downsample = num_stuff_queries, mask_downsample
+        self.transformer = SegTransformer(
+            embed_dims=d,
+            num_heads=num_heads,
+            num_levels=attn_levels,
+            num_points=num_points,
+            ffn_dim=ffn_dim,
+            encoder_layers=encoder_layers,
+            decoder_layers=location_layers,
+        )
+        self.query_embedding = nn.Embedding(num_thing_queries, 2 * d)  # [query_pos | query]
+        self.stuff_query = nn.Embedding(num_stuff_queries, 2 * d)  # [query | query_pos]
+        self.cls_branches = nn.ModuleList(
+            nn.Linear(d, num_thing_classes) for _ in range(location_layers)
+        )
+        self.reg_branches = nn.ModuleList(_reg_branch(d) for _ in range(location_layers))
+        self.reg_branches2 = nn.ModuleList(_reg_branch(d) for _ in range(mask_layers))
+        self.cls_thing_branches = nn.ModuleList(
+            nn.Linear(d, num_thing_classes) for _ in range(mask_layers)
+        )
+        self.cls_stuff_branches = nn.ModuleList(nn.Linear(d, 1) for _ in range(stuff_mask_layers))
+        self.things_mask_head = MaskHead(
+            dim=d, num_heads=num_heads, num_layers=mask_layers, self_attn=False
+        )
+        self.stuff_mask_head = MaskHead(
+            dim=d, num_heads=num_heads, num_layers=stuff_mask_layers, self_attn=True
+        )
+        self.register_buffer(
+            "pos", sine_positional_encoding(bev_h, bev_w, d // 2), persistent=False
+        )
+        ys = (torch.arange(bev_h, dtype=torch.float32) + 0.5) / bev_h
+        xs = (torch.arange(bev_w, dtype=torch.float32) + 0.5) / bev_w
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        self.register_buffer(
+            "ref", torch.stack([gx, gy], -1).reshape(1, -1, 1, 2), persistent=False
+        )
+        self._init_heads()
+
+    def _init_heads(self) -> None:
+        bias = -math.log((1 - 0.01) / 0.01)  # prior probability 0.01 (focal loss)
+        for m in [*self.cls_branches, *self.cls_thing_branches, *self.cls_stuff_branches]:
+            nn.init.constant_(m.bias, bias)
+        for m in [*self.reg_branches, *self.reg_branches2]:
+            nn.init.zeros_(m[-1].weight)
+            nn.init.zeros_(m[-1].bias)
+        nn.init.constant_(self.reg_branches[0][-1].bias[2:], -2.0)
+
+    def _masks(self, logits: Tensor) -> Tensor:
+        """(B, N, HW) -> (B, N, Hm, Wm)."""
+        b, n, _ = logits.shape
+        m = logits.view(b, n, self.bev_h, self.bev_w)
+        if self.mask_downsample > 1:
+            m = F.avg_pool2d(m, self.mask_downsample)
+        return m
+
+    def forward(self, bev: Tensor) -> dict[str, Tensor | list[dict[str, Tensor]]]:
+        """Map thing/stuff predictions from the BEV.
+
+        Args:
+            bev: (B, HW, D) the BEV feature B.
+
+        Returns:
+            ``map_queries`` (B, M, D) Q_M (last location-decoder layer),
+            ``map_cls_logits`` (B, M, MC), ``map_boxes`` (B, M, 4) normalised (cx, cy, w, h) on the
+            BEV grid (x along columns, y along rows), ``map_thing_masks`` (B, M, Hm, Wm) logits,
+            ``map_stuff_masks`` (B, S, Hm, Wm) logits; in training also ``aux``: a list with one
+            dict per earlier location layer (``cls_logits``, ``boxes``) and ``aux_masks``: per
+            mask block ``thing_masks``, ``thing_cls_logits``, ``thing_boxes`` and per stuff block
+            ``stuff_masks``, ``stuff_cls_logits``.
+        """
+        b = bev.shape[0]
+        hw = (self.bev_h, self.bev_w)
+        tr = self.transformer
+        pos = (self.pos + tr.level_embeds[0]).expand(b, -1, -1)
+        memory = bev
+        ref = self.ref.expand(b, -1, -1, -1)
+        for layer in tr.encoder.layers:
+            memory = layer(memory, pos, ref, hw)
+
+        d = self.embed_dims
+        query_pos = self.query_embedding.weight[None, :, :d].expand(b, -1, -1)
+        q = self.query_embedding.weight[None, :, d:].expand(b, -1, -1)
+        reference = tr.reference_points(query_pos).sigmoid()  # (B, M, 2), refined to boxes
+        cls_all, box_all = [], []
+        for lid, layer in enumerate(tr.decoder.layers):
+            q = layer(q, query_pos, memory, reference[:, :, None], hw)
+            tmp = self.reg_branches[lid](q)
+            if reference.shape[-1] == 2:
+                tmp = torch.cat([tmp[..., :2] + inverse_sigmoid(reference), tmp[..., 2:]], -1)
+            else:
+                tmp = tmp + inverse_sigmoid(reference)
+            boxes = tmp.sigmoid()
+            cls_all.append(self.cls_branches[lid](q))
+            box_all.append(boxes)
+            reference = boxes.detach()
+
+        thing_final, thing_masks, thing_queries = self.things_mask_head(q, None, memory)
+        sq = self.stuff_query.weight[None, :, :d].expand(b, -1, -1)
+        spos = self.stuff_query.weight[None, :, d:].expand(b, -1, -1)
+        stuff_final, stuff_masks, stuff_queries = self.stuff_mask_head(sq, spos, memory)
+        out: dict[str, Tensor | list[dict[str, Tensor]]] = {
+            "map_queries": q,
+            "map_cls_logits": cls_all[-1],
+            "map_boxes": box_all[-1],
+            "map_thing_masks": self._masks(thing_final),
+            "map_stuff_masks": self._masks(stuff_final),
+        }
+        if self.training:
+            out["aux"] = [
+                {"cls_logits": c, "boxes": x}
+                for c, x in zip(cls_all[:-1], box_all[:-1], strict=True)
+            ]
+            aux_masks: list[dict[str, Tensor]] = []
+            for i, (m, tq) in enumerate(zip(thing_masks, thing_queries, strict=True)):
+                box = (self.reg_branches2[i](tq) + inverse_sigmoid(box_all[-1].detach())).sigmoid()
+                aux_masks.append(
+                    {
+                        "thing_masks": self._masks(m),
+                        "thing_cls_logits": self.cls_thing_branches[i](tq),
+                        "thing_boxes": box,
+                    }
+                )
+            for i, (m, sqi) in enumerate(zip(stuff_masks, stuff_queries, strict=True)):
+                aux_masks.append(
+                    {
+                        "stuff_masks": self._masks(m),
+                        "stuff_cls_logits": self.cls_stuff_branches[i](sqi),
+                    }
+                )
+            out["aux_masks"] = aux_masks
+        return out
+
+
+def build_map_former(cfg: UniADConfig) -> MapFormer:
+    """The MapFormer of a config (``cfg.map``)."""
+    m = cfg.map
+    return MapFormer(
+        embed_dims=cfg.embed_dims,
+        bev_h=cfg.bev.bev_h,
+        bev_w=cfg.bev.bev_w,
+        num_thing_queries=m.num_thing_queries,
+        num_stuff_queries=m.num_stuff_queries,
+        num_thing_classes=m.num_thing_classes,
+        encoder_layers=m.encoder_layers,
+        location_layers=m.location_layers,
+        mask_layers=m.mask_layers,
+        stuff_mask_layers=m.stuff_mask_layers,
+        num_heads=m.num_heads,
+        num_points=m.points,
+        ffn_dim=m.ffn_dim,
+        attn_levels=m.attn_levels,
+        mask_downsample=m.mask_downsample,
+    )
