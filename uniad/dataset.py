@@ -477,13 +477,16 @@ class NuScenesDataset:
         image_size_wh: tuple[int, int] | None = None,
         grid: BEVGrid | None = None,
         with_images: bool = True,
+        with_rasters: bool = True,
     ) -> Sample:
         """The ``Sample`` of a keyframe (see the module docstring for every target's rule).
 
         ``image_size_wh`` resizes the images (intrinsics scaled to match); ``grid`` is the BEV
         raster grid of map masks and occupancy (default: the ``base`` 200 x 200 grid);
-        ``with_images=False`` skips decoding (``images`` is then (6, 0, 0, 3), calibration is
-        still for ``image_size_wh`` or the recorded image size).
+        ``with_images=False`` skips reading the images (``images`` is then (6, 0, 0, 3);
+        calibration is still for ``image_size_wh`` or the recorded image size);
+        ``with_rasters=False`` skips map and occupancy rasterisation (``map_masks`` (4, 0, 0),
+        ``occupancy`` (5, 0, 0), ``map_things`` empty).
         """
         grid = grid or BEVGrid()
         scene, i = self.scene_of(sample_token)
@@ -505,7 +508,7 @@ class NuScenesDataset:
             sd = self.keyframe_data(sample_token, ch)
             cs = self._get("calibrated_sensor", sd["calibrated_sensor_token"])
             path = self.dataroot / sd["filename"]
-            if not path.is_file():
+            if with_images and not path.is_file():
                 raise DatasetError(
                     f"image file {path} of {ch} (sample {sample_token}, scene {scene}) is missing; "
                     "the dataroot is incomplete: regenerate it or restore samples/"
@@ -563,11 +566,16 @@ class NuScenesDataset:
 
         location = self.location(scene)
         vmap = self.vector_map(location)
-        if vmap is not None:
+        if vmap is not None and with_rasters:
             map_masks, things = rasterize(vmap, e2g, grid)
         else:
-            map_masks, things = np.zeros((len(MAP_CLASSES), *grid.shape), dtype=bool), []
-        occ, occ_valid = self._occupancy(tokens, i, g2e, grid)
+            shape = grid.shape if with_rasters else (0, 0)
+            map_masks, things = np.zeros((len(MAP_CLASSES), *shape), dtype=bool), []
+        if with_rasters:
+            occ, occ_valid = self._occupancy(tokens, i, g2e, grid)
+        else:
+            occ = np.zeros((OCC_STEPS, 0, 0), dtype=np.int32)
+            occ_valid = np.asarray([i + k < len(tokens) for k in range(OCC_STEPS)])
         ego_traj, ego_valid, command = self._ego_future(tokens, i, g2e)
         ks_arr, s2e_arr = np.stack(ks), np.stack(s2es)
         return Sample(
@@ -605,6 +613,10 @@ class NuScenesDataset:
             location=location,
             grid=grid,
         )
+
+    def load_annotations(self, sample_token: str) -> Sample:
+        """A ``Sample`` without images and rasters (boxes, trajectories, ego motion): fast."""
+        return self.load(sample_token, with_images=False, with_rasters=False)
 
     def map_for(self, sample_token: str, grid: BEVGrid) -> tuple[np.ndarray, list, bool]:
         """(masks (4, H, W) bool, things, has_map) of a keyframe on another grid."""

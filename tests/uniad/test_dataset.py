@@ -247,3 +247,14 @@ def test_small_world_loads_and_is_consistent(small_dataset):
     idx = np.floor((a.gt_boxes[inside, :2] - [grid.x_min, grid.y_min]) / grid.res_x).astype(int)
     hits = a.occupancy[0][idx[:, 1], idx[:, 0]] == a.gt_instance_ids[inside]
     assert hits.mean() >= 0.9
+
+
+def test_load_annotations_skips_images_and_rasters_only(ds):
+    tok = ds.scene_samples("scene-0001")[1]
+    full, fast = ds.load(tok), ds.load_annotations(tok)
+    assert fast.images.shape == (6, 0, 0, 3) and fast.occupancy.shape == (5, 0, 0)
+    assert fast.map_masks.shape == (4, 0, 0) and fast.map_things == []
+    for k in ("gt_boxes", "gt_future_traj", "gt_future_valid", "ego_future_traj", "can_bus"):
+        np.testing.assert_array_equal(getattr(fast, k), getattr(full, k))
+    np.testing.assert_array_equal(fast.ego2img, full.ego2img)
+    assert fast.command == full.command
