@@ -1,0 +1,473 @@
+"""Agents and their simulation in a town (local frame).
+
+Vehicles (cars, trucks, buses, bicycles) follow a route of lane centrelines with a kinematic
+unicycle model steered by pure pursuit, and an Intelligent Driver Model (IDM) for the speed: they
+keep distance to whatever is on their path ahead (vehicles, pedestrians, the ego), yield to each
+other with a fixed priority when two would block each other, and sometimes stop at a stop line for
+a moment. Pedestrians walk the sidewalk graph and cross at the crossings; some stand. Parked
+vehicles and traffic cones stand still. The ego is a vehicle with its own route choice that turns
+left, right or goes straight at every intersection.
+
+The simulation runs at ``DT`` s and records a keyframe every ``STEP_S`` s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uniad.conventions import STEP_S
+from world.town import HALF_ROAD, LANE_W, SIDEWALK_W, Town
+
+DT = 0.1
+WARMUP_S = 3.0
+#: Ego size (w, l, h): a compact car like the nuScenes Renault Zoe.
+EGO_SIZE = (1.73, 4.08, 1.56)
+
+#: (class, w range, l range, h range, speed range m/s)
+_VEHICLE_SPECS = {
+    "car": ((1.7, 2.0), (4.0, 4.9), (1.45, 1.75), (7.0, 11.5)),
+    "truck": ((2.3, 2.6), (6.0, 9.0), (2.8, 3.5), (6.0, 9.0)),
+    "bus": ((2.5, 2.65), (10.0, 12.0), (3.0, 3.4), (5.5, 8.5)),
+    "bicycle": ((0.55, 0.7), (1.65, 1.85), (1.6, 1.8), (3.5, 5.5)),
+}
+
+
+@dataclass
+class Agent:
+    """One agent. Pose is the box centre on the ground (x, y) and heading ``yaw`` (local frame)."""
+
+    id: int
+    cls: str
+    size: tuple[float, float, float]  # w, l, h
+    x: float
+    y: float
+    yaw: float
+    v: float = 0.0
+    v0: float = 0.0
+    mode: str = "static"  # "vehicle", "ped", "static"
+    attr: str = ""  # vehicle.parked, pedestrian.standing, ...
+    colour: tuple[int, int, int] = (128, 128, 128)
+    # vehicle route state
+    route: list[str] = field(default_factory=list)
+    pts: np.ndarray | None = None
+    cum: np.ndarray | None = None
+    s: float = 0.0
+    stop_s: float = -1.0
+    stop_wait: float = 0.0
+    # pedestrian state
+    ped_node: int = -1
+    ped_prev: int = -1
+    ped_poly: np.ndarray | None = None
+    ped_cum: np.ndarray | None = None
+    ped_s: float = 0.0
+    lat: float = 0.0  # sideways offset from the walking line
+
+
+@dataclass
+class Recording:
+    """What the simulation recorded at the keyframes.
+
+    ``ego``: (T, 4) x, y, yaw, v of the ego reference point (ground, rear of the ego frame);
+    ``agents``: the agent list (static properties); ``states``: (T, A, 4) x, y, yaw, v per agent.
+    """
+
+    ego: np.ndarray
+    agents: list[Agent]
+    states: np.ndarray
+    times_s: np.ndarray
+    ego_turns: list[str]
+
+
+def _path_from(town: Town, route: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    pts = [town.lanes[route[0]].centerline]
+    for lid in route[1:]:
+        pts.append(town.lanes[lid].centerline[1:])
+    p = np.concatenate(pts, axis=0)
+    seg = np.hypot(*np.diff(p, axis=0).T)
+    return p, np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def _interp(pts: np.ndarray, cum: np.ndarray, s: float) -> tuple[float, float, float]:
+    s = min(max(s, 0.0), float(cum[-1]))
+    i = int(np.searchsorted(cum, s, side="right") - 1)
+    i = min(max(i, 0), len(pts) - 2)
+    t = (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
+    p = pts[i] + t * (pts[i + 1] - pts[i])
+    d = pts[i + 1] - pts[i]
+    return float(p[0]), float(p[1]), math.atan2(d[1], d[0])
+
+
+class Simulator:
+    """Owns the agents of one scene and advances them by ``DT``."""
+
+    def __init__(self, town: Town, rng: np.random.Generator) -> None:
+        self.town = town
+        self.rng = rng
+        self.agents: list[Agent] = []
+        self.ego_turns: list[str] = []
+        self._spawn()
+
+    # --- routes ------------------------------------------------------------------------------
+    def _choose_next(self, a: Agent, is_ego: bool) -> None:
+        """Append the next lane(s) to a vehicle's route (a connector and the segment after it)."""
+        last = self.town.lanes[a.route[-1]]
+        succ = list(last.successors)
+        if is_ego and last.kind == "segment":
+            # the ego picks a turn type uniformly among those available
+            turns = sorted({self.town.lanes[c].turn for c in succ})
+            want = turns[int(self.rng.integers(len(turns)))]
+            succ = [c for c in succ if self.town.lanes[c].turn == want]
+        nxt = succ[int(self.rng.integers(len(succ)))]
+        a.route.append(nxt)
+        if self.town.lanes[nxt].kind == "connector":
+            if is_ego:
+                self.ego_turns.append(self.town.lanes[nxt].turn)
+            a.route.append(self.town.lanes[nxt].successors[0])
+            # maybe a stop at the end of the segment before this connector
+            if a.stop_s < 0 and self.rng.random() < (0.15 if is_ego else 0.25):
+                a.stop_s = -2.0  # resolved to an s value by _extend
+
+    def _extend(self, a: Agent, is_ego: bool) -> None:
+        while a.cum is None or a.cum[-1] - a.s < 80.0:
+            old_len = 0.0 if a.cum is None else float(a.cum[-1])
+            n_before = len(a.route)
+            self._choose_next(a, is_ego)
+            a.pts, a.cum = _path_from(self.town, a.route)
+            if a.stop_s == -2.0:
+                # stop line = start of the new connector = end of the previous segment
+                a.stop_s = old_len if n_before > 0 else -1.0
+                a.stop_wait = float(self.rng.uniform(1.0, 2.5))
+        # drop lanes far behind to keep the path short
+        while len(a.route) > 3:
+            first = self.town.lanes[a.route[0]].length
+            if a.s - first < 30.0:
+                break
+            a.route.pop(0)
+            a.s -= first
+            if a.stop_s >= 0:
+                a.stop_s -= first
+            a.pts, a.cum = _path_from(self.town, a.route)
+
+    # --- spawning ----------------------------------------------------------------------------
+    def _colour(self, cls: str) -> tuple[int, int, int]:
+        rng = self.rng
+        if cls == "traffic_cone":
+            return (
+                int(rng.integers(230, 256)),
+                int(rng.integers(90, 140)),
+                int(rng.integers(0, 40)),
+            )
+        if cls == "bus":
+            palette = [(200, 40, 40), (230, 200, 40), (40, 90, 180), (235, 235, 235), (40, 140, 80)]
+        elif cls == "truck":
+            palette = [
+                (235, 235, 235),
+                (120, 120, 125),
+                (200, 120, 40),
+                (60, 80, 160),
+                (170, 30, 30),
+            ]
+        elif cls == "pedestrian":
+            palette = [(200, 60, 60), (60, 90, 200), (220, 220, 220), (40, 40, 40), (80, 160, 80)]
+        else:
+            palette = [
+                (235, 235, 235),
+                (25, 25, 28),
+                (130, 130, 135),
+                (180, 30, 30),
+                (30, 60, 150),
+                (190, 190, 195),
+                (90, 60, 40),
+                (40, 110, 60),
+                (220, 180, 40),
+                (100, 20, 30),
+            ]
+        c = np.asarray(palette[int(rng.integers(len(palette)))], float)
+        c = np.clip(c * rng.uniform(0.85, 1.15) + rng.normal(0, 8, 3), 0, 255)
+        return (int(c[0]), int(c[1]), int(c[2]))
+
+    def _new(self, cls: str, mode: str, **kw: object) -> Agent:
+        rng = self.rng
+        if cls in _VEHICLE_SPECS:
+            wr, lr, hr, vr = _VEHICLE_SPECS[cls]
+            size = (rng.uniform(*wr), rng.uniform(*lr), rng.uniform(*hr))
+            v0 = rng.uniform(*vr)
+        elif cls == "pedestrian":
+            size = (rng.uniform(0.5, 0.75), rng.uniform(0.5, 0.8), rng.uniform(1.55, 1.9))
+            v0 = rng.uniform(0.9, 1.6)
+        else:  # traffic_cone
+            size = (rng.uniform(0.35, 0.45), rng.uniform(0.35, 0.45), rng.uniform(0.6, 0.8))
+            v0 = 0.0
+        a = Agent(
+            id=len(self.agents) + 1,
+            cls=cls,
+            size=tuple(float(s) for s in size),  # type: ignore[arg-type]
+            x=0.0,
+            y=0.0,
+            yaw=0.0,
+            v0=float(v0),
+            mode=mode,
+            colour=self._colour(cls),
+        )
+        for k, v in kw.items():
+            setattr(a, k, v)
+        self.agents.append(a)
+        return a
+
+    def _spawn(self) -> None:
+        rng, town = self.rng, self.town
+        segs = [ln for ln in town.lanes.values() if ln.kind == "segment"]
+        # ego
+        ego_lane = segs[int(rng.integers(len(segs)))]
+        self.ego = Agent(0, "ego", EGO_SIZE, 0.0, 0.0, 0.0, mode="vehicle")
+        self.ego.v0 = float(rng.uniform(7.0, 10.0))
+        self.ego.route = [ego_lane.id]
+        self.ego.s = ego_lane.length * float(rng.uniform(0.1, 0.5))
+        self._extend(self.ego, True)
+        self.ego.x, self.ego.y, self.ego.yaw = _interp(self.ego.pts, self.ego.cum, self.ego.s)
+        self.ego.v = self.ego.v0 * 0.8
+        ego_xy = np.array([self.ego.x, self.ego.y])
+        # moving vehicles
+        for ln in segs:
+            n = int(rng.poisson(ln.length / 35.0))
+            if n == 0:
+                continue
+            ss = np.sort(rng.uniform(0.0, ln.length, n))
+            last = -1e9
+            for s in ss:
+                if s - last < 12.0:
+                    continue
+                p = ln.centerline[0] + (ln.centerline[-1] - ln.centerline[0]) * (s / ln.length)
+                if np.linalg.norm(p - ego_xy) < 15.0:
+                    continue
+                last = s
+                r = rng.random()
+                cls = (
+                    "car" if r < 0.74 else "truck" if r < 0.84 else "bus" if r < 0.9 else "bicycle"
+                )
+                if cls == "bicycle" and ln.index == 0:
+                    cls = "car"
+                a = self._new(cls, "vehicle", route=[ln.id], s=float(s))
+                self._extend(a, False)
+                a.x, a.y, a.yaw = _interp(a.pts, a.cum, a.s)
+                a.v = a.v0 * float(rng.uniform(0.5, 1.0))
+                a.attr = "cycle.with_rider" if cls == "bicycle" else "vehicle.moving"
+        # parked vehicles beyond the sidewalk, parallel to the road
+        off = HALF_ROAD + SIDEWALK_W + 1.4
+        for a_i, b_i in town.edges:
+            pa, pb = town.nodes[a_i], town.nodes[b_i]
+            length = float(np.linalg.norm(pb - pa))
+            d = (pb - pa) / length
+            perp = np.array([d[1], -d[0]])
+            for side in (1.0, -1.0):
+                s = 22.0
+                while s < length - 22.0:
+                    if rng.random() < 0.35:
+                        cls = "car" if rng.random() < 0.85 else "truck"
+                        a = self._new(cls, "static", attr="vehicle.parked")
+                        p = pa + d * s + perp * side * (off + (a.size[0] - 1.8) / 2)
+                        a.x, a.y = float(p[0]), float(p[1])
+                        a.yaw = math.atan2(d[1], d[0]) + (0.0 if rng.random() < 0.5 else math.pi)
+                        s += a.size[1] + rng.uniform(1.0, 3.0)
+                    else:
+                        s += rng.uniform(4.0, 9.0)
+        # traffic cones on the curb side of the sidewalk, in small groups
+        for _ in range(int(rng.integers(4, 9))):
+            a_i, b_i = town.edges[int(rng.integers(len(town.edges)))]
+            pa, pb = town.nodes[a_i], town.nodes[b_i]
+            length = float(np.linalg.norm(pb - pa))
+            d = (pb - pa) / length
+            perp = np.array([d[1], -d[0]]) * (1.0 if rng.random() < 0.5 else -1.0)
+            s0 = rng.uniform(20.0, max(21.0, length - 30.0))
+            for k in range(int(rng.integers(2, 6))):
+                p = pa + d * (s0 + 1.8 * k) + perp * (HALF_ROAD + 0.6)
+                self._new(
+                    "traffic_cone",
+                    "static",
+                    x=float(p[0]),
+                    y=float(p[1]),
+                    yaw=float(rng.uniform(0, math.pi)),
+                )
+        # pedestrians on the sidewalk graph
+        for i, outs in town.ped_edges.items():
+            for j, poly in outs:
+                if j < i:
+                    continue
+                length = float(np.hypot(*np.diff(poly, axis=0).T).sum())
+                for _ in range(int(rng.poisson(length / 28.0))):
+                    standing = rng.random() < 0.2
+                    a = self._new(
+                        "pedestrian",
+                        "static" if standing else "ped",
+                        attr="pedestrian.standing" if standing else "pedestrian.moving",
+                    )
+                    fwd = rng.random() < 0.5
+                    a.ped_prev, a.ped_node = (i, j) if fwd else (j, i)
+                    a.ped_poly = poly if fwd else poly[::-1].copy()
+                    a.ped_cum = np.concatenate(
+                        [[0.0], np.cumsum(np.hypot(*np.diff(a.ped_poly, axis=0).T))]
+                    )
+                    a.ped_s = float(rng.uniform(0, length))
+                    x, y, yaw = _interp(a.ped_poly, a.ped_cum, a.ped_s)
+                    # stay off the walking line a little so pedestrians do not overlap
+                    lat = float(rng.uniform(-0.8, 0.8))
+                    a.x, a.y, a.yaw = x - math.sin(yaw) * lat, y + math.cos(yaw) * lat, yaw
+                    a.v = 0.0 if standing else a.v0
+                    a.lat = lat
+                    if standing:
+                        a.yaw = float(rng.uniform(-math.pi, math.pi))
+
+    # --- stepping ----------------------------------------------------------------------------
+    def _leaders(
+        self, movers: list[Agent], everyone: list[Agent]
+    ) -> list[tuple[float, float, int]]:
+        """Per mover: (gap m, leader speed along the path, leader index in ``everyone`` or -1)."""
+        pos = np.array([[a.x, a.y] for a in everyone])
+        rad = np.array(
+            [min(a.size[0], a.size[1]) / 2 if a.cls != "pedestrian" else 0.4 for a in everyone]
+        )
+        half_len = np.array([a.size[1] / 2 for a in everyone])
+        speeds = np.array([a.v for a in everyone])
+        yaws = np.array([a.yaw for a in everyone])
+        out = []
+        for a in movers:
+            best = (1e9, 0.0, -1)
+            i0 = int(np.searchsorted(a.cum, a.s, side="right") - 1)
+            i0 = max(i0, 0)
+            i1 = int(np.searchsorted(a.cum, a.s + 40.0)) + 1
+            seg_a = a.pts[i0 : i1 + 1]
+            if len(seg_a) >= 2:
+                near = np.hypot(pos[:, 0] - a.x, pos[:, 1] - a.y) < 48.0
+                idx = np.nonzero(near)[0]
+                if len(idx):
+                    p0, p1 = seg_a[:-1], seg_a[1:]
+                    d = p1 - p0
+                    ll = np.maximum((d**2).sum(1), 1e-9)
+                    q = pos[idx]
+                    t = np.clip(((q[:, None, :] - p0[None]) * d[None]).sum(-1) / ll[None], 0, 1)
+                    proj = p0[None] + t[..., None] * d[None]
+                    dist = np.hypot(*(q[:, None, :] - proj).transpose(2, 0, 1))
+                    k = dist.argmin(1)
+                    dmin = dist[np.arange(len(idx)), k]
+                    s_on = a.cum[i0 + k] + t[np.arange(len(idx)), k] * np.sqrt(ll[k])
+                    for n, j in enumerate(idx):
+                        o = everyone[j]
+                        if o is a:
+                            continue
+                        if dmin[n] > a.size[0] / 2 + rad[j] + 0.5:
+                            continue
+                        ds = s_on[n] - a.s
+                        if ds <= 0.5:
+                            continue
+                        gap = ds - a.size[1] / 2 - (half_len[j] if o.cls != "pedestrian" else 0.4)
+                        if gap < best[0]:
+                            heading = math.atan2(
+                                *(a.pts[min(i0 + k[n] + 1, len(a.pts) - 1)] - a.pts[i0 + k[n]])[
+                                    ::-1
+                                ]
+                            )
+                            vl = speeds[j] * math.cos(yaws[j] - heading)
+                            best = (float(gap), float(vl), int(j))
+            if a.stop_s >= 0 and a.stop_s > a.s:
+                gap = a.stop_s - a.s - a.size[1] / 2
+                if gap < best[0]:
+                    best = (gap, 0.0, -2)
+            out.append(best)
+        return out
+
+    def step(self) -> None:
+        """Advance every agent by ``DT``."""
+        movers = [self.ego] + [a for a in self.agents if a.mode == "vehicle"]
+        everyone = [self.ego] + self.agents
+        leaders = self._leaders(movers, everyone)
+        # break mutual blocking: the mover listed first (lower index) ignores the other
+        index_of = {id(a): k for k, a in enumerate(everyone)}
+        lead_of = {index_of[id(a)]: ld[2] for a, ld in zip(movers, leaders, strict=True)}
+        for n, a in enumerate(movers):
+            me = index_of[id(a)]
+            j = leaders[n][2]
+            if j >= 0 and lead_of.get(j) == me and me < j:
+                leaders[n] = (1e9, 0.0, -1)
+        for a, (gap, vl, _j) in zip(movers, leaders, strict=True):
+            # IDM
+            a_max, b, s0, th = 1.5, 2.5, 2.0, 1.2
+            v = a.v
+            dv = v - vl
+            s_star = s0 + max(0.0, v * th + v * dv / (2 * math.sqrt(a_max * b)))
+            acc = a_max * (1 - (v / max(a.v0, 0.1)) ** 4)
+            if gap < 1e8:
+                acc -= a_max * (s_star / max(gap, 0.1)) ** 2
+            acc = max(acc, -7.0)
+            # a stop line: wait once stopped there
+            if a.stop_s >= 0 and a.stop_s - a.s - a.size[1] / 2 < 3.0 and a.v < 0.3:
+                a.stop_wait -= DT
+                if a.stop_wait <= 0:
+                    a.stop_s = -1.0
+            a.v = max(0.0, a.v + acc * DT)
+            # pure pursuit on the path (kinematic unicycle)
+            ld = max(3.0, 0.9 * a.v + 2.0)
+            tx, ty, _ = _interp(a.pts, a.cum, a.s + ld)
+            alpha = math.atan2(ty - a.y, tx - a.x) - a.yaw
+            alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+            curv = max(-0.35, min(0.35, 2 * math.sin(alpha) / ld))
+            a.yaw = (a.yaw + a.v * curv * DT + math.pi) % (2 * math.pi) - math.pi
+            a.x += a.v * math.cos(a.yaw) * DT
+            a.y += a.v * math.sin(a.yaw) * DT
+            # progress: project onto the path near the previous s
+            i0 = max(int(np.searchsorted(a.cum, a.s, side="right") - 2), 0)
+            i1 = min(int(np.searchsorted(a.cum, a.s + 5.0)) + 2, len(a.pts) - 1)
+            p0, p1 = a.pts[i0:i1], a.pts[i0 + 1 : i1 + 1]
+            d = p1 - p0
+            ll = np.maximum((d**2).sum(1), 1e-9)
+            t = np.clip(((np.array([a.x, a.y]) - p0) * d).sum(1) / ll, 0, 1)
+            dist = np.hypot(*(p0 + t[:, None] * d - [a.x, a.y]).T)
+            k = int(dist.argmin())
+            a.s = float(a.cum[i0 + k] + t[k] * math.sqrt(ll[k]))
+            self._extend(a, a is self.ego)
+        for a in self.agents:
+            if a.mode != "ped":
+                continue
+            a.ped_s += a.v * DT
+            while a.ped_s >= a.ped_cum[-1]:
+                a.ped_s -= a.ped_cum[-1]
+                outs = self.town.ped_edges[a.ped_node]
+                choices = [o for o in outs if o[0] != a.ped_prev] or outs
+                j, poly = choices[int(self.rng.integers(len(choices)))]
+                a.ped_prev, a.ped_node = a.ped_node, j
+                a.ped_poly = poly
+                a.ped_cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
+            x, y, yaw = _interp(a.ped_poly, a.ped_cum, a.ped_s)
+            lat = a.lat
+            a.x, a.y = x - math.sin(yaw) * lat, y + math.cos(yaw) * lat
+            a.yaw = yaw
+
+
+def simulate(town: Town, rng: np.random.Generator, frames: int) -> Recording:
+    """Spawn the agents of one scene and record ``frames`` keyframes at 2 Hz after a warm-up."""
+    sim = Simulator(town, rng)
+    per_key = int(round(STEP_S / DT))
+    for _ in range(int(round(WARMUP_S / DT))):
+        sim.step()
+    sim.ego_turns.clear()
+    ego, states, times = [], [], []
+    for f in range(frames):
+        if f > 0:
+            for _ in range(per_key):
+                sim.step()
+        e = sim.ego
+        ego.append([e.x, e.y, e.yaw, e.v])
+        states.append([[a.x, a.y, a.yaw, a.v] for a in sim.agents])
+        times.append(f * STEP_S)
+    return Recording(
+        ego=np.asarray(ego, dtype=np.float64),
+        agents=sim.agents,
+        states=np.asarray(states, dtype=np.float64).reshape(frames, len(sim.agents), 4),
+        times_s=np.asarray(times),
+        ego_turns=list(sim.ego_turns),
+    )
+
+
+__all__ = ["Agent", "DT", "EGO_SIZE", "LANE_W", "Recording", "Simulator", "simulate"]
