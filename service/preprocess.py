@@ -1,0 +1,66 @@
+"""Camera preprocessing: resize to the model input, normalise, scale intrinsics, ego2img.
+
+Torch-free (numpy + OpenCV). Images may arrive at any size; the calibration's intrinsics are
+for the size sent, so they are scaled by the same factors as the image
+(``K[0] *= Wi / w``, ``K[1] *= Hi / h``, the convention of ``uniad.conventions.Camera.scaled``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import cv2
+import numpy as np
+
+from service.validation import CameraCalibration
+from uniad.conventions import CAMERAS, IMAGE_MEAN_RGB, IMAGE_STD_RGB
+from uniad.geometry import ego2img, transform
+
+_MEAN = np.asarray(IMAGE_MEAN_RGB, dtype=np.float32)
+_STD = np.asarray(IMAGE_STD_RGB, dtype=np.float32)
+
+
+def resize_image(img: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
+    """(h, w, 3) uint8 -> (Hi, Wi, 3) uint8; area interpolation when shrinking, else bilinear."""
+    hi, wi = size_hw
+    h, w = img.shape[:2]
+    if (h, w) == (hi, wi):
+        return img
+    interp = cv2.INTER_AREA if (h > hi and w > wi) else cv2.INTER_LINEAR
+    return cv2.resize(img, (wi, hi), interpolation=interp)
+
+
+def normalize_image(img: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (3, H, W) float32, ``(x - IMAGE_MEAN_RGB) / IMAGE_STD_RGB``."""
+    x = (img.astype(np.float32) - _MEAN) / _STD
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def scaled_intrinsic(k: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
+    """3x3 K for an image of ``from_hw`` -> K for the same image resized to ``to_hw``."""
+    out = np.asarray(k, dtype=np.float64).copy()
+    out[0, :] *= to_hw[1] / from_hw[1]
+    out[1, :] *= to_hw[0] / from_hw[0]
+    return out
+
+
+def preprocess_cameras(
+    images: Mapping[str, np.ndarray],
+    calibration: Mapping[str, CameraCalibration],
+    size_hw: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Six validated RGB images + calibration -> the ``bev_encoder`` camera inputs.
+
+    Returns ``images`` (1, 6, 3, Hi, Wi) float32 normalised RGB in CAMERAS order and
+    ``ego2img`` (1, 6, 4, 4) float32 projections for the model input size.
+    """
+    hi, wi = size_hw
+    imgs = np.empty((1, len(CAMERAS), 3, hi, wi), np.float32)
+    proj = np.empty((1, len(CAMERAS), 4, 4), np.float32)
+    for i, name in enumerate(CAMERAS):
+        img = images[name]
+        cal = calibration[name]
+        imgs[0, i] = normalize_image(resize_image(img, size_hw))
+        k = scaled_intrinsic(cal.intrinsic, img.shape[:2], size_hw)
+        proj[0, i] = ego2img(k, transform(cal.translation, cal.rotation)).astype(np.float32)
+    return imgs, proj

@@ -1,0 +1,142 @@
+"""Conversion of decoded model outputs into the result schema of ARCHITECTURE.md (numpy only).
+
+Occupancy and map masks use one run-length encoding (``encoding: "rle"``): the binary array is
+flattened row-major (C order) over its shape (``[T, H, W]`` for occupancy, ``[H, W]`` for a
+map mask) and ``data`` lists the lengths of alternating runs, **starting with a run of
+zeros** (which is 0 when the first cell is occupied). The run lengths sum to the number of
+cells. ``rle_decode(rle_encode(m), m.shape)`` returns ``m``. Grid indexing is that of
+``uniad.conventions.BEVGrid``: ``[iy, ix]``, cell centre ``x = x_min + (ix + 0.5) * res_x``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from uniad.conventions import CLASSES, MAP_STUFF_CLASSES, MAP_THING_CLASSES, STEP_S, BEVGrid
+
+
+def rle_encode(mask: np.ndarray) -> list[int]:
+    """Run lengths of a binary array, row-major, alternating, starting with zeros."""
+    flat = np.asarray(mask, dtype=bool).ravel()
+    if flat.size == 0:
+        return []
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    bounds = np.concatenate([[0], change, [flat.size]])
+    runs = np.diff(bounds).tolist()
+    if flat[0]:
+        runs = [0, *runs]
+    return [int(r) for r in runs]
+
+
+def rle_decode(runs: list[int], shape: tuple[int, ...] | list[int]) -> np.ndarray:
+    """Inverse of :func:`rle_encode`: bool array of ``shape``; raises if the runs do not fit."""
+    n = int(np.prod(shape))
+    r = np.asarray(runs, dtype=np.int64)
+    if np.any(r < 0) or int(r.sum()) != n:
+        raise ValueError(
+            f"run lengths sum to {int(r.sum())}, the shape {list(shape)} has {n} cells"
+        )
+    values = (np.arange(len(r)) % 2).astype(bool)
+    return np.repeat(values, r).reshape(tuple(shape))
+
+
+def _round_list(a: np.ndarray) -> list[Any]:
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+def tracks_json(
+    ids: np.ndarray, labels: np.ndarray, scores: np.ndarray, boxes: np.ndarray
+) -> list[dict[str, Any]]:
+    """Reported tracks: ids (N,), labels (N,), scores (N,), boxes (N, 9) BOX_FIELDS, ego frame."""
+    out = []
+    for i in range(len(ids)):
+        b = boxes[i].astype(np.float64)
+        out.append(
+            {
+                "id": int(ids[i]),
+                "label": CLASSES[int(labels[i])],
+                "score": float(scores[i]),
+                "center": _round_list(b[0:3]),
+                "size": _round_list(b[3:6]),
+                "yaw": float(b[6]),
+                "velocity": _round_list(b[7:9]),
+            }
+        )
+    return out
+
+
+def forecasts_json(ids: np.ndarray, traj_xy: np.ndarray, probs: np.ndarray) -> list[dict[str, Any]]:
+    """Forecasts: ids (N,), traj_xy (N, K, T, 2) ego-frame metres, probs (N, K)."""
+    return [
+        {
+            "track_id": int(ids[i]),
+            "modes": [
+                {"probability": float(probs[i, k]), "trajectory": _round_list(traj_xy[i, k])}
+                for k in range(traj_xy.shape[1])
+            ],
+        }
+        for i in range(len(ids))
+    ]
+
+
+def occupancy_json(occ: np.ndarray, grid: BEVGrid) -> dict[str, Any]:
+    """Merged binary occupancy (To, H, W) -> the result's ``occupancy`` object."""
+    t = occ.shape[0]
+    return {
+        "times_s": [round(i * STEP_S, 6) for i in range(t)],
+        "resolution_m": float(grid.res_x),
+        "range_m": [[grid.x_min, grid.x_max], [grid.y_min, grid.y_max]],
+        "shape": [int(s) for s in occ.shape],
+        "encoding": "rle",
+        "data": rle_encode(occ),
+    }
+
+
+def map_json(
+    thing_masks: np.ndarray,
+    thing_labels: np.ndarray,
+    thing_scores: np.ndarray,
+    thing_boxes: np.ndarray,
+    stuff_masks: np.ndarray,
+    grid: BEVGrid,
+) -> dict[str, Any]:
+    """The optional ``map`` object: one RLE mask per map class plus the kept thing elements.
+
+    ``thing_masks`` (N, Hm, Wm) bool for the N kept thing queries with ``thing_labels`` (N,)
+    into MAP_THING_CLASSES, ``thing_scores`` (N,), ``thing_boxes`` (N, 4) normalised
+    (cx, cy, w, h); ``stuff_masks`` (S, Hm, Wm) bool in MAP_STUFF_CLASSES order. The mask grid
+    covers the BEV extent at ``shape``.
+    """
+    hm, wm = stuff_masks.shape[-2:]
+    masks: dict[str, list[int]] = {}
+    for c, name in enumerate(MAP_THING_CLASSES):
+        sel = thing_masks[thing_labels == c]
+        masks[name] = rle_encode(sel.any(axis=0) if len(sel) else np.zeros((hm, wm), bool))
+    for s, name in enumerate(MAP_STUFF_CLASSES):
+        masks[name] = rle_encode(stuff_masks[s])
+    ext = np.array([grid.x_max - grid.x_min, grid.y_max - grid.y_min])
+    elements = []
+    for i in range(len(thing_labels)):
+        cx, cy, w, h = (float(v) for v in thing_boxes[i])
+        centre = grid.denormalize(np.array([cx, cy]))
+        elements.append(
+            {
+                "label": MAP_THING_CLASSES[int(thing_labels[i])],
+                "score": float(thing_scores[i]),
+                "box": {
+                    "center": _round_list(centre),
+                    "size": _round_list(np.array([w, h]) * ext),
+                },
+            }
+        )
+    return {
+        "classes": list(MAP_THING_CLASSES + MAP_STUFF_CLASSES),
+        "shape": [int(hm), int(wm)],
+        "resolution_m": float((grid.x_max - grid.x_min) / wm),
+        "range_m": [[grid.x_min, grid.x_max], [grid.y_min, grid.y_max]],
+        "encoding": "rle",
+        "masks": masks,
+        "elements": elements,
+    }

@@ -1,0 +1,562 @@
+"""The torch-free runtime orchestrator: one exported model, many streams, explicit state.
+
+Imports numpy, onnxruntime, OpenCV and the torch-free ``uniad`` package only (never torch,
+not even indirectly through ``model/``). A frame runs the seven task graphs of
+``uniad.graph_spec.GRAPHS`` in order through a :class:`Backend` (onnxruntime here; the torch
+backend of ``export/torch_backend.py`` has the same interface and is used for parity and
+benchmarks, so what is measured is what is served)::
+
+    rt = Runtime()                                   # the bundled model, or Runtime(models_dir)
+    state = rt.new_state(calibration)                # {camera: CameraCalibration | dict}
+    state, result = rt.step(state, frame)            # Frame: six RGB images, pose, command, time
+    blob = state.to_bytes(); state = StreamState.from_bytes(blob)
+
+One step (docs/DESIGN.md "Task graphs"; docs/RUNTIME.md for the rules):
+
+1. validate the frame (``FrameError`` with a code; the state passed in is never modified,
+   the step works on a copy), decide a reset (requested, scene change, time gap), compute
+   ``prev2curr`` and the can-bus vector from the two ego poses (``uniad.ego_motion``), resize
+   and normalise the images and scale the intrinsics to the model input (``preprocess``);
+2. ``bev_encoder`` with the previous BEV (zeros and ``prev_bev_valid = 0`` on a first frame);
+3. ``track`` on the ego-motion compensated track slots; the lifecycle (``tracker``);
+4. ``track_update`` (memory bank + QIM) over the slots; the memory bank shifts in numpy;
+5. ``map``; thing queries with score < ``MAP_QUERY_SCORE`` are masked out of motion;
+6. ``motion`` for the reported tracks plus the ego row; 7. ``occ``, thresholded and merged;
+8. ``planner``, then the collision optimizer ``uniad.planning.optimize_plan``;
+9. the result dict (ARCHITECTURE.md schema minus ``stream_id``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from service.manifest import (
+    MAP_QUERY_SCORE,
+    ManifestError,
+    bundled_models_dir,
+    load_manifest,
+    manifest_summary,
+)
+from service.preprocess import preprocess_cameras
+from service.result import forecasts_json, map_json, occupancy_json, tracks_json
+from service.stream_state import StateError, StreamState
+from service.tracker import (
+    compensate_refs,
+    output_mask,
+    push_memory,
+    sigmoid,
+    update_tracks,
+)
+from service.validation import (
+    CameraCalibration,
+    FrameError,
+    check_command,
+    check_images,
+    check_pose,
+    check_timestamp,
+    decode_image,
+    parse_calibration,
+)
+from uniad.conventions import COMMANDS, RESET_MAX_GAP_S, BEVGrid, decode_boxes
+from uniad.ego_motion import can_bus_vector, prev2curr
+from uniad.geometry import transform
+from uniad.graph_spec import GRAPHS, graph_specs, symbols
+
+__all__ = [
+    "Backend",
+    "CameraCalibration",
+    "Frame",
+    "FrameError",
+    "ManifestError",
+    "OnnxBackend",
+    "Runtime",
+    "StateError",
+    "StreamState",
+    "decode_image",
+]
+
+
+class Backend(Protocol):
+    """Runs one task graph: ``run(graph, {input name: array}) -> {output name: array}``.
+
+    Inputs and outputs are named and shaped as in ``uniad.graph_spec`` (batch 1, float32
+    unless marked int64).
+    """
+
+    def run(self, graph: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
+
+
+class OnnxBackend:
+    """One onnxruntime ``InferenceSession`` per graph of an exported model directory.
+
+    ``threads`` sets the intra-op thread count of every session (None: onnxruntime's default,
+    all cores); ``providers`` the execution providers (default CPU).
+    """
+
+    name = "onnxruntime"
+
+    def __init__(
+        self,
+        models_dir: str | Path,
+        manifest: dict[str, Any],
+        threads: int | None = None,
+        providers: list[str] | None = None,
+    ) -> None:
+        import onnxruntime as ort
+
+        self.models_dir = Path(models_dir)
+        self.sessions: dict[str, Any] = {}
+        self.output_names: dict[str, list[str]] = {}
+        self.input_names: dict[str, list[str]] = {}
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        if threads is not None:
+            if threads < 1:
+                raise ValueError(f"threads must be >= 1, got {threads}")
+            opts.intra_op_num_threads = int(threads)
+        for name in GRAPHS:
+            g = manifest["graphs"][name]
+            path = self.models_dir / g["file"]
+            try:
+                sess = ort.InferenceSession(
+                    str(path), sess_options=opts, providers=providers or ["CPUExecutionProvider"]
+                )
+            except Exception as e:  # noqa: BLE001 - onnxruntime raises several types
+                raise ManifestError(
+                    f"onnxruntime cannot load graph {name!r} from {path}: {e}"
+                ) from None
+            ins = [i.name for i in sess.get_inputs()]
+            outs = [o.name for o in sess.get_outputs()]
+            want_in = [e["name"] for e in g["inputs"]]
+            want_out = [e["name"] for e in g["outputs"]]
+            if sorted(ins) != sorted(want_in) or outs != want_out:
+                raise ManifestError(
+                    f"{path}: the ONNX graph has inputs {ins} / outputs {outs}, the manifest says "
+                    f"{want_in} / {want_out}; re-export the model"
+                )
+            self.sessions[name] = sess
+            self.input_names[name] = ins
+            self.output_names[name] = outs
+
+    def run(self, graph: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        feeds = {n: inputs[n] for n in self.input_names[graph]}
+        outs = self.sessions[graph].run(self.output_names[graph], feeds)
+        return dict(zip(self.output_names[graph], outs, strict=True))
+
+
+@dataclass
+class Frame:
+    """One multi-camera keyframe of a stream, as a client sends it.
+
+    ``images``: the six CAMERAS -> (H, W, 3) uint8 RGB (any size; see ``decode_image``);
+    ``timestamp_us``: int microseconds; ``command``: "right" | "left" | "straight";
+    ``ego_translation`` (3,) and ``ego_rotation`` (4,) wxyz: ego-to-global pose;
+    ``scene``: optional scene name (a change resets the stream); ``reset``: start over;
+    ``calibration``: optional inline rig (replaces the stream's from this frame on).
+    """
+
+    images: Mapping[str, np.ndarray]
+    timestamp_us: int
+    command: str
+    ego_translation: Any
+    ego_rotation: Any
+    scene: str | None = None
+    reset: bool = False
+    calibration: Mapping[str, Any] | None = None
+
+
+def _select_agents(out: np.ndarray, scores: np.ndarray, na: int) -> np.ndarray:
+    """Slots (ascending) that get a motion / occupancy row: reported tracks, top-``na`` by score."""
+    slots = np.flatnonzero(out)
+    if len(slots) > na:
+        order = np.argsort(-scores[slots], kind="stable")[:na]
+        slots = np.sort(slots[order])
+    return slots
+
+
+def _softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    z = np.asarray(x, dtype=np.float64)
+    z = z - z.max(axis=axis, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=axis, keepdims=True)
+
+
+class Runtime:
+    """Serves one exported model (see the module docstring).
+
+    ``models_dir``: an export directory with ``manifest.json`` (None: ``$UNIAD_MODELS`` or the
+    bundled ``models/uniad-nano``). ``threads``: onnxruntime intra-op threads per session.
+    ``backend``: run the graphs elsewhere (e.g. ``export.torch_backend.TorchBackend``); the
+    manifest still defines the model. ``providers``: onnxruntime execution providers.
+    Raises :class:`ManifestError` for a directory that cannot be served.
+    """
+
+    def __init__(
+        self,
+        models_dir: str | Path | None = None,
+        threads: int | None = None,
+        backend: Backend | None = None,
+        providers: list[str] | None = None,
+        verify_files: bool = True,
+    ) -> None:
+        self.models_dir = Path(models_dir) if models_dir is not None else bundled_models_dir()
+        self.manifest = load_manifest(self.models_dir, verify_files=verify_files)
+        self.config: dict[str, Any] = self.manifest["config"]
+        self.sym = symbols(self.config)
+        self.specs = graph_specs(self.config)
+        self.grid = BEVGrid.from_dict(self.manifest["grid"])
+        self.z_range = (
+            float(self.config["bev"]["z_range"][0]),
+            float(self.config["bev"]["z_range"][1]),
+        )
+        self.model_name = str(self.manifest["model"]["name"])
+        self.model_version = str(self.manifest["model"]["version"])
+        rt = self.manifest.get("runtime", {})
+        self.map_query_score = float(rt.get("map_query_score", MAP_QUERY_SCORE))
+        thr = float(rt.get("occ_threshold", self.config["occ"]["mask_threshold"]))
+        self.occ_logit_threshold = float(np.log(thr / (1.0 - thr)))
+        self.optimizer_cfg: dict[str, Any] = dict(self.config.get("optimizer", {}))
+        if backend is None:
+            backend = OnnxBackend(self.models_dir, self.manifest, threads, providers)
+        else:
+            cfg = getattr(backend, "config", None)
+            if cfg is not None and _canon(cfg) != _canon(self.config):
+                raise ManifestError(
+                    f"the backend's model config ({cfg.get('name')!r}) differs from the manifest's "
+                    f"({self.config.get('name')!r}) in {self.models_dir}; build both from the same "
+                    "checkpoint"
+                )
+        self.backend: Backend = backend
+
+    # --- streams -----------------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        """Manifest summary (``GET /v1/models``)."""
+        return manifest_summary(self.manifest)
+
+    def new_state(self, calibration: Mapping[str, Any] | None = None) -> StreamState:
+        """A fresh stream; ``calibration`` maps the six cameras to CameraCalibration / dicts.
+
+        Without a calibration, every frame must carry one inline (else ``missing_calibration``).
+        Raises ``FrameError`` (``bad_calibration``, ``missing_camera``...) for a bad rig.
+        """
+        cal = parse_calibration(calibration) if calibration is not None else None
+        return StreamState.empty(self.model_name, self.sym, cal)
+
+    def load_state(self, blob: bytes) -> StreamState:
+        """``StreamState.from_bytes`` plus the check that it fits this model (``bad_state``)."""
+        state = StreamState.from_bytes(blob)
+        state.check(self.model_name, self.sym)
+        return state
+
+    # --- one frame ---------------------------------------------------------------------------
+    def step(
+        self,
+        state: StreamState,
+        frame: Frame,
+        include_map: bool = False,
+        include_occupancy: bool = True,
+        trace: dict[str, dict[str, dict[str, np.ndarray]]] | None = None,
+    ) -> tuple[StreamState, dict[str, Any]]:
+        """Run one frame; returns the new state and the result dict (``state`` is untouched).
+
+        ``include_map`` / ``include_occupancy`` only choose what the result carries (map and
+        occupancy are always computed: motion and the planner need them); the omitted key is
+        None. ``trace``, if given, receives ``{graph: {"inputs": ..., "outputs": ...}}``.
+        Raises :class:`FrameError` for an invalid frame and :class:`StateError` for a state of
+        another model.
+        """
+        t_start = time.perf_counter()
+        timing: dict[str, float] = {}
+        if not isinstance(state, StreamState):
+            raise StateError(f"state must be a StreamState, got {type(state).__name__}")
+        state.check(self.model_name, self.sym)
+
+        # --- validation (nothing is modified before this block has passed) -------------------
+        check_images(frame.images)
+        ts = check_timestamp(frame.timestamp_us)
+        cmd = check_command(frame.command)
+        pos, quat = check_pose(frame.ego_translation, frame.ego_rotation)
+        if frame.scene is not None and not isinstance(frame.scene, str):
+            raise FrameError("bad_scene", f"scene must be a string or null, got {frame.scene!r}")
+        calib = parse_calibration(frame.calibration) if frame.calibration is not None else None
+        calib = calib or state.calibration
+        if calib is None:
+            raise FrameError(
+                "missing_calibration",
+                "the stream has no calibration; register one (PUT /v1/streams/{id}) or send "
+                "'cameras' with the frame",
+            )
+        reset_reason = self._reset_reason(state, frame, ts)
+        ego2global = transform(pos, quat)
+
+        new = state.copy()
+        if reset_reason is not None:
+            new.reset_temporal()
+        new.calibration = calib
+        first = new.prev_ego2global is None
+        dt = 0.0 if first else (ts - int(new.last_timestamp_us or 0)) / 1e6
+        p2c = np.eye(4) if first else prev2curr(new.prev_ego2global, ego2global)
+        can = can_bus_vector(None if first else new.prev_ego2global, ego2global, dt)
+        size_hw = (self.sym["Hi"], self.sym["Wi"])
+        imgs, e2i = preprocess_cameras(frame.images, calib, size_hw)
+        if not first and new.track_mask.any():
+            m = new.track_mask
+            new.track_ref[m] = compensate_refs(new.track_ref[m], p2c, self.grid, self.z_range)
+        timing["preprocess"] = _ms(t_start)
+
+        f32 = np.float32
+        bev = self._run(
+            "bev_encoder",
+            {
+                "images": imgs,
+                "ego2img": e2i,
+                "prev_bev": new.prev_bev[None],
+                "prev_bev_valid": np.array([1.0 if new.prev_bev_valid else 0.0], f32),
+                "prev2curr": p2c[None].astype(f32),
+                "can_bus": can[None].astype(f32),
+            },
+            timing,
+            trace,
+        )["bev"]
+
+        # --- tracking ---------------------------------------------------------------------------
+        tr = self._run(
+            "track",
+            {
+                "bev": bev,
+                "track_query": new.track_query[None],
+                "track_ref": new.track_ref[None],
+                "track_mask": new.track_mask[None].astype(f32),
+            },
+            timing,
+            trace,
+        )
+        t0 = time.perf_counter()
+        probs = sigmoid(tr["cls_logits"][0])  # (Nq, C)
+        scores = probs.max(axis=1).astype(np.float32)
+        labels = probs.argmax(axis=1).astype(np.int64)
+        boxes = decode_boxes(tr["box_code"][0])  # (Nq, 9)
+        src = update_tracks(new, scores, labels, boxes, self.sym["Nd"], dt)
+        live = new.track_mask
+        safe = np.where(live, src, 0)
+        qf = np.where(live[:, None], tr["query_feat"][0][safe], 0.0).astype(f32)
+        qp = np.where(live[:, None], tr["query_pos"][0][safe], 0.0).astype(f32)
+        new.track_ref = np.where(live[:, None], tr["ref_points"][0][safe], 0.0).astype(f32)
+        timing["lifecycle"] = _ms(t0)
+
+        tu = self._run(
+            "track_update",
+            {
+                "query_feat": qf[None],
+                "query_pos": qp[None],
+                "track_mask": live[None].astype(f32),
+                "memory": new.memory[None],
+                "memory_mask": new.memory_mask[None],
+            },
+            timing,
+            trace,
+        )
+        push_memory(new, tu["memory_entry"][0])
+        new.track_query = np.where(live[:, None], tu["next_track_query"][0], 0.0).astype(f32)
+
+        # --- agents: the reported tracks -------------------------------------------------------
+        na = self.sym["Na"]
+        out = output_mask(new)
+        out_slots = np.flatnonzero(out)
+        out_slots = out_slots[np.argsort(new.track_ids[out_slots], kind="stable")]  # by id
+        agent_slots = _select_agents(out, new.track_scores, na)
+        n_ag = len(agent_slots)
+        agent_q = np.zeros((na, self.sym["D"]), f32)
+        agent_q[:n_ag] = tu["agent_queries"][0][agent_slots]
+        agent_boxes = np.zeros((na, 9), f32)
+        agent_boxes[:n_ag] = new.track_boxes[agent_slots]
+        agent_labels = np.zeros((na,), np.int64)
+        agent_labels[:n_ag] = new.track_labels[agent_slots]
+        agent_mask = np.zeros((na,), f32)
+        agent_mask[:n_ag] = 1.0
+        sdc_box = decode_boxes(tr["sdc_box_code"][0])  # (1, 9)
+
+        # --- map ------------------------------------------------------------------------------
+        mp = self._run("map", {"bev": bev}, timing, trace)
+        map_probs = sigmoid(mp["map_cls_logits"][0])  # (M, MC)
+        map_scores = map_probs.max(axis=1)
+        map_labels = map_probs.argmax(axis=1)
+        map_keep = map_scores >= self.map_query_score
+
+        # --- motion, occupancy, planning --------------------------------------------------------
+        mo = self._run(
+            "motion",
+            {
+                "bev": bev,
+                "agent_queries": agent_q[None],
+                "agent_boxes": agent_boxes[None],
+                "agent_labels": agent_labels[None],
+                "agent_mask": agent_mask[None],
+                "sdc_query": tr["sdc_query"],
+                "sdc_box": sdc_box[None].astype(f32),
+                "map_queries": mp["map_queries"],
+                "map_boxes": mp["map_boxes"],
+                "map_mask": map_keep[None].astype(f32),
+            },
+            timing,
+            trace,
+        )
+        oc = self._run(
+            "occ",
+            {
+                "bev": bev,
+                "agent_queries": agent_q[None],
+                "motion_queries": np.ascontiguousarray(mo["motion_queries"][:, :na]),
+                "agent_boxes": agent_boxes[None],
+                "agent_mask": agent_mask[None],
+            },
+            timing,
+            trace,
+        )
+        t0 = time.perf_counter()
+        occ_logits = oc["occ_logits"][0][:n_ag]  # (n_ag, To, H, W)
+        occupancy = (occ_logits > self.occ_logit_threshold).any(axis=0)  # (To, H, W) bool
+        timing["occ_merge"] = _ms(t0)
+
+        pl = self._run(
+            "planner",
+            {
+                "bev": bev,
+                "sdc_query": tr["sdc_query"],
+                "sdc_motion_queries": np.ascontiguousarray(mo["motion_queries"][:, na]),
+                "command": np.array([cmd], np.int64),
+            },
+            timing,
+            trace,
+        )
+        t0 = time.perf_counter()
+        plan_raw = pl["plan"][0].astype(np.float64)  # (Tp, 2)
+        plan = self._optimize(plan_raw, occupancy)
+        timing["optimizer"] = _ms(t0)
+
+        # --- state for the next frame ------------------------------------------------------------
+        new.prev_bev = np.ascontiguousarray(bev[0], dtype=f32)
+        new.prev_bev_valid = True
+        new.prev_ego2global = ego2global
+        new.last_timestamp_us = ts
+        if frame.scene is not None:
+            new.scene = frame.scene
+        frame_index = new.frame_index
+        new.frame_index += 1
+
+        # --- result ------------------------------------------------------------------------------
+        t0 = time.perf_counter()
+        traj = mo["traj"][0]  # (Na + 1, K, T, 5)
+        mode_probs = _softmax(mo["traj_logits"][0])  # (Na + 1, K)
+        ids = new.track_ids[agent_slots]
+        by_id = np.argsort(ids, kind="stable")
+        result: dict[str, Any] = {
+            "frame_index": int(frame_index),
+            "timestamp": int(ts),
+            "model": {"name": self.model_name, "version": self.model_version},
+            "reset": reset_reason is not None,
+            "reset_reason": reset_reason,
+            "timing_ms": timing,
+            "tracks": tracks_json(
+                new.track_ids[out_slots],
+                new.track_labels[out_slots],
+                new.track_scores[out_slots],
+                new.track_boxes[out_slots],
+            ),
+            "forecasts": forecasts_json(
+                ids[by_id], traj[:n_ag, :, :, :2][by_id], mode_probs[:n_ag][by_id]
+            ),
+            "occupancy": occupancy_json(occupancy, self.grid) if include_occupancy else None,
+            "map": self._map_result(mp, map_keep, map_labels, map_scores) if include_map else None,
+            "plan": {
+                "command": COMMANDS[cmd],
+                "trajectory": plan.tolist(),
+                "trajectory_raw": plan_raw.tolist(),
+            },
+        }
+        timing["postprocess"] = _ms(t0)
+        timing["total"] = _ms(t_start)
+        return new, result
+
+    # --- helpers -----------------------------------------------------------------------------
+    @staticmethod
+    def _reset_reason(state: StreamState, frame: Frame, ts: int) -> str | None:
+        """Why this frame starts the stream over (None: it continues); raises on time going back."""
+        if bool(frame.reset):
+            return "requested"
+        if state.last_timestamp_us is None:
+            return None  # a first frame: nothing to forget
+        if frame.scene is not None and state.scene is not None and frame.scene != state.scene:
+            return "scene_change"
+        if ts <= state.last_timestamp_us:
+            raise FrameError(
+                "non_monotonic_timestamp",
+                f"timestamp {ts} is not after the stream's last one ({state.last_timestamp_us}); "
+                "send frames in time order, or set reset=true to start the stream over",
+            )
+        if (ts - state.last_timestamp_us) / 1e6 > RESET_MAX_GAP_S:
+            return "time_gap"
+        return None
+
+    def _run(
+        self,
+        graph: str,
+        inputs: dict[str, np.ndarray],
+        timing: dict[str, float],
+        trace: dict[str, dict[str, dict[str, np.ndarray]]] | None,
+    ) -> dict[str, np.ndarray]:
+        t0 = time.perf_counter()
+        out = self.backend.run(graph, inputs)
+        timing[graph] = _ms(t0)
+        if trace is not None:
+            trace[graph] = {
+                "inputs": {k: np.array(v, copy=True) for k, v in inputs.items()},
+                "outputs": {k: np.array(v, copy=True) for k, v in out.items()},
+            }
+        return out
+
+    def _optimize(self, plan_raw: np.ndarray, occupancy: np.ndarray) -> np.ndarray:
+        """The collision optimizer (paper Eq. 9) on the merged occupancy (To, H, W)."""
+        from uniad.planning import optimize_plan  # torch-free numpy optimizer
+
+        c = self.optimizer_cfg
+        kwargs = {
+            k: c[k]
+            for k in ("lambda_coord", "lambda_obs", "sigma", "radius_m", "iterations")
+            if k in c
+        }
+        return np.asarray(optimize_plan(plan_raw, occupancy, self.grid, **kwargs), dtype=np.float64)
+
+    def _map_result(
+        self,
+        mp: dict[str, np.ndarray],
+        keep: np.ndarray,
+        labels: np.ndarray,
+        scores: np.ndarray,
+    ) -> dict[str, Any]:
+        things = mp["map_thing_masks"][0][keep] > 0.0  # sigmoid > 0.5
+        stuff = mp["map_stuff_masks"][0] > 0.0
+        return map_json(
+            things, labels[keep], scores[keep], mp["map_boxes"][0][keep], stuff, self.grid
+        )
+
+
+def _ms(t0: float) -> float:
+    return round((time.perf_counter() - t0) * 1000.0, 3)
+
+
+def _canon(d: Any) -> Any:
+    """Config dicts compare equal whether they went through JSON (lists) or not (tuples)."""
+    if isinstance(d, Mapping):
+        return {k: _canon(v) for k, v in d.items()}
+    if isinstance(d, list | tuple):
+        return [_canon(v) for v in d]
+    return d

@@ -1,0 +1,194 @@
+"""Unit tests of the runtime's numpy pieces: lifecycle, memory bank, RLE, state bytes, validation."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from service.result import rle_decode, rle_encode
+from service.stream_state import StateError, StreamState
+from service.tracker import compensate_refs, output_mask, push_memory, sigmoid, update_tracks
+from service.validation import FrameError, decode_image, parse_calibration
+from uniad.conventions import CAMERAS, BEVGrid, default_rig
+from uniad.geometry import transform, yaw_to_quat
+
+SYM = {"Nt": 4, "D": 8, "L": 3, "H": 5, "W": 5, "Nd": 3}
+
+
+def _state() -> StreamState:
+    return StreamState.empty("uniad-test", SYM)
+
+
+def _cands(det: list[float], slots: list[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    scores = np.array(det + slots, np.float32)
+    labels = np.arange(len(scores)) % 3
+    boxes = np.tile(np.arange(len(scores), dtype=np.float32)[:, None], (1, 9))
+    return scores, labels, boxes
+
+
+def test_birth_needs_new_score_and_takes_lowest_free_slots_in_score_order() -> None:
+    st = _state()
+    scores, labels, boxes = _cands([0.39, 0.9, 0.45], [0.0] * 4)
+    src = update_tracks(st, scores, labels, boxes, num_det=3, dt_s=0.0)
+    # 0.39 < TRACK_NEW_SCORE: not born; 0.9 first, then 0.45
+    assert src.tolist() == [1, 2, -1, -1]
+    assert st.track_ids.tolist() == [1, 2, 0, 0]
+    assert st.next_track_id == 3
+    assert st.track_mask.tolist() == [True, True, False, False]
+    np.testing.assert_array_equal(st.track_boxes[0], boxes[1])
+    assert st.track_labels.tolist()[:2] == [labels[1], labels[2]]
+
+
+def test_miss_keeps_slot_until_track_miss_s_then_frees_it_and_its_memory() -> None:
+    st = _state()
+    update_tracks(st, *_cands([0.9, 0.0, 0.0], [0.0] * 4), num_det=3, dt_s=0.0)
+    push_memory(st, np.ones((4, 8), np.float32))
+    assert st.memory_mask[0].tolist() == [0, 0, 1]
+    # slot 0 scores 0.2 (< output 0.35): missed 0.5, 1.0, 1.5 s kept (not reported), 2.0 s removed
+    for k in range(3):
+        update_tracks(st, *_cands([0.0] * 3, [0.2, 0, 0, 0]), num_det=3, dt_s=0.5)
+        assert st.track_mask[0] and st.track_ids[0] == 1
+        assert not output_mask(st)[0]
+        assert st.track_missed_s[0] == pytest.approx(0.5 * (k + 1))
+    update_tracks(st, *_cands([0.0] * 3, [0.2, 0, 0, 0]), num_det=3, dt_s=0.5)
+    assert not st.track_mask[0] and st.track_ids[0] == 0
+    assert not st.memory_mask[0].any() and not st.memory[0].any()
+
+
+def test_hit_resets_missed_time_and_ids_never_repeat() -> None:
+    st = _state()
+    update_tracks(st, *_cands([0.9, 0.0, 0.0], [0.0] * 4), num_det=3, dt_s=0.0)
+    update_tracks(st, *_cands([0.0] * 3, [0.2, 0, 0, 0]), num_det=3, dt_s=0.5)
+    update_tracks(st, *_cands([0.0] * 3, [0.36, 0, 0, 0]), num_det=3, dt_s=0.5)
+    assert st.track_missed_s[0] == 0.0 and output_mask(st)[0]
+    for _ in range(4):  # removed after 2 s of misses
+        update_tracks(st, *_cands([0.0] * 3, [0.1, 0, 0, 0]), num_det=3, dt_s=0.5)
+    assert not st.track_mask.any()
+    update_tracks(st, *_cands([0.8, 0.0, 0.0], [0.0] * 4), num_det=3, dt_s=0.5)
+    assert st.track_ids[0] == 2  # a new id, not 1 again
+
+
+def test_capacity_is_fixed_lowest_scores_dropped() -> None:
+    st = StreamState.empty("uniad-test", {**SYM, "Nt": 2})
+    scores = np.array([0.5, 0.95, 0.7, 0.0, 0.0], np.float32)
+    src = update_tracks(st, scores, np.zeros(5, np.int64), np.zeros((5, 9), np.float32), 3, 0.0)
+    assert src.tolist() == [1, 2]
+    assert st.track_mask.shape == (2,)
+
+
+def test_memory_bank_shifts_newest_last() -> None:
+    st = _state()
+    st.track_mask[:] = [True, False, True, False]
+    for v in (1.0, 2.0, 3.0, 4.0):
+        push_memory(st, np.full((4, 8), v, np.float32))
+    assert st.memory[0, :, 0].tolist() == [2.0, 3.0, 4.0]
+    assert st.memory_mask[0].tolist() == [1, 1, 1]
+    assert not st.memory[1].any() and not st.memory_mask[1].any()
+
+
+def test_compensate_refs_moves_points_with_the_ego() -> None:
+    grid = BEVGrid()
+    # ego drove 5 m forward and turned 90 deg left: a point 10 m ahead of the old ego is at
+    # 5 m ahead in the old heading -> now 5 m to the right (y = -5), x = 0.
+    prev2ego_new = np.linalg.inv(transform([5.0, 0.0, 0.0], yaw_to_quat(np.pi / 2)))
+    z_range = (-5.0, 3.0)
+    ref = np.array([[*grid.normalize(np.array([10.0, 0.0])), (1.0 + 5.0) / 8.0]], np.float32)
+    out = compensate_refs(ref, prev2ego_new, grid, z_range)
+    xy = grid.denormalize(out[:, :2])[0]
+    np.testing.assert_allclose(xy, [0.0, -5.0], atol=1e-4)
+    assert out[0, 2] == pytest.approx(6.0 / 8.0)
+
+
+def test_sigmoid_is_stable() -> None:
+    x = np.array([-1000.0, 0.0, 1000.0])
+    np.testing.assert_allclose(sigmoid(x), [0.0, 0.5, 1.0])
+
+
+@pytest.mark.parametrize("shape", [(5, 4, 3), (1, 1), (7,)])
+def test_rle_round_trip_and_starts_with_zeros(shape: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(1)
+    m = rng.random(shape) > 0.6
+    runs = rle_encode(m)
+    assert sum(runs) == m.size
+    np.testing.assert_array_equal(rle_decode(runs, shape), m)
+
+
+def test_rle_exact_values() -> None:
+    m = np.array([[1, 1, 0], [0, 0, 1]], bool)
+    assert rle_encode(m) == [0, 2, 3, 1]
+    assert rle_encode(np.zeros((2, 2), bool)) == [4]
+    with pytest.raises(ValueError, match="cells"):
+        rle_decode([1, 2], (2, 2))
+
+
+def _full_state() -> StreamState:
+    rng = np.random.default_rng(3)
+    st = StreamState.empty("uniad-test", SYM, parse_calibration(default_rig((64, 36))))
+    for name in ("track_query", "track_ref", "track_scores", "track_boxes", "memory", "prev_bev"):
+        getattr(st, name)[...] = rng.standard_normal(getattr(st, name).shape)
+    st.track_mask[:] = [True, False, True, True]
+    st.track_ids[:] = [4, 0, 7, 9]
+    st.track_missed_s[:] = [0.0, 0.0, 0.5, 1.5]
+    st.prev_bev_valid = True
+    st.prev_ego2global = transform([1.0, 2.0, 0.1], yaw_to_quat(0.3))
+    st.last_timestamp_us = 1_600_000_000_123_456
+    st.next_track_id = 10
+    st.frame_index = 17
+    st.scene = "scene-0001"
+    return st
+
+
+def test_state_bytes_round_trip_is_exact() -> None:
+    st = _full_state()
+    back = StreamState.from_bytes(st.to_bytes())
+    assert back == st
+    assert back.prev_bev.dtype == np.float32 and back.track_ids.dtype == np.int64
+    back.track_scores[0] += 1e-7
+    assert back != st
+    empty = StreamState.empty("uniad-test", SYM)
+    assert StreamState.from_bytes(empty.to_bytes()) == empty
+
+
+def test_state_bytes_rejects_garbage_and_other_models() -> None:
+    blob = _full_state().to_bytes()
+    with pytest.raises(StateError, match="magic"):
+        StreamState.from_bytes(b"hello world, not a state")
+    with pytest.raises(StateError):
+        StreamState.from_bytes(blob[: len(blob) // 2])
+    st = StreamState.from_bytes(blob)
+    with pytest.raises(StateError, match="made by model"):
+        st.check("uniad-other", SYM)
+    with pytest.raises(StateError, match="shape"):
+        st.check("uniad-test", {**SYM, "Nt": 5})
+
+
+def test_decode_image_rgb_and_errors() -> None:
+    img = np.zeros((6, 8, 3), np.uint8)
+    img[..., 0] = 200  # red
+    ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    assert ok
+    out = decode_image(png.tobytes())
+    np.testing.assert_array_equal(out, img)
+    for bad in (b"", b"\x00not an image"):
+        with pytest.raises(FrameError) as e:
+            decode_image(bad)
+        assert e.value.code == "bad_image"
+
+
+def test_parse_calibration_errors_name_the_camera() -> None:
+    rig = {k: v.to_json() for k, v in default_rig((64, 36)).items()}
+    assert set(parse_calibration(rig)) == set(CAMERAS)
+    bad = dict(rig)
+    bad["CAM_BACK"] = {**rig["CAM_BACK"], "translation": [0.0, float("nan"), 1.0]}
+    with pytest.raises(FrameError, match="CAM_BACK translation") as e:
+        parse_calibration(bad)
+    assert e.value.code == "bad_calibration"
+    fewer = {k: v for k, v in rig.items() if k != "CAM_FRONT"}
+    with pytest.raises(FrameError, match="CAM_FRONT") as e:
+        parse_calibration(fewer)
+    assert e.value.code == "bad_calibration"
+    bad = dict(rig)
+    bad["CAM_FRONT"] = {**rig["CAM_FRONT"], "intrinsic": [[1.0, 0.0], [0.0, 1.0]]}
+    with pytest.raises(FrameError, match="shape"):
+        parse_calibration(bad)
