@@ -346,11 +346,19 @@ class NuScenesDataset:
 
     @cached_property
     def ego_size(self) -> np.ndarray:
-        """(3,) ego w, l, h: from ``<version>/ego_vehicle.json`` {"size": [w, l, h]} if present."""
-        path = self.table_root / "ego_vehicle.json"
+        """(3,) ego w, l, h: ``ego_size_wlh`` of ``<dataroot>/world_info.json`` when present
+        (the synthetic world), else ``DEFAULT_EGO_SIZE_WLH`` (nuScenes has no such record)."""
+        path = self.dataroot / "world_info.json"
         if path.is_file():
-            size = json.loads(path.read_text()).get("size")
-            if size is not None and len(size) == 3:
+            try:
+                size = json.loads(path.read_text()).get("ego_size_wlh")
+            except json.JSONDecodeError as e:
+                raise DatasetError(f"{path} is not valid JSON: {e}") from None
+            if size is not None:
+                if len(size) != 3 or min(size) <= 0:
+                    raise DatasetError(
+                        f"{path}: ego_size_wlh must be 3 positive numbers, got {size}"
+                    )
                 return np.asarray(size, dtype=np.float32)
         return np.asarray(DEFAULT_EGO_SIZE_WLH, dtype=np.float32)
 

@@ -258,3 +258,12 @@ def test_load_annotations_skips_images_and_rasters_only(ds):
         np.testing.assert_array_equal(getattr(fast, k), getattr(full, k))
     np.testing.assert_array_equal(fast.ego2img, full.ego2img)
     assert fast.command == full.command
+
+
+def test_ego_size_from_world_info(handmade_root, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(handmade_root, root)
+    (root / "world_info.json").write_text(json.dumps({"ego_size_wlh": [1.73, 4.08, 1.56]}))
+    d = NuScenesDataset(root)
+    s = d.load_annotations(d.scene_samples("scene-0001")[0])
+    np.testing.assert_allclose(s.ego_size, [1.73, 4.08, 1.56], atol=1e-6)
