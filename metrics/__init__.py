@@ -1,1 +1,15 @@
-"""metrics package."""
+"""The paper's metrics and ``uniad eval`` (torch-free; the nuScenes devkit for tracking).
+
+One module per task of the paper's main table, each a pure-numpy accumulator with
+``update(...)`` per keyframe and ``compute() -> dict``:
+
+- ``metrics.tracking``: nuScenes tracking submission + the official devkit ``TrackingEval``;
+- ``metrics.map_iou``: per-class BEV map IoU;
+- ``metrics.motion``: minADE / minFDE / miss rate / EPA on matched true positives;
+- ``metrics.occupancy``: occupancy IoU and VPQ, near and far ranges;
+- ``metrics.planning``: plan L2 and collision rate at 1 / 2 / 3 s.
+
+``metrics.baselines`` builds the baseline predictions, ``metrics.evaluate`` replays a split
+through ``service.runtime.Runtime`` and ``metrics.report`` writes the table and plots.
+Definitions and conventions: docs/METRICS.md.
+"""
