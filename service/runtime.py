@@ -67,6 +67,7 @@ from uniad.conventions import COMMANDS, RESET_MAX_GAP_S, BEVGrid, decode_boxes
 from uniad.ego_motion import can_bus_vector, prev2curr
 from uniad.geometry import transform
 from uniad.graph_spec import GRAPHS, graph_specs, symbols
+from uniad.planning import optimize_plan
 
 __all__ = [
     "Backend",
@@ -525,8 +526,6 @@ class Runtime:
 
     def _optimize(self, plan_raw: np.ndarray, occupancy: np.ndarray) -> np.ndarray:
         """The collision optimizer (paper Eq. 9) on the merged occupancy (To, H, W)."""
-        from uniad.planning import optimize_plan  # torch-free numpy optimizer
-
         c = self.optimizer_cfg
         kwargs = {
             k: c[k]

@@ -1,0 +1,143 @@
+"""``uniad export``: per-task ONNX graphs + manifest from a checkpoint or a seeded random init.
+
+::
+
+    uniad export --config NAME (--checkpoint CKPT | --random-init [--seed S]) --out DIR
+                 [--opset 17] [--simplify] [--parity-frames N]
+
+Heavy modules (torch, onnx, the model) are imported inside the command function only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "export",
+        help="export the model to one ONNX graph per task + manifest.json",
+        description="Export every task graph of uniad.graph_spec.GRAPHS to standard-operator "
+        "ONNX (onnx.checker clean, no custom ops) and write manifest.json beside them.",
+    )
+    p.add_argument("--config", required=True, help="model config: nano, tiny or base")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", type=Path, help="training checkpoint (.pt) to export")
+    src.add_argument("--random-init", action="store_true", help="export seeded random weights")
+    p.add_argument("--seed", type=int, default=0, help="seed of --random-init (default 0)")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17, default 17)")
+    p.add_argument("--simplify", action="store_true", help="run onnxscript's optimizer per graph")
+    p.add_argument(
+        "--parity-frames",
+        type=int,
+        default=0,
+        metavar="N",
+        help="after export, run N synthetic frames through torch and onnxruntime with the same "
+        "orchestrator and write DIR/parity.json (0: skip)",
+    )
+    p.set_defaults(func=run_export)
+
+
+def load_model(
+    checkpoint: Path | None = None, config_name: str | None = None, seed: int = 0
+) -> tuple[Any, Any, dict[str, Any] | None]:
+    """``(model, cfg, training_info)`` from a checkpoint or a seeded random init (eval mode).
+
+    A checkpoint carries its own config; ``config_name``, when given, must match it.
+    """
+    import torch
+
+    from model.config import get_config
+
+    if checkpoint is not None:
+        from model.checkpoint import load_checkpoint
+
+        if not Path(checkpoint).is_file():
+            raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
+        model, cfg, info = _unpack_checkpoint(load_checkpoint(Path(checkpoint)))
+        if config_name is not None and cfg.name != config_name:
+            raise ValueError(
+                f"--config {config_name} but {checkpoint} holds a {cfg.name!r} model; pass "
+                f"--config {cfg.name}"
+            )
+    else:
+        from model.uniad import build_uniad
+
+        cfg = get_config(config_name or "nano")
+        torch.manual_seed(seed)
+        model = build_uniad(cfg)
+        info = None
+    model.eval()
+    return model, cfg, info
+
+
+def _unpack_checkpoint(loaded: Any) -> tuple[Any, Any, dict[str, Any] | None]:
+    """Normalise what ``model.checkpoint.load_checkpoint`` returns to (model, cfg, info)."""
+    if isinstance(loaded, tuple):
+        model, cfg = loaded[0], loaded[1]
+        extra = loaded[2] if len(loaded) > 2 else None
+    else:
+        model, cfg, extra = loaded.model, loaded.config, getattr(loaded, "extra", None)
+    info = None
+    if isinstance(extra, dict):
+        info = {k: extra[k] for k in ("train_info", "progress", "train_settings") if k in extra}
+        info = _json_safe(info) or None
+    return model, cfg, info
+
+
+def _json_safe(x: Any) -> Any:
+    try:
+        json.dumps(x)
+        return x
+    except TypeError:
+        return json.loads(json.dumps(x, default=str))
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from export.exporter import export_model
+
+    t0 = time.perf_counter()
+    try:
+        model, cfg, info = load_model(
+            args.checkpoint, args.config, args.seed if args.random_init else 0
+        )
+    except (FileNotFoundError, ValueError) as e:
+        print(f"uniad export: {e}", file=sys.stderr)
+        return 2
+    source = {
+        "checkpoint": str(args.checkpoint) if args.checkpoint else None,
+        "random_init_seed": args.seed if args.random_init else None,
+    }
+    manifest = export_model(
+        model,
+        cfg,
+        args.out,
+        opset=args.opset,
+        simplify=args.simplify,
+        training=info,
+        source=source,
+    )
+    total = sum(g["size_bytes"] for g in manifest["graphs"].values())
+    print(
+        f"exported {manifest['model']['name']} {manifest['model']['version']}: "
+        f"{len(manifest['graphs'])} graphs, {total / 1e6:.1f} MB, "
+        f"{time.perf_counter() - t0:.1f} s -> {args.out}"
+    )
+    for g in manifest["graphs"].values():
+        print(f"  {g['file']:<22} {g['size_bytes'] / 1e6:9.2f} MB  sha256 {g['sha256'][:12]}")
+    if args.parity_frames > 0:
+        from export.parity import synthetic_parity
+        from export.torch_backend import TorchBackend
+
+        report = synthetic_parity(
+            args.out, TorchBackend.from_model(model, cfg), frames=args.parity_frames
+        )
+        (Path(args.out) / "parity.json").write_text(json.dumps(report, indent=2))
+        print(json.dumps(report["summary"], indent=2))
+    return 0

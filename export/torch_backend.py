@@ -1,0 +1,67 @@
+"""The PyTorch backend of the runtime: runs ``model/graphs.py`` modules with the Backend interface.
+
+``TorchBackend.run(graph, {input name: np.ndarray}) -> {output name: np.ndarray}`` is the same
+call as ``service.runtime.OnnxBackend.run``, so ``Runtime(models_dir, backend=TorchBackend...)``
+runs the PyTorch model (eval mode, no grad) through exactly the orchestration that serves the
+ONNX graphs. Used by the parity checks and the torch side of ``uniad bench``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from uniad.graph_spec import GRAPHS, graph_specs
+
+
+class TorchBackend:
+    """One eval-mode ``nn.Module`` per task graph (``model.graphs.build_graphs``).
+
+    ``config`` is the model's config dict (``UniADConfig.to_dict()``); the runtime checks it
+    against the manifest. ``threads`` sets ``torch.set_num_threads`` when given.
+    """
+
+    name = "torch"
+
+    def __init__(
+        self, graphs: dict[str, torch.nn.Module], config: dict[str, Any], threads: int | None = None
+    ) -> None:
+        missing = [g for g in GRAPHS if g not in graphs]
+        if missing:
+            raise ValueError(f"torch backend lacks graphs {missing}")
+        self.graphs = {k: m.eval() for k, m in graphs.items()}
+        self.config = config
+        self.specs = graph_specs(config)
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+
+    @classmethod
+    def from_model(cls, model: torch.nn.Module, cfg: Any, threads: int | None = None) -> TorchBackend:
+        """Wrap an assembled model (``model.uniad.build_uniad``) and its UniADConfig."""
+        from model.graphs import build_graphs
+
+        model.eval()
+        return cls(build_graphs(model), cfg.to_dict(), threads)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, threads: int | None = None) -> TorchBackend:
+        """Load a training checkpoint (``model.checkpoint.load_checkpoint``) and wrap it."""
+        from export.cli import load_model
+
+        model, cfg, _ = load_model(checkpoint=Path(path))
+        return cls.from_model(model, cfg, threads)
+
+    def run(self, graph: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        spec = self.specs[graph]
+        args = [torch.from_numpy(np.ascontiguousarray(inputs[n])) for n, _, _ in spec["inputs"]]
+        with torch.inference_mode():
+            out = self.graphs[graph](*args)
+        if isinstance(out, torch.Tensor):
+            out = (out,)
+        names = [n for n, _, _ in spec["outputs"]]
+        if len(out) != len(names):
+            raise ValueError(f"graph {graph!r} returned {len(out)} outputs, the contract has {names}")
+        return {n: o.detach().cpu().numpy() for n, o in zip(names, out, strict=True)}
