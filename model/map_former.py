@@ -219,6 +219,8 @@ class MaskAttention(nn.Module):
         for p in self.parameters():
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
+        # masks start mostly empty (sigmoid(-2) = 0.12): map things cover few cells
+        nn.init.constant_(self.linear[0].bias, -2.0)
 
     def forward(
         self, query: Tensor, key: Tensor, value: Tensor | None = None
