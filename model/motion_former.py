@@ -1,0 +1,657 @@
+"""MotionFormer (paper Sec. 3.3): K-mode trajectory forecasts for every agent and the ego.
+
+Motion queries Q_ctx (one per agent and mode) go through ``layers`` blocks of agent-agent
+attention (to the track queries Q_A), agent-map attention (to the map queries Q_M) and agent-goal
+deformable attention on the BEV B around the previous layer's predicted endpoint. The query
+position fuses the scene-level anchor (k-means anchor rotated by the agent's heading and moved to
+its centre), the agent-level anchor, the agent's current position and the previous layer's goal,
+each through its own MLP, as the official ``MotionHead`` / ``MotionTransformerDecoder``.
+Parameter names are the official ones (``motion_head.*`` of ``uniad_base_e2e.pth``).
+
+Also home of the small transformer primitives the prediction and planning heads share
+(``MultiheadAttention`` with ``nn.MultiheadAttention``'s parameter names, post-norm encoder and
+decoder layers with ``nn.TransformerEncoderLayer`` / ``DecoderLayer`` names, mmcv's ``FFN``,
+DETR's ``MLP`` and the sine position embedding ``pos2posemb2d``): written out with matmul and
+softmax so that every graph exports to standard ONNX operators with masks, never dynamic
+selection.
+
+Frames: the ego frame of the current keyframe (x forward, y left). The agent frame has x along
+the agent's heading. Trajectories are predicted as per-step offsets, cumulative-summed, in the
+agent-centred ego-oriented frame ("scene-level offset"), and returned in absolute ego-frame
+metres.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model.anchors import MOTION_CLASS_GROUPS, class_to_group, default_anchors
+from model.config import UniADConfig
+from model.deformable_attention import ms_deform_attn
+from uniad.conventions import BEVGrid
+
+#: Added to the attention scores of masked keys (exp underflows to exactly 0 in float32).
+MASK_NEG = 1e9
+
+
+# --- shared primitives ------------------------------------------------------------------------
+def pos2posemb2d(pos: Tensor, num_pos_feats: int = 128, temperature: float = 10000.0) -> Tensor:
+    """Sine embedding of normalised 2D points (official ``pos2posemb2d``).
+
+    Args:
+        pos: (..., 2) points in [0, 1] (x, y).
+    Returns:
+        (..., 2 * num_pos_feats): [embed(y), embed(x)].
+    """
+    scale = 2.0 * math.pi
+    dim_t = torch.arange(num_pos_feats, dtype=torch.float32, device=pos.device)
+    dim_t = temperature ** (2.0 * torch.div(dim_t, 2, rounding_mode="floor") / num_pos_feats)
+    pos = pos * scale
+    pos_x = pos[..., 0, None] / dim_t
+    pos_y = pos[..., 1, None] / dim_t
+    pos_x = torch.stack((pos_x[..., 0::2].sin(), pos_x[..., 1::2].cos()), dim=-1).flatten(-2)
+    pos_y = torch.stack((pos_y[..., 0::2].sin(), pos_y[..., 1::2].cos()), dim=-1).flatten(-2)
+    return torch.cat((pos_y, pos_x), dim=-1)
+
+
+class MLP(nn.Module):
+    """DETR's MLP: ``num_layers`` linears (``layers.i``) with ReLU between them."""
+
+    def __init__(self, input_dim: int, hidden_dim: int, output_dim: int, num_layers: int) -> None:
+        super().__init__()
+        dims_in = [input_dim] + [hidden_dim] * (num_layers - 1)
+        dims_out = [hidden_dim] * (num_layers - 1) + [output_dim]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims_in, dims_out, strict=True))
+
+    def forward(self, x: Tensor) -> Tensor:
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = F.relu(x)
+        return x
+
+
+def embedding_mlp(in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:
+    """Linear-ReLU-Linear (indices 0 and 2, the official embedding layers)."""
+    return nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim))
+
+
+class MultiheadAttention(nn.Module):
+    """Batch-first multi-head attention with ``nn.MultiheadAttention``'s parameters.
+
+    ``in_proj_weight`` (3D, D), ``in_proj_bias`` (3D,), ``out_proj`` (D, D): the official
+    tensors load unchanged. Masks are float "allowed" masks (1 = attend) that broadcast to
+    (B, heads, Q, S); a query whose keys are all masked gets a zero attention output (then
+    ``out_proj``'s bias), never NaN.
+    """
+
+    def __init__(self, embed_dims: int, num_heads: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        if embed_dims % num_heads:
+            raise ValueError(f"embed_dims {embed_dims} is not divisible by num_heads {num_heads}")
+        self.embed_dims, self.num_heads = embed_dims, num_heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * embed_dims, embed_dims))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * embed_dims))
+        self.out_proj = nn.Linear(embed_dims, embed_dims)
+        self.dropout = nn.Dropout(dropout)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(
+        self,
+        query: Tensor,
+        key: Tensor,
+        value: Tensor,
+        key_mask: Tensor | None = None,
+        attn_mask: Tensor | None = None,
+    ) -> Tensor:
+        """Args: query (B, Q, D); key, value (B, S, D); key_mask (B, S) float, 1 = valid;
+        attn_mask broadcastable to (B, heads, Q, S), 1 = allowed. Returns (B, Q, D)."""
+        b, nq, d = query.shape
+        ns = key.shape[1]
+        h = self.num_heads
+        wq, wk, wv = (
+            self.in_proj_weight[:d],
+            self.in_proj_weight[d : 2 * d],
+            self.in_proj_weight[2 * d :],
+        )
+        bq, bk, bv = self.in_proj_bias[:d], self.in_proj_bias[d : 2 * d], self.in_proj_bias[2 * d :]
+        q = F.linear(query, wq, bq).view(b, nq, h, d // h).transpose(1, 2)  # (B, h, Q, dh)
+        k = F.linear(key, wk, bk).view(b, ns, h, d // h).transpose(1, 2)  # (B, h, S, dh)
+        v = F.linear(value, wv, bv).view(b, ns, h, d // h).transpose(1, 2)
+        scores = torch.matmul(q, k.transpose(-1, -2)) * (1.0 / math.sqrt(d // h))  # (B,h,Q,S)
+        allowed = None
+        if key_mask is not None:
+            allowed = key_mask.to(scores.dtype)[:, None, None, :]
+        if attn_mask is not None:
+            am = attn_mask.to(scores.dtype)
+            allowed = am if allowed is None else allowed * am
+        if allowed is not None:
+            weights = torch.softmax(scores - (1.0 - allowed) * MASK_NEG, dim=-1) * allowed
+        else:
+            weights = torch.softmax(scores, dim=-1)
+        out = torch.matmul(self.dropout(weights), v)  # (B, h, Q, dh)
+        return self.out_proj(out.transpose(1, 2).reshape(b, nq, d))
+
+
+class TransformerEncoderLayer(nn.Module):
+    """Post-norm encoder layer, ``nn.TransformerEncoderLayer`` names (ReLU, batch-first)."""
+
+    def __init__(self, d_model: int, nhead: int, dim_feedforward: int, dropout: float) -> None:
+        super().__init__()
+        self.self_attn = MultiheadAttention(d_model, nhead, dropout)
+        self.linear1 = nn.Linear(d_model, dim_feedforward)
+        self.linear2 = nn.Linear(dim_feedforward, d_model)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.dropout = nn.Dropout(dropout)
+        self.dropout1 = nn.Dropout(dropout)
+        self.dropout2 = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, key_mask: Tensor | None = None) -> Tensor:
+        """x (B, S, D) -> (B, S, D)."""
+        x = self.norm1(x + self.dropout1(self.self_attn(x, x, x, key_mask=key_mask)))
+        ff = self.linear2(self.dropout(F.relu(self.linear1(x))))
+        return self.norm2(x + self.dropout2(ff))
+
+
+class TransformerDecoderLayer(nn.Module):
+    """Post-norm decoder layer, ``nn.TransformerDecoderLayer`` names (ReLU, batch-first)."""
+
+    def __init__(self, d_model: int, nhead: int, dim_feedforward: int, dropout: float) -> None:
+        super().__init__()
+        self.self_attn = MultiheadAttention(d_model, nhead, dropout)
+        self.multihead_attn = MultiheadAttention(d_model, nhead, dropout)
+        self.linear1 = nn.Linear(d_model, dim_feedforward)
+        self.linear2 = nn.Linear(dim_feedforward, d_model)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.norm3 = nn.LayerNorm(d_model)
+        self.dropout = nn.Dropout(dropout)
+        self.dropout1 = nn.Dropout(dropout)
+        self.dropout2 = nn.Dropout(dropout)
+        self.dropout3 = nn.Dropout(dropout)
+
+    def self_block(self, x: Tensor) -> Tensor:
+        """x (N, S, D) -> norm1(x + self_attn(x))."""
+        return self.norm1(x + self.dropout1(self.self_attn(x, x, x)))
+
+    def cross_ffn_block(
+        self, x: Tensor, memory: Tensor, memory_mask: Tensor | None = None
+    ) -> Tensor:
+        """x (B, Q, D), memory (B, S, D), memory_mask (B, S) 1 = valid -> (B, Q, D)."""
+        ca = self.multihead_attn(x, memory, memory, key_mask=memory_mask)
+        x = self.norm2(x + self.dropout2(ca))
+        ff = self.linear2(self.dropout(F.relu(self.linear1(x))))
+        return self.norm3(x + self.dropout3(ff))
+
+    def forward(self, x: Tensor, memory: Tensor, memory_mask: Tensor | None = None) -> Tensor:
+        """x (B, Q, D), memory (B, S, D) -> (B, Q, D)."""
+        return self.cross_ffn_block(self.self_block(x), memory, memory_mask)
+
+
+class FFN(nn.Module):
+    """mmcv's ``FFN`` with identity: x + layers(x); names ``layers.0.0``, ``layers.1``."""
+
+    def __init__(self, embed_dims: int, feedforward_channels: int, dropout: float) -> None:
+        super().__init__()
+        self.layers = nn.Sequential(
+            nn.Sequential(
+                nn.Linear(embed_dims, feedforward_channels), nn.ReLU(), nn.Dropout(dropout)
+            ),
+            nn.Linear(feedforward_channels, embed_dims),
+            nn.Dropout(dropout),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.layers(x)
+
+
+def rotate(xy: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotate points (..., 2) counter-clockwise by the angle with ``cos``/``sin`` (...)."""
+    x, y = xy[..., 0], xy[..., 1]
+    return torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1)
+
+
+# --- MotionFormer blocks ------------------------------------------------------------------------
+class IntentionInteraction(nn.Module):
+    """Self-attention among one agent's K mode embeddings (official ``IntentionInteraction``)."""
+
+    def __init__(self, embed_dims: int, num_heads: int, ffn_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.interaction_transformer = TransformerEncoderLayer(
+            embed_dims, num_heads, ffn_dim, dropout
+        )
+
+    def forward(self, query: Tensor) -> Tensor:
+        """(B, A, K, D) -> (B, A, K, D)."""
+        b, a, k, d = query.shape
+        out = self.interaction_transformer(query.reshape(b * a, k, d))
+        return out.view(b, a, k, d)
+
+
+class QueryInteraction(nn.Module):
+    """Agent-agent / agent-map interaction (official ``TrackAgentInteraction`` /
+    ``MapInteraction``): a decoder layer whose self-attention runs among one agent's K modes and
+    whose cross-attention reads the key set (track queries or map queries), masked."""
+
+    def __init__(self, embed_dims: int, num_heads: int, ffn_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.interaction_transformer = TransformerDecoderLayer(
+            embed_dims, num_heads, ffn_dim, dropout
+        )
+
+    def forward(
+        self, query: Tensor, key: Tensor, query_pos: Tensor, key_pos: Tensor, key_mask: Tensor
+    ) -> Tensor:
+        """query (B, A, K, D), key (B, S, D), query_pos (B, A, K, D), key_pos (B, S, D),
+        key_mask (B, S) 1 = valid -> (B, A, K, D)."""
+        b, a, k, d = query.shape
+        query = query + query_pos
+        key = key + key_pos
+        layer = self.interaction_transformer
+        x = layer.self_block(query.reshape(b * a, k, d))  # modes of one agent
+        # every mode query reads the same keys: (B, A*K, D) against (B, S, D)
+        x = layer.cross_ffn_block(x.view(b, a * k, d), key, key_mask)
+        return x.view(b, a, k, d)
+
+
+class MotionDeformableAttention(nn.Module):
+    """Agent-goal deformable attention (official ``MotionDeformableAttention``).
+
+    Each (agent, mode) query samples the BEV around its goal point: ``num_steps`` groups of
+    ``num_points`` offsets per head (all around the trajectory endpoint, ``sample_index = -1``
+    as official), the groups' outputs concatenated and projected by ``output_proj``
+    (Linear(num_steps * D, D), LayerNorm, ReLU).
+    """
+
+    def __init__(
+        self,
+        embed_dims: int,
+        num_heads: int,
+        num_points: int,
+        num_steps: int,
+        bev_hw: tuple[int, int],
+        dropout: float,
+    ) -> None:
+        super().__init__()
+        if embed_dims % num_heads:
+            raise ValueError(f"embed_dims {embed_dims} is not divisible by num_heads {num_heads}")
+        self.embed_dims, self.num_heads = embed_dims, num_heads
+        self.num_points, self.num_steps = num_points, num_steps
+        self.bev_hw = bev_hw
+        self.sampling_offsets = nn.Linear(embed_dims, num_heads * num_steps * num_points * 2)
+        self.attention_weights = nn.Linear(embed_dims, num_heads * num_steps * num_points)
+        self.value_proj = nn.Linear(embed_dims, embed_dims)
+        self.output_proj = nn.Sequential(
+            nn.Linear(num_steps * embed_dims, embed_dims), nn.LayerNorm(embed_dims), nn.ReLU()
+        )
+        self.dropout = nn.Dropout(dropout)
+        self._reset_parameters()
+
+    def _reset_parameters(self) -> None:
+        nn.init.zeros_(self.sampling_offsets.weight)
+        thetas = torch.arange(self.num_heads, dtype=torch.float32) * (
+            2.0 * math.pi / self.num_heads
+        )
+        grid = torch.stack([thetas.cos(), thetas.sin()], -1)
+        grid = grid / grid.abs().max(-1, keepdim=True)[0]
+        grid = grid.view(self.num_heads, 1, 1, 2).repeat(1, self.num_steps, self.num_points, 1)
+        for i in range(self.num_points):
+            grid[:, :, i, :] *= i + 1
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(grid.reshape(-1))
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+        nn.init.xavier_uniform_(self.value_proj.weight)
+        nn.init.zeros_(self.value_proj.bias)
+
+    def forward(self, query: Tensor, value: Tensor, query_pos: Tensor, goal_uv: Tensor) -> Tensor:
+        """query, query_pos (B, A, K, D); value (B, H*W, D) the BEV; goal_uv (B, A, K, 2) goal
+        points normalised to [0, 1] on the BEV grid. Returns query + attention, (B, A, K, D)."""
+        b, a, k, d = query.shape
+        nq = a * k
+        nh, ns, npnt = self.num_heads, self.num_steps, self.num_points
+        h, w = self.bev_hw
+        q = (query + query_pos).reshape(b, nq, d)
+        v = self.value_proj(value).view(b, h * w, nh, d // nh)
+        off = self.sampling_offsets(q).view(b, nq, nh, ns, npnt, 2)
+        wts = self.attention_weights(q).view(b, nq, nh, ns, npnt).softmax(-1)
+        norm = torch.tensor([float(w), float(h)], dtype=q.dtype, device=q.device)
+        loc = goal_uv.reshape(b, nq, 1, 1, 1, 2) + off / norm  # (B, Q, nh, ns, P, 2)
+        # (B, Q, nh, ns, P, 2) -> (B, Q*ns, nh, 1 level, P, 2)
+        loc = loc.permute(0, 1, 3, 2, 4, 5).reshape(b, nq * ns, nh, 1, npnt, 2)
+        wts = wts.permute(0, 1, 3, 2, 4).reshape(b, nq * ns, nh, 1, npnt)
+        out = ms_deform_attn(v, [(h, w)], loc, wts)  # (B, Q*ns, D)
+        out = self.output_proj(out.view(b, nq, ns * d))
+        return query + self.dropout(out.view(b, a, k, d))
+
+
+class MotionBEVLayer(nn.Module):
+    """mmcv layer ('cross_attn', 'norm', 'ffn', 'norm') around ``MotionDeformableAttention``
+    (official ``bev_interaction_layers.i``: ``attentions.0``, ``norms.0/1``, ``ffns.0``)."""
+
+    def __init__(
+        self,
+        embed_dims: int,
+        num_heads: int,
+        num_points: int,
+        num_steps: int,
+        ffn_dim: int,
+        bev_hw: tuple[int, int],
+        dropout: float,
+    ) -> None:
+        super().__init__()
+        self.attentions = nn.ModuleList(
+            [
+                MotionDeformableAttention(
+                    embed_dims, num_heads, num_points, num_steps, bev_hw, dropout
+                )
+            ]
+        )
+        self.norms = nn.ModuleList([nn.LayerNorm(embed_dims), nn.LayerNorm(embed_dims)])
+        self.ffns = nn.ModuleList([FFN(embed_dims, ffn_dim, dropout)])
+
+    def forward(self, query: Tensor, bev: Tensor, query_pos: Tensor, goal_uv: Tensor) -> Tensor:
+        x = self.norms[0](self.attentions[0](query, bev, query_pos, goal_uv))
+        return self.norms[1](self.ffns[0](x))
+
+
+class MotionTransformerDecoder(nn.Module):
+    """The official ``MotionTransformerDecoder`` (``motion_head.motionformer.*``)."""
+
+    def __init__(
+        self,
+        *,
+        embed_dims: int,
+        num_layers: int,
+        num_heads: int,
+        num_points: int,
+        steps: int,
+        ffn_dim: int,
+        bev_hw: tuple[int, int],
+        dropout: float,
+    ) -> None:
+        super().__init__()
+        d = embed_dims
+        self.num_layers = num_layers
+        self.intention_interaction_layers = IntentionInteraction(d, num_heads, ffn_dim, dropout)
+        self.track_agent_interaction_layers = nn.ModuleList(
+            QueryInteraction(d, num_heads, ffn_dim, dropout) for _ in range(num_layers)
+        )
+        self.map_interaction_layers = nn.ModuleList(
+            QueryInteraction(d, num_heads, ffn_dim, dropout) for _ in range(num_layers)
+        )
+        self.bev_interaction_layers = nn.ModuleList(
+            MotionBEVLayer(d, num_heads, num_points, steps, ffn_dim, bev_hw, dropout)
+            for _ in range(num_layers)
+        )
+        self.static_dynamic_fuser = embedding_mlp(2 * d, 2 * d, d)
+        self.dynamic_embed_fuser = embedding_mlp(3 * d, 2 * d, d)
+        self.in_query_fuser = embedding_mlp(2 * d, 2 * d, d)
+        self.out_query_fuser = embedding_mlp(4 * d, 2 * d, d)
+
+
+class MotionHead(nn.Module):
+    """MotionFormer with the ego appended as agent row Na (official ``MotionHead``).
+
+    Args:
+        embed_dims: D.
+        num_modes: K.
+        steps: T future steps (0.5 s each).
+        num_layers: MotionFormer layers.
+        num_heads: attention heads.
+        num_points: agent-goal deformable attention points per head and step group.
+        ffn_dim: feed-forward width of every interaction layer.
+        grid: the BEV grid (extent for point normalisation, H x W of ``bev``).
+        groups: class groups of the anchors (``model.anchors.MOTION_CLASS_GROUPS``).
+        dropout: dropout of the transformer layers (0.1 as official).
+    """
+
+    def __init__(
+        self,
+        *,
+        embed_dims: int,
+        num_modes: int,
+        steps: int,
+        num_layers: int,
+        num_heads: int,
+        num_points: int,
+        ffn_dim: int,
+        grid: BEVGrid,
+        groups: tuple[tuple[str, ...], ...] = MOTION_CLASS_GROUPS,
+        dropout: float = 0.1,
+    ) -> None:
+        super().__init__()
+        d = embed_dims
+        if d % 2:
+            raise ValueError(f"embed_dims must be even for the 2D sine embedding, got {d}")
+        self.embed_dims, self.num_modes, self.steps = d, num_modes, steps
+        self.num_layers = num_layers
+        self.grid = grid
+        self.num_groups = len(groups)
+        self.register_buffer(
+            "kmeans_anchors",
+            torch.from_numpy(default_anchors(self.num_groups, num_modes, steps)),
+        )
+        self.register_buffer(
+            "label_to_group", torch.from_numpy(class_to_group(groups)), persistent=False
+        )
+        self.register_buffer(
+            "pc_min", torch.tensor([grid.x_min, grid.y_min], dtype=torch.float32), persistent=False
+        )
+        self.register_buffer(
+            "pc_size",
+            torch.tensor([grid.x_max - grid.x_min, grid.y_max - grid.y_min], dtype=torch.float32),
+            persistent=False,
+        )
+        self.learnable_motion_query_embedding = nn.Embedding(num_modes * self.num_groups, d)
+        self.agent_level_embedding_layer = embedding_mlp(d, 2 * d, d)
+        self.scene_level_ego_embedding_layer = embedding_mlp(d, 2 * d, d)
+        self.scene_level_offset_embedding_layer = embedding_mlp(d, 2 * d, d)
+        self.boxes_query_embedding_layer = embedding_mlp(d, 2 * d, d)
+        self.motionformer = MotionTransformerDecoder(
+            embed_dims=d,
+            num_layers=num_layers,
+            num_heads=num_heads,
+            num_points=num_points,
+            steps=steps,
+            ffn_dim=ffn_dim,
+            bev_hw=(grid.ny, grid.nx),
+            dropout=dropout,
+        )
+        self.traj_cls_branches = nn.ModuleList(
+            nn.Sequential(
+                nn.Linear(d, d),
+                nn.LayerNorm(d),
+                nn.ReLU(),
+                nn.Linear(d, d),
+                nn.LayerNorm(d),
+                nn.ReLU(),
+                nn.Linear(d, 1),
+            )
+            for _ in range(num_layers)
+        )
+        self.traj_reg_branches = nn.ModuleList(
+            nn.Sequential(
+                nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d), nn.ReLU(), nn.Linear(d, steps * 5)
+            )
+            for _ in range(num_layers)
+        )
+        for branch in self.traj_cls_branches:  # mmdet bias_init_with_prob(0.01)
+            nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
+
+    # --- anchors -------------------------------------------------------------------------------
+    def set_anchors(self, anchors: np.ndarray | Tensor) -> None:
+        """Copy k-means anchors (G, K, T, 2), agent frame, metres, into ``kmeans_anchors``."""
+        a = torch.as_tensor(np.asarray(anchors, dtype=np.float32))
+        if tuple(a.shape) != tuple(self.kmeans_anchors.shape):
+            raise ValueError(
+                f"anchors must have shape {tuple(self.kmeans_anchors.shape)} (groups, modes, "
+                f"steps, 2), got {tuple(a.shape)}; compute them with "
+                "model.anchors.compute_kmeans_anchors(..., num_modes=K)"
+            )
+        with torch.no_grad():
+            self.kmeans_anchors.copy_(a)
+
+    # --- helpers -------------------------------------------------------------------------------
+    def norm_points(self, xy: Tensor) -> Tensor:
+        """Ego-frame metres (..., 2) -> [0, 1] on the BEV grid."""
+        return (xy - self.pc_min) / self.pc_size
+
+    def _embed(self, layer: nn.Module, xy: Tensor) -> Tensor:
+        return layer(pos2posemb2d(self.norm_points(xy), self.embed_dims // 2))
+
+    def forward(
+        self,
+        bev: Tensor,
+        agent_queries: Tensor,
+        agent_boxes: Tensor,
+        agent_labels: Tensor,
+        agent_mask: Tensor,
+        sdc_query: Tensor,
+        sdc_box: Tensor,
+        map_queries: Tensor,
+        map_boxes: Tensor,
+        map_mask: Tensor,
+    ) -> dict[str, Tensor]:
+        """Forecast K trajectories for every agent slot and the ego.
+
+        Args:
+            bev: B, (B, H*W, D) row-major over (H, W).
+            agent_queries: Q_A, (B, Na, D).
+            agent_boxes: (B, Na, 9) ``BOX_FIELDS``, ego frame.
+            agent_labels: (B, Na) int64 class labels.
+            agent_mask: (B, Na) 1.0 = valid slot; invalid slots are never attended.
+            sdc_query: (B, 1, D) the ego query; sdc_box: (B, 1, 9) the ego box.
+            map_queries: Q_M, (B, M, D); map_boxes: (B, M, 4) normalised (cx, cy, w, h);
+            map_mask: (B, M) 1.0 = valid map query.
+
+        Returns:
+            ``traj`` (B, Na+1, K, T, 5): x, y (absolute ego-frame metres), log sigma x,
+            log sigma y, rho (tanh-activated) of the last layer; ``traj_logits`` (B, Na+1, K)
+            mode scores (softmax over K gives probabilities); ``motion_queries`` (B, Na+1, K, D)
+            Q_ctx of the last layer; ``all_traj`` (L, B, Na+1, K, T, 5) and ``all_traj_logits``
+            (L, B, Na+1, K) per layer, for the auxiliary losses. Row Na is the ego.
+        """
+        b = agent_queries.shape[0]
+        k, steps, d = self.num_modes, self.steps, self.embed_dims
+        dec = self.motionformer
+        track_query = torch.cat([agent_queries, sdc_query], dim=1)  # (B, A, D), A = Na + 1
+        boxes = torch.cat([agent_boxes, sdc_box], dim=1)  # (B, A, 9)
+        ego_label = torch.zeros_like(agent_labels[:, :1])  # the ego is a car (official)
+        labels = torch.cat([agent_labels, ego_label], dim=1).clamp(
+            0, self.label_to_group.numel() - 1
+        )
+        mask = torch.cat([agent_mask, torch.ones_like(agent_mask[:, :1])], dim=1)  # (B, A)
+        a = track_query.shape[1]
+
+        centre = boxes[..., :2]  # (B, A, 2)
+        cos, sin = torch.cos(boxes[..., 6]), torch.sin(boxes[..., 6])  # (B, A)
+        track_query_pos = self._embed(self.boxes_query_embedding_layer, centre)  # (B, A, D)
+        map_pos = pos2posemb2d(map_boxes[..., :2], d // 2)  # (B, M, D), param-free
+
+        # anchors of each agent's class group: (B, A, K, T, 2), agent frame
+        group = self.label_to_group[labels]  # (B, A)
+        agent_anchors = self.kmeans_anchors[group]
+        learnable = self.learnable_motion_query_embedding.weight.view(self.num_groups, k, d)
+        learnable_embed = learnable[group]  # (B, A, K, D)
+        cos5, sin5 = cos[:, :, None, None], sin[:, :, None, None]
+        offset_anchors = rotate(agent_anchors, cos5, sin5)  # agent-centred, ego-oriented
+        centre4 = centre[:, :, None, :]  # (B, A, 1, 2)
+        agent_level_embedding = self._embed(
+            self.agent_level_embedding_layer, agent_anchors[..., -1, :]
+        )
+        scene_level_ego_embedding = self._embed(
+            self.scene_level_ego_embedding_layer, offset_anchors[..., -1, :] + centre4
+        )
+        scene_level_offset_embedding = self._embed(
+            self.scene_level_offset_embedding_layer, offset_anchors[..., -1, :]
+        )
+        reference = offset_anchors.detach()  # (B, A, K, T, 2)
+
+        track_query_bc = track_query[:, :, None, :].expand(b, a, k, d)
+        track_query_pos_bc = track_query_pos[:, :, None, :].expand(b, a, k, d)
+
+        # static intention embedding, immutable over layers
+        agent_level_embedding = dec.intention_interaction_layers(agent_level_embedding)
+        static_intention = agent_level_embedding + scene_level_offset_embedding + learnable_embed
+        query_embed = torch.zeros_like(static_intention)
+        all_traj, all_logits, states = [], [], []
+        for lid in range(self.num_layers):
+            dynamic = dec.dynamic_embed_fuser(
+                torch.cat(
+                    [
+                        agent_level_embedding,
+                        scene_level_offset_embedding,
+                        scene_level_ego_embedding,
+                    ],
+                    dim=-1,
+                )
+            )
+            intention = dec.static_dynamic_fuser(torch.cat([static_intention, dynamic], dim=-1))
+            query_embed = dec.in_query_fuser(torch.cat([query_embed, intention], dim=-1))
+            track_embed = dec.track_agent_interaction_layers[lid](
+                query_embed, track_query, track_query_pos_bc, track_query_pos, mask
+            )
+            map_embed = dec.map_interaction_layers[lid](
+                query_embed, map_queries, track_query_pos_bc, map_pos, map_mask
+            )
+            goal_uv = self.norm_points(reference[..., -1, :] + centre4)  # (B, A, K, 2)
+            bev_embed = dec.bev_interaction_layers[lid](
+                query_embed, bev, track_query_pos_bc, goal_uv
+            )
+            query_embed = dec.out_query_fuser(
+                torch.cat(
+                    [track_embed, map_embed, bev_embed, track_query_bc + track_query_pos_bc], dim=-1
+                )
+            )  # (B, A, K, D)
+            raw = self.traj_reg_branches[lid](query_embed).view(b, a, k, steps, 5)
+            xy = torch.cumsum(raw[..., :2], dim=3)  # offsets, agent-centred, ego-oriented
+            logits = self.traj_cls_branches[lid](query_embed).squeeze(-1)  # (B, A, K)
+            traj = torch.cat(
+                [xy + centre[:, :, None, None, :], raw[..., 2:4], torch.tanh(raw[..., 4:5])], dim=-1
+            )
+            all_traj.append(traj)
+            all_logits.append(logits)
+            states.append(query_embed)
+
+            # next layer's anchors: the predicted goal, in the three frames
+            reference = xy.detach()
+            ep_offset = reference[..., -1, :]  # (B, A, K, 2)
+            ep_agent = rotate(ep_offset, cos[:, :, None], -sin[:, :, None])
+            agent_level_embedding = self._embed(self.agent_level_embedding_layer, ep_agent)
+            scene_level_ego_embedding = self._embed(
+                self.scene_level_ego_embedding_layer, ep_offset + centre4
+            )
+            scene_level_offset_embedding = self._embed(
+                self.scene_level_offset_embedding_layer, ep_offset
+            )
+
+        return {
+            "traj": all_traj[-1],
+            "traj_logits": all_logits[-1],
+            "motion_queries": states[-1],
+            "all_traj": torch.stack(all_traj),
+            "all_traj_logits": torch.stack(all_logits),
+        }
+
+
+def build_motion_head(cfg: UniADConfig) -> MotionHead:
+    """The MotionFormer head of a config."""
+    m = cfg.motion
+    return MotionHead(
+        embed_dims=cfg.embed_dims,
+        num_modes=m.num_modes,
+        steps=m.steps,
+        num_layers=m.layers,
+        num_heads=m.num_heads,
+        num_points=m.points,
+        ffn_dim=m.ffn_dim,
+        grid=cfg.grid(),
+    )
