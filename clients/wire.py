@@ -1,0 +1,165 @@
+"""What travels between clients and the service: the CBOR frame encoding, zenoh keys and configs.
+
+Frame encoding (zenoh ``{prefix}/{stream_id}/frame`` puts and ``.../infer`` query payloads;
+docs/SERVICE.md) -- one CBOR (RFC 8949) map::
+
+    {
+      "format": "uniad-frame",          # text, fixed
+      "version": 1,                     # int
+      "timestamp": 1533151603547590,    # int, microseconds
+      "command": "straight",            # "left" | "right" | "straight"
+      "ego_pose": {"translation": [x, y, z], "rotation": [w, x, y, z]},
+      "images": {"CAM_FRONT": h'ffd8...', ...},   # six byte strings, JPEG or PNG as encoded
+      # optional, as in the HTTP meta part:
+      "reset": false, "scene": "scene-0001", "cameras": {...calibration...},
+      "include_map": false, "include_occupancy": true
+    }
+
+Everything except ``format``, ``version`` and ``images`` is exactly the HTTP ``meta`` JSON, so
+both transports validate the same ``FrameMeta``. Results, calibrations, statuses and error
+objects travel as UTF-8 JSON. Error objects are ``{"error": {"code", "message"}}`` plus, over
+zenoh, ``status`` (the HTTP status of the same error), ``stream_id``, ``source`` (the verb that
+failed) and ``timestamp`` (of the frame, if known) so that a subscriber can match them to what
+it sent.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from typing import Any
+
+import cbor2
+import cv2
+import numpy as np
+
+FRAME_FORMAT = "uniad-frame"
+FRAME_VERSION = 1
+
+#: Verbs under ``{prefix}/{stream_id}/``: calibration (put / get-with-payload / delete),
+#: frame (put), result (published by the service), infer, state, status (queryables).
+VERBS = ("calibration", "frame", "result", "infer", "state", "status")
+
+
+class ClientError(Exception):
+    """The service answered with an error object (or not at all).
+
+    ``status`` is the HTTP status (over zenoh: the status the same error has over HTTP, or None),
+    ``code`` and ``message`` those of ``{"error": {"code", "message"}}``.
+    """
+
+    def __init__(
+        self, code: str, message: str, status: int | None = None, retry_after: float | None = None
+    ):
+        super().__init__(f"{code}: {message}" + (f" (HTTP {status})" if status else ""))
+        self.code = code
+        self.message = message
+        self.status = status
+        self.retry_after = retry_after
+
+
+def encode_image(image: bytes | np.ndarray, quality: int = 90) -> bytes:
+    """JPEG/PNG bytes pass through unchanged; an (H, W, 3) uint8 RGB array is JPEG-encoded."""
+    if isinstance(image, bytes | bytearray | memoryview):
+        return bytes(image)
+    arr = np.asarray(image)
+    if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
+        raise ValueError(
+            f"an image array must be (H, W, 3) uint8 RGB, got {arr.shape} {arr.dtype}; "
+            "or pass the JPEG/PNG bytes"
+        )
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(arr, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
+    if not ok:
+        raise ValueError(f"could not JPEG-encode an image of shape {arr.shape}")
+    return buf.tobytes()
+
+
+def encode_images(images: Mapping[str, bytes | np.ndarray]) -> dict[str, bytes]:
+    """camera -> JPEG/PNG bytes (arrays are encoded with :func:`encode_image`)."""
+    return {str(cam): encode_image(img) for cam, img in images.items()}
+
+
+def encode_frame(images: Mapping[str, bytes | np.ndarray], meta: Mapping[str, Any]) -> bytes:
+    """Six camera images and the meta fields -> the CBOR frame (see the module docstring)."""
+    body = {k: v for k, v in meta.items() if k not in ("format", "version", "images")}
+    body = json.loads(json.dumps(body))  # plain JSON types (numpy scalars and arrays refused)
+    return cbor2.dumps(
+        {"format": FRAME_FORMAT, "version": FRAME_VERSION, **body, "images": encode_images(images)}
+    )
+
+
+def decode_frame(payload: bytes) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """CBOR frame -> (camera -> encoded image bytes, meta dict); ``ValueError`` says what is wrong."""
+    try:
+        obj = cbor2.loads(payload)
+    except Exception as e:
+        raise ValueError(
+            f"frame payload is not CBOR ({type(e).__name__}: {e}); encode it with clients.wire.encode_frame"
+        ) from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"frame payload must be a CBOR map, got {type(obj).__name__}")
+    if obj.get("format") != FRAME_FORMAT or obj.get("version") != FRAME_VERSION:
+        raise ValueError(
+            f"frame payload has format {obj.get('format')!r} version {obj.get('version')!r}; "
+            f"expected {FRAME_FORMAT!r} version {FRAME_VERSION}"
+        )
+    images = obj.get("images")
+    if not isinstance(images, dict) or not all(
+        isinstance(k, str) and isinstance(v, bytes) for k, v in images.items()
+    ):
+        raise ValueError(
+            "frame payload needs 'images': a map of camera name -> JPEG/PNG byte string"
+        )
+    meta = {k: v for k, v in obj.items() if k not in ("format", "version", "images")}
+    return dict(images), meta
+
+
+def error_object(
+    code: str,
+    message: str,
+    stream_id: str | None = None,
+    source: str | None = None,
+    timestamp: int | None = None,
+    status: int | None = None,
+) -> dict[str, Any]:
+    """The zenoh error object: ``{"error": {"code", "message"}}`` with where it came from and
+    ``status``, the HTTP status the same error has."""
+    out: dict[str, Any] = {"error": {"code": code, "message": message}}
+    if status is not None:
+        out["status"] = status
+    if stream_id is not None:
+        out["stream_id"] = stream_id
+    if source is not None:
+        out["source"] = source
+    if timestamp is not None:
+        out["timestamp"] = timestamp
+    return out
+
+
+def dumps_json(obj: Any) -> bytes:
+    return json.dumps(obj, separators=(",", ":")).encode("utf-8")
+
+
+def key(prefix: str, stream_id: str, verb: str) -> str:
+    """``{prefix}/{stream_id}/{verb}``."""
+    if verb not in VERBS:
+        raise ValueError(f"unknown verb {verb!r}; expected one of {', '.join(VERBS)}")
+    return f"{prefix}/{stream_id}/{verb}"
+
+
+def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None) -> Any:
+    """A zenoh peer config that stays on the given endpoints: multicast and gossip scouting off.
+
+    Network rule of this project: nothing leaves loopback unless the endpoints say so.
+    """
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    return conf

@@ -1,0 +1,559 @@
+"""The engine: every stream's state and queue, shared by the HTTP app and the zenoh server.
+
+Ordering and concurrency
+    Every operation on a stream (register, frame, snapshot, restore, delete) is a *job* in that
+    stream's FIFO queue; one job of a stream runs at a time, in arrival order. A stream with work
+    is scheduled on a thread pool of ``max_concurrent_streams`` workers, one job per turn, so
+    different streams run concurrently (onnxruntime and cv2 release the GIL) and a busy stream
+    cannot starve the others.
+Back-pressure
+    A stream holds at most ``max_queue_per_stream`` jobs and all streams together at most
+    ``max_queue_total``; beyond that ``submit`` raises 503 ``overloaded`` (with Retry-After)
+    instead of growing memory. Every accepted job ends in a result or a ``ServiceError`` on its
+    future, also at shutdown.
+State safety
+    A job works on the stream's current ``StreamState`` and only replaces it when the runtime
+    returns a new one, so a rejected frame leaves the state exactly as it was.
+Expiry
+    A reaper thread removes streams idle for longer than ``stream_idle_s``.
+
+Nothing here blocks a caller: ``submit_*`` return ``concurrent.futures.Future`` objects, which
+the HTTP routes await and the zenoh callbacks chain replies onto.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.errors import FRAME_ERROR_STATUS, ServiceError, overloaded, unknown_stream
+from service.metrics import Metrics
+from service.schemas import FrameMeta, StreamCreate
+from service.settings import Settings
+from uniad.conventions import CAMERAS
+
+log = logging.getLogger("uniad.service")
+
+#: Magic bytes of the image encodings the service accepts.
+_JPEG_MAGIC = b"\xff\xd8\xff"
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def image_media_type(data: bytes) -> str | None:
+    """``image/jpeg`` / ``image/png`` from the first bytes, or None for anything else."""
+    if data.startswith(_JPEG_MAGIC):
+        return "image/jpeg"
+    if data.startswith(_PNG_MAGIC):
+        return "image/png"
+    return None
+
+
+def decode_image_bytes(camera: str, data: bytes, max_pixels: int) -> np.ndarray:
+    """JPEG or PNG bytes -> (H, W, 3) uint8 RGB; raises 400 ``bad_image`` naming the camera.
+
+    The decoding itself is the runtime's ``decode_image`` (cv2), so a frame decoded here and a
+    frame decoded by a direct runtime user are the same pixels.
+    """
+    from service.runtime import decode_image
+
+    if not data:
+        raise ServiceError(400, "bad_image", f"image part {camera!r} is empty; send a JPEG or PNG")
+    if image_media_type(data) is None:
+        raise ServiceError(
+            400,
+            "bad_image",
+            f"image part {camera!r} is neither JPEG nor PNG (first bytes {data[:8]!r}); "
+            "send the camera image encoded as JPEG or PNG",
+        )
+    try:
+        rgb = decode_image(data)
+    except Exception as e:
+        raise ServiceError(
+            400,
+            "bad_image",
+            f"image part {camera!r} could not be decoded ({len(data)} bytes): "
+            f"{getattr(e, 'message', e)}; the JPEG/PNG is truncated or corrupt",
+        ) from None
+    if rgb.shape[0] * rgb.shape[1] > max_pixels:
+        raise ServiceError(
+            400,
+            "bad_image",
+            f"image part {camera!r} is {rgb.shape[1]}x{rgb.shape[0]}, more than the "
+            f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS)",
+        )
+    return rgb
+
+
+def check_cameras(images: dict[str, Any]) -> None:
+    """400 ``missing_image`` / ``unknown_part`` unless ``images`` names exactly the six cameras."""
+    missing = [c for c in CAMERAS if c not in images]
+    extra = [c for c in images if c not in CAMERAS]
+    if missing:
+        raise ServiceError(
+            400,
+            "missing_image",
+            f"frame lacks the image(s) {', '.join(missing)}; send one image per camera "
+            f"({', '.join(CAMERAS)})",
+        )
+    if extra:
+        raise ServiceError(
+            400,
+            "unknown_part",
+            f"frame has unknown part(s) {', '.join(sorted(extra))}; the parts are the six "
+            f"cameras ({', '.join(CAMERAS)}) and 'meta'",
+        )
+
+
+def _resolve(fut: Future, value: Any = None, error: BaseException | None = None) -> None:
+    if fut.done():  # cancelled by a caller that stopped waiting
+        return
+    if error is not None:
+        fut.set_exception(error)
+    else:
+        fut.set_result(value)
+
+
+@dataclass
+class _Job:
+    run: Callable[[_Stream], Any]
+    future: Future
+    is_frame: bool
+    enqueued: float = field(default_factory=time.perf_counter)
+
+
+@dataclass
+class _Stream:
+    stream_id: str
+    state: Any = None  # runtime StreamState; None until the registering job ran
+    calibration: dict[str, Any] | None = None
+    frames_processed: int = 0
+    last_timestamp: int | None = None
+    live_tracks: int = 0
+    last_result: dict[str, Any] | None = None
+    last_images: dict[str, bytes] = field(default_factory=dict)
+    last_used: float = field(default_factory=time.monotonic)
+    pending: deque[_Job] = field(default_factory=deque)
+    running: bool = False
+    version: int = 0  # bumped on every change, so viewers can cache renderings
+    deleted: bool = False
+
+
+class Engine:
+    """Owns the runtime, the streams and the worker pool; thread-safe.
+
+    ``runtime`` may be given (tests share one); otherwise ``start()`` loads
+    ``Runtime(settings.models_dir, settings.threads)`` in a background thread and ``ready``
+    turns true once it is loaded.
+    """
+
+    def __init__(
+        self, settings: Settings, runtime: Any | None = None, metrics: Metrics | None = None
+    ):
+        self.settings = settings
+        self.metrics = metrics or Metrics()
+        self._runtime = runtime
+        self._load_error: str | None = None
+        self._lock = threading.Lock()
+        self._streams: dict[str, _Stream] = {}
+        self._queued = 0
+        self._pool = ThreadPoolExecutor(
+            max_workers=settings.max_concurrent_streams, thread_name_prefix="uniad-stream"
+        )
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._closed = False
+        self.metrics.bind_gauges(lambda: float(len(self._streams)), lambda: float(self._queued))
+
+    # --- life cycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Load the runtime (in the background unless given) and start the idle-stream reaper."""
+        if self._runtime is None:
+            t = threading.Thread(target=self._load, name="uniad-load", daemon=True)
+            t.start()
+            self._threads.append(t)
+        reaper = threading.Thread(target=self._reap_loop, name="uniad-reaper", daemon=True)
+        reaper.start()
+        self._threads.append(reaper)
+
+    def _load(self) -> None:
+        try:
+            from service.runtime import Runtime
+
+            self._runtime = Runtime(
+                models_dir=self.settings.models_dir, threads=self.settings.threads
+            )
+            log.info("models loaded from %s", self.settings.models_dir or "the bundled model")
+        except Exception as e:  # surfaced by /readyz and every request
+            self._load_error = f"{type(e).__name__}: {e}"
+            log.error("could not load the models: %s", self._load_error)
+
+    def wait_ready(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.ready or self._load_error:
+                return self.ready
+            time.sleep(0.05)
+        return self.ready
+
+    @property
+    def ready(self) -> bool:
+        return self._runtime is not None and not self._closed
+
+    @property
+    def load_error(self) -> str | None:
+        return self._load_error
+
+    @property
+    def runtime(self) -> Any:
+        if self._runtime is None:
+            if self._load_error:
+                raise ServiceError(
+                    503, "not_ready", f"the models failed to load: {self._load_error}"
+                )
+            raise ServiceError(
+                503,
+                "not_ready",
+                "the models are still loading; retry shortly (see /readyz)",
+                headers={"Retry-After": str(self.settings.retry_after_s)},
+            )
+        return self._runtime
+
+    def close(self) -> None:
+        """Fail queued jobs with 503, wait for running ones, stop the threads."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            for s in self._streams.values():
+                while s.pending:
+                    job = s.pending.popleft()
+                    self._queued -= 1
+                    _resolve(
+                        job.future,
+                        error=ServiceError(503, "shutting_down", "the service is shutting down"),
+                    )
+        self._stop.set()
+        self._pool.shutdown(wait=True)
+        for t in self._threads:
+            t.join(timeout=5)
+
+    # --- queueing -----------------------------------------------------------------------------
+    def _submit(
+        self, stream_id: str, run: Callable[[_Stream], Any], *, is_frame: bool, create: bool = False
+    ) -> Future:
+        fut: Future = Future()
+        s = self.settings
+        with self._lock:
+            if self._closed:
+                raise ServiceError(503, "shutting_down", "the service is shutting down")
+            stream = self._streams.get(stream_id)
+            if stream is None:
+                if not create:
+                    raise unknown_stream(stream_id)
+                if len(self._streams) >= s.max_streams:
+                    raise overloaded(
+                        f"{len(self._streams)} streams are registered, the limit "
+                        f"(UNIAD_MAX_STREAMS={s.max_streams}); delete unused streams",
+                        s.retry_after_s,
+                    )
+                stream = _Stream(stream_id)
+                self._streams[stream_id] = stream
+            if len(stream.pending) + int(stream.running) >= s.max_queue_per_stream:
+                raise overloaded(
+                    f"stream {stream_id!r} has {len(stream.pending) + int(stream.running)} frames "
+                    f"queued, the per-stream limit (UNIAD_MAX_QUEUE_PER_STREAM="
+                    f"{s.max_queue_per_stream}); wait for results before sending more",
+                    s.retry_after_s,
+                )
+            if self._queued >= s.max_queue_total:
+                raise overloaded(
+                    f"{self._queued} jobs are queued over all streams, the limit "
+                    f"(UNIAD_MAX_QUEUE_TOTAL={s.max_queue_total})",
+                    s.retry_after_s,
+                )
+            stream.pending.append(_Job(run, fut, is_frame))
+            stream.last_used = time.monotonic()
+            self._queued += 1
+            if not stream.running:
+                stream.running = True
+                self._pool.submit(self._turn, stream)
+        return fut
+
+    def _turn(self, stream: _Stream) -> None:
+        """Run one job of ``stream``, then reschedule it behind the other streams if it has more."""
+        with self._lock:
+            if not stream.pending:
+                stream.running = False
+                return
+            job = stream.pending.popleft()
+        try:
+            if stream.deleted:
+                raise unknown_stream(stream.stream_id)
+            value = job.run(stream)
+        except ServiceError as e:
+            _resolve(job.future, error=e)
+        except Exception as e:  # never leave a future without an answer
+            log.exception("job of stream %s failed", stream.stream_id)
+            _resolve(
+                job.future, error=ServiceError(500, "internal_error", f"{type(e).__name__}: {e}")
+            )
+        else:
+            _resolve(job.future, value=value)
+        with self._lock:
+            self._queued -= 1
+            stream.last_used = time.monotonic()
+            if stream.pending and not self._closed:
+                self._pool.submit(self._turn, stream)
+            else:
+                stream.running = False
+                for job in list(stream.pending):  # closed meanwhile
+                    _resolve(
+                        job.future,
+                        error=ServiceError(503, "shutting_down", "the service is shutting down"),
+                    )
+                    self._queued -= 1
+                stream.pending.clear()
+
+    # --- operations ---------------------------------------------------------------------------
+    def submit_register(self, stream_id: str, body: StreamCreate) -> Future:
+        """Register or replace a stream's calibration (fresh temporal state). -> status dict."""
+        rt = self.runtime
+        with self._lock:
+            created = stream_id not in self._streams
+
+        def run(stream: _Stream) -> dict[str, Any]:
+            calibration = body.to_calibration()
+            try:
+                state = rt.new_state(calibration)
+            except Exception as e:
+                self._drop_if_empty(stream)
+                raise self._frame_error(e, default_code="invalid_calibration") from None
+            stream.state = state
+            stream.calibration = calibration
+            stream.frames_processed = 0
+            stream.last_timestamp = None
+            stream.live_tracks = 0
+            stream.last_result = None
+            stream.last_images = {}
+            stream.version += 1
+            return self._status(stream, created=created)
+
+        return self._submit(stream_id, run, is_frame=False, create=True)
+
+    def submit_frame(
+        self,
+        stream_id: str,
+        images: dict[str, bytes],
+        meta: FrameMeta,
+        transport: str = "http",
+    ) -> Future:
+        """Queue one frame (encoded images as received). -> result dict (with ``stream_id``)."""
+        rt = self.runtime
+        check_cameras(images)
+        from service.runtime import Frame
+
+        def run(stream: _Stream) -> dict[str, Any]:
+            if stream.state is None:
+                raise unknown_stream(stream_id)
+            queue_ms = (time.perf_counter() - t_enq) * 1000.0
+            t0 = time.perf_counter()
+            decoded = {
+                c: decode_image_bytes(c, images[c], self.settings.max_image_pixels) for c in CAMERAS
+            }
+            decode_ms = (time.perf_counter() - t0) * 1000.0
+            calibration = (
+                {n: meta.cameras[n].model_dump() for n in CAMERAS} if meta.cameras else None
+            )
+            frame = Frame(
+                images=decoded,
+                timestamp_us=meta.timestamp,
+                command=meta.command,
+                ego_translation=np.asarray(meta.ego_pose.translation, dtype=np.float64),
+                ego_rotation=np.asarray(meta.ego_pose.rotation, dtype=np.float64),
+                scene=meta.scene,
+                reset=meta.reset,
+                calibration=calibration,
+            )
+            try:
+                new_state, result = rt.step(
+                    stream.state,
+                    frame,
+                    include_map=meta.include_map,
+                    include_occupancy=meta.include_occupancy,
+                )
+            except Exception as e:
+                raise self._frame_error(e) from None
+            timing = dict(result.get("timing_ms") or {})
+            timing["decode"] = decode_ms
+            timing["total"] = float(timing.get("total", 0.0)) + decode_ms
+            timing["queue"] = queue_ms
+            out = {"stream_id": stream_id, **result, "timing_ms": timing}
+            stream.state = new_state
+            if calibration is not None:
+                stream.calibration = calibration
+            summary = new_state.summary()
+            stream.frames_processed = int(summary["frames_processed"])
+            stream.last_timestamp = summary["last_timestamp"]
+            stream.live_tracks = int(summary["live_tracks"])
+            stream.last_result = out
+            stream.last_images = dict(images)
+            stream.version += 1
+            self.metrics.observe_stages(timing)
+            self.metrics.frames.labels(transport=transport).inc()
+            return out
+
+        t_enq = time.perf_counter()
+        return self._submit(stream_id, run, is_frame=True)
+
+    def submit_get_state(self, stream_id: str) -> Future:
+        """-> the stream's state snapshot (bytes), after the frames queued before it."""
+
+        def run(stream: _Stream) -> bytes:
+            if stream.state is None:
+                raise unknown_stream(stream_id)
+            return bytes(stream.state.to_bytes())
+
+        return self._submit(stream_id, run, is_frame=False)
+
+    def submit_put_state(self, stream_id: str, blob: bytes) -> Future:
+        """Restore (or create) a stream from a snapshot. -> status dict."""
+        rt = self.runtime
+
+        with self._lock:
+            created = stream_id not in self._streams
+
+        def run(stream: _Stream) -> dict[str, Any]:
+            try:
+                state = rt.load_state(blob)
+            except Exception as e:
+                self._drop_if_empty(stream)
+                raise ServiceError(
+                    400,
+                    "bad_state",
+                    f"the body is not a state snapshot of this service ({type(e).__name__}: {e}); "
+                    f"send the bytes of GET /v1/streams/{{id}}/state unchanged",
+                ) from None
+            stream.state = state
+            stream.calibration = state.calibration
+            summary = state.summary()
+            stream.frames_processed = int(summary["frames_processed"])
+            stream.last_timestamp = summary["last_timestamp"]
+            stream.live_tracks = int(summary["live_tracks"])
+            stream.last_result = None
+            stream.last_images = {}
+            stream.version += 1
+            return {"stream_id": stream_id, "restored_bytes": len(blob), "created": created}
+
+        return self._submit(stream_id, run, is_frame=False, create=True)
+
+    def submit_delete(self, stream_id: str) -> Future:
+        """End a stream after its queued jobs and free its state. -> status dict."""
+
+        def run(stream: _Stream) -> dict[str, Any]:
+            status = self._status(stream, created=False)
+            self._remove(stream)
+            return status
+
+        return self._submit(stream_id, run, is_frame=False)
+
+    # --- reads (no queueing) -------------------------------------------------------------------
+    def status(self, stream_id: str) -> dict[str, Any]:
+        with self._lock:
+            stream = self._streams.get(stream_id)
+            if stream is None or (stream.state is None and not stream.pending):
+                raise unknown_stream(stream_id)
+            stream.last_used = time.monotonic()
+            return self._status(stream, created=False)
+
+    def list_streams(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return [
+                self._status(s, created=False)
+                for s in sorted(self._streams.values(), key=lambda s: s.stream_id)
+                if s.state is not None
+            ]
+
+    def latest(self, stream_id: str) -> tuple[int, dict[str, Any] | None, dict[str, bytes]]:
+        """(version, last result, last encoded images) of a stream, for the viewer."""
+        with self._lock:
+            stream = self._streams.get(stream_id)
+            if stream is None or stream.state is None:
+                raise unknown_stream(stream_id)
+            return stream.version, stream.last_result, dict(stream.last_images)
+
+    @property
+    def queue_depth(self) -> int:
+        return self._queued
+
+    @property
+    def live_streams(self) -> int:
+        return len(self._streams)
+
+    # --- helpers ------------------------------------------------------------------------------
+    def _status(self, stream: _Stream, created: bool) -> dict[str, Any]:
+        return {
+            "stream_id": stream.stream_id,
+            "created": created,
+            "frames_processed": stream.frames_processed,
+            "last_timestamp": stream.last_timestamp,
+            "live_tracks": stream.live_tracks,
+            "queue_depth": len(stream.pending),
+            "idle_s": round(time.monotonic() - stream.last_used, 3),
+            "cameras": list(stream.calibration or {}),
+        }
+
+    def _remove(self, stream: _Stream) -> None:
+        with self._lock:
+            stream.deleted = True
+            if self._streams.get(stream.stream_id) is stream:
+                del self._streams[stream.stream_id]
+
+    def _drop_if_empty(self, stream: _Stream) -> None:
+        """A failed registration of a new stream leaves no stream behind."""
+        if stream.state is None:
+            self._remove(stream)
+
+    @staticmethod
+    def _frame_error(e: Exception, default_code: str = "bad_frame") -> ServiceError:
+        code = getattr(e, "code", None)
+        message = getattr(e, "message", None) or str(e)
+        if code is None:
+            if not isinstance(e, ValueError | TypeError | KeyError):
+                raise e
+            code = default_code
+        status = FRAME_ERROR_STATUS.get(
+            str(code), 422 if default_code == "invalid_calibration" else 400
+        )
+        return ServiceError(status, str(code), str(message))
+
+    def _reap_loop(self) -> None:
+        idle = self.settings.stream_idle_s
+        period = max(0.05, min(idle / 4.0, 5.0))
+        while not self._stop.wait(period):
+            self.reap()
+
+    def reap(self) -> list[str]:
+        """Remove streams idle for longer than ``stream_idle_s``; returns their ids."""
+        now = time.monotonic()
+        gone = []
+        with self._lock:
+            for sid, s in list(self._streams.items()):
+                if (
+                    not s.pending
+                    and not s.running
+                    and now - s.last_used > self.settings.stream_idle_s
+                ):
+                    s.deleted = True
+                    del self._streams[sid]
+                    gone.append(sid)
+        for sid in gone:
+            log.info("stream %s expired after %.0f s idle", sid, self.settings.stream_idle_s)
+        return gone

@@ -1,0 +1,154 @@
+"""``POST /v1/streams/{id}/frames``: one multipart frame (six images + ``meta``) -> result.
+
+The body is parsed here rather than by FastAPI so that a missing or extra camera, a non-image
+part or a malformed ``meta`` gets the documented 400 (and a ``meta`` that is JSON but breaks
+the schema a 422), never a generic error. ``meta`` may be a plain form field or a file part.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+
+from service.deps import ApiKey, EngineDep, SettingsDep, StreamId, await_job
+from service.errors import ServiceError
+from service.schemas import ErrorPublic, FrameMeta, ResultPublic
+from uniad.conventions import CAMERAS
+
+router = APIRouter(prefix="/v1/streams", tags=["frames"], dependencies=ApiKey)
+
+_BINARY = {"type": "string", "format": "binary"}
+_REQUEST_BODY = {
+    "required": True,
+    "content": {
+        "multipart/form-data": {
+            "schema": {
+                "type": "object",
+                "required": [*CAMERAS, "meta"],
+                "properties": {
+                    **{c: {**_BINARY, "description": f"{c} image, JPEG or PNG"} for c in CAMERAS},
+                    "meta": {
+                        "type": "string",
+                        "description": "JSON FrameMeta: timestamp (us), command, ego_pose, "
+                        "optional reset, scene, cameras, include_map, include_occupancy",
+                        "contentMediaType": "application/json",
+                    },
+                },
+            },
+            "encoding": {c: {"contentType": "image/jpeg, image/png"} for c in CAMERAS},
+        }
+    },
+}
+
+
+def validation_message(e: ValidationError, what: str) -> str:
+    parts = []
+    for err in e.errors()[:5]:
+        loc = ".".join(str(x) for x in err.get("loc", ())) or what
+        parts.append(
+            f"{what}.{loc}: {err.get('msg')}" if loc != what else f"{what}: {err.get('msg')}"
+        )
+    return "; ".join(parts)
+
+
+def parse_meta(raw: bytes | str) -> FrameMeta:
+    """JSON ``meta`` -> FrameMeta: 400 ``bad_meta`` if not a JSON object, 422 if off-schema."""
+    try:
+        obj = json.loads(raw)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ServiceError(
+            400,
+            "bad_meta",
+            f"part 'meta' is not valid JSON ({e}); send a JSON object with "
+            "timestamp, command and ego_pose",
+        ) from None
+    if not isinstance(obj, dict):
+        raise ServiceError(
+            400, "bad_meta", f"part 'meta' must be a JSON object, got {type(obj).__name__}"
+        )
+    try:
+        return FrameMeta.model_validate(obj)
+    except ValidationError as e:
+        raise ServiceError(422, "invalid_meta", validation_message(e, "meta")) from None
+
+
+async def read_frame(request: Request) -> tuple[dict[str, bytes], FrameMeta]:
+    """The multipart body -> (camera -> encoded image bytes, meta)."""
+    ctype = request.headers.get("content-type", "")
+    if not ctype.lower().startswith("multipart/form-data"):
+        raise ServiceError(
+            400,
+            "bad_request",
+            f"content type {ctype or 'none'!r}: send multipart/form-data with "
+            f"one image part per camera ({', '.join(CAMERAS)}) and a 'meta' part",
+        )
+    try:
+        form = await request.form(max_files=len(CAMERAS) + 2, max_fields=len(CAMERAS) + 2)
+    except ServiceError:
+        raise
+    except Exception as e:
+        if getattr(e, "status_code", None) == 413:
+            raise
+        raise ServiceError(400, "bad_request", f"malformed multipart body: {e}") from None
+    images: dict[str, bytes] = {}
+    meta_raw: bytes | str | None = None
+    unknown: list[str] = []
+    for name, value in form.multi_items():
+        if name == "meta":
+            meta_raw = await value.read() if isinstance(value, UploadFile) else value
+        elif name in CAMERAS:
+            if name in images:
+                raise ServiceError(400, "bad_image", f"camera {name} is sent more than once")
+            if not isinstance(value, UploadFile):
+                raise ServiceError(
+                    400,
+                    "bad_image",
+                    f"part {name!r} must be a file part with the encoded image "
+                    f"(curl: -F {name}=@front.jpg), not a text field",
+                )
+            images[name] = await value.read()
+        else:
+            unknown.append(name)
+    await form.close()
+    if unknown:
+        raise ServiceError(
+            400,
+            "unknown_part",
+            f"unknown part(s) {', '.join(sorted(unknown))}; the parts are "
+            f"the six cameras ({', '.join(CAMERAS)}) and 'meta'",
+        )
+    if meta_raw is None:
+        raise ServiceError(
+            400,
+            "missing_meta",
+            "part 'meta' is missing; send JSON with timestamp (us), command and ego_pose",
+        )
+    meta = parse_meta(meta_raw)
+    return images, meta
+
+
+@router.post(
+    "/{stream_id}/frames",
+    response_model=ResultPublic,
+    openapi_extra={"requestBody": _REQUEST_BODY},
+    responses={
+        400: {"model": ErrorPublic, "description": "bad or missing image or meta"},
+        404: {"model": ErrorPublic, "description": "unknown stream"},
+        409: {"model": ErrorPublic, "description": "timestamp not after the last one"},
+        413: {"model": ErrorPublic, "description": "payload too large"},
+        422: {"model": ErrorPublic, "description": "meta violates the schema"},
+        503: {"model": ErrorPublic, "description": "overloaded (Retry-After)"},
+    },
+)
+async def post_frame(
+    stream_id: StreamId, request: Request, engine: EngineDep, settings: SettingsDep
+) -> Any:
+    """Run one frame of a registered stream; frames of a stream are processed in arrival order."""
+    images, meta = await read_frame(request)
+    result = await await_job(engine.submit_frame(stream_id, images, meta, "http"), settings)
+    return JSONResponse(result)

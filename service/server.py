@@ -1,0 +1,128 @@
+"""One process, one engine: the uvicorn HTTP server and the zenoh session side by side.
+
+``Service(settings).run()`` is ``uniad serve`` (blocks until SIGINT/SIGTERM);
+``Service(settings, runtime=rt).start()`` runs it in background threads and returns once both
+transports accept connections (tests use this with port 0), ``stop()`` ends everything.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from typing import Any
+
+import uvicorn
+
+from service.app import create_app
+from service.engine import Engine
+from service.settings import Settings
+from service.zenoh_server import ZenohServer
+
+log = logging.getLogger("uniad.service")
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """A listening TCP socket (port 0 = any free port), so the port is known before serving."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise RuntimeError(
+            f"cannot listen on {host}:{port} ({e.strerror}); is another server running there? "
+            "choose another --port"
+        ) from None
+    sock.listen(128)
+    sock.set_inheritable(True)
+    return sock
+
+
+class Service:
+    """The engine, the FastAPI app on uvicorn and the zenoh server, sharing one ``Engine``."""
+
+    def __init__(self, settings: Settings, runtime: Any | None = None) -> None:
+        self.settings = settings
+        self.engine = Engine(settings, runtime=runtime)
+        self.app = create_app(settings, self.engine)
+        self.zenoh: ZenohServer | None = None
+        self._sock: socket.socket | None = None
+        self._server: uvicorn.Server | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def port(self) -> int:
+        if self._sock is None:
+            raise RuntimeError("the service is not started")
+        return int(self._sock.getsockname()[1])
+
+    @property
+    def url(self) -> str:
+        host = self.settings.host
+        return f"http://{'[' + host + ']' if ':' in host else host}:{self.port}"
+
+    def _open(self) -> uvicorn.Server:
+        self.engine.start()
+        if self.settings.zenoh_enabled:
+            self.zenoh = ZenohServer(self.engine, self.settings).start()
+        self._sock = bind_socket(self.settings.host, self.settings.port)
+        config = uvicorn.Config(
+            self.app,
+            log_level=self.settings.log_level,
+            access_log=self.settings.log_level in ("debug", "trace"),
+            timeout_graceful_shutdown=5,
+        )
+        self._server = uvicorn.Server(config)
+        return self._server
+
+    def run(self) -> None:
+        """Serve until interrupted (uvicorn handles SIGINT / SIGTERM), then close everything."""
+        server = self._open()
+        log.info(
+            "HTTP on %s, zenoh %s", self.url, self.settings.zenoh_listen if self.zenoh else "off"
+        )
+        try:
+            server.run(sockets=[self._sock])
+        finally:
+            self._close()
+
+    def start(self, timeout: float = 30.0) -> Service:
+        """Serve in a background thread; returns when HTTP accepts requests."""
+        server = self._open()
+        self._thread = threading.Thread(
+            target=server.run, kwargs={"sockets": [self._sock]}, name="uniad-http", daemon=True
+        )
+        self._thread.start()
+        deadline = time.monotonic() + timeout
+        while not server.started:
+            if not self._thread.is_alive() or time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError("the HTTP server did not start")
+            time.sleep(0.02)
+        return self
+
+    def stop(self) -> None:
+        """Stop HTTP, close zenoh, fail what is still queued, join the threads."""
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout=15)
+            self._thread = None
+        self._close()
+
+    def _close(self) -> None:
+        if self.zenoh is not None:
+            self.zenoh.close()
+            self.zenoh = None
+        self.engine.close()
+        if self._sock is not None:
+            self._sock.close()
+
+    def __enter__(self) -> Service:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

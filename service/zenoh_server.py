@@ -1,0 +1,325 @@
+"""The zenoh side of the service: keys under ``{prefix}/{stream_id}/`` served by the shared engine.
+
+=======================  ========================  ==============================================
+key                      zenoh operation           answer
+=======================  ========================  ==============================================
+``.../calibration``      put (calibration JSON)    error object on ``.../result`` if it fails
+``.../calibration``      get with JSON payload     reply: stream status JSON (or error object)
+``.../calibration``      delete                    ends the stream
+``.../frame``            put (CBOR frame)          result JSON (or error object) on ``.../result``
+``.../infer``            get with CBOR payload     reply: result JSON; ``reply_err``: error object
+``.../state``            get (no payload)          reply: state snapshot bytes
+``.../state``            get with snapshot bytes   reply: restore status JSON
+``.../status``           get                       reply: stream status JSON
+=======================  ========================  ==============================================
+
+The session is a peer with multicast and gossip scouting off, listening on the configured
+endpoints (default ``tcp/127.0.0.1:7447``) and optionally connecting to others. Callbacks never
+block: they validate, hand the work to the engine (``submit_*`` returns a future) and the reply
+or publication happens in the engine's worker thread when the future completes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from typing import Any
+
+import zenoh
+from pydantic import ValidationError
+
+from clients.wire import decode_frame, dumps_json, error_object, key, zenoh_config
+from service.engine import Engine
+from service.errors import ServiceError
+from service.schemas import STREAM_ID_PATTERN, FrameMeta, StreamCreate
+from service.settings import Settings
+
+log = logging.getLogger("uniad.zenoh")
+_STREAM_RE = re.compile(STREAM_ID_PATTERN)
+_JSON = zenoh.Encoding.APPLICATION_JSON
+_OCTET = zenoh.Encoding.APPLICATION_OCTET_STREAM
+
+
+def _validation_message(e: ValidationError, what: str) -> str:
+    return "; ".join(
+        f"{what}.{'.'.join(str(x) for x in err.get('loc', ()))}: {err.get('msg')}"
+        for err in e.errors()[:5]
+    )
+
+
+class ZenohServer:
+    """Declares the service's subscribers and queryables on one zenoh session."""
+
+    def __init__(self, engine: Engine, settings: Settings) -> None:
+        self.engine = engine
+        self.settings = settings
+        self.prefix = settings.zenoh_prefix
+        self.session: Any = None
+        self._entities: list[Any] = []
+
+    # --- life cycle ---------------------------------------------------------------------------
+    def start(self) -> ZenohServer:
+        conf = zenoh_config(listen=self.settings.zenoh_listen, connect=self.settings.zenoh_connect)
+        try:
+            self.session = zenoh.open(conf)
+        except Exception as e:
+            raise RuntimeError(
+                f"could not open the zenoh session listening on {self.settings.zenoh_listen} "
+                f"({e}); is the port in use? choose another with --zenoh-listen or --no-zenoh"
+            ) from e
+        p = self.prefix
+        s = self.session
+        self._entities = [
+            s.declare_subscriber(f"{p}/*/calibration", self._on_calibration_sample),
+            s.declare_queryable(f"{p}/*/calibration", self._on_calibration_query),
+            s.declare_subscriber(f"{p}/*/frame", self._on_frame_sample),
+            s.declare_queryable(f"{p}/*/infer", self._on_infer_query),
+            s.declare_queryable(f"{p}/*/state", self._on_state_query),
+            s.declare_queryable(f"{p}/*/status", self._on_status_query),
+        ]
+        log.info("zenoh listening on %s, keys %s/*/...", self.settings.zenoh_listen, p)
+        return self
+
+    def close(self) -> None:
+        for ent in self._entities:
+            try:
+                ent.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._entities = []
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    # --- helpers ------------------------------------------------------------------------------
+    def _stream_id(self, key_expr: Any) -> str:
+        parts = str(key_expr)[len(self.prefix) + 1 :].split("/")
+        sid = parts[0] if parts else ""
+        if not _STREAM_RE.match(sid):
+            raise ServiceError(
+                422,
+                "validation_error",
+                f"stream id {sid!r} in key {key_expr} is invalid: use 1-128 letters, digits, '_', '-', '.'",
+            )
+        return sid
+
+    def _count(self, verb: str, status: int, code: str | None = None) -> None:
+        m = self.engine.metrics
+        m.requests.labels(transport="zenoh", route=verb, status=str(status)).inc()
+        if code is not None:
+            m.error("zenoh", code)
+
+    def _publish(self, stream_id: str, obj: dict[str, Any]) -> None:
+        if self.session is None:
+            return
+        try:
+            self.session.put(key(self.prefix, stream_id, "result"), dumps_json(obj), encoding=_JSON)
+        except Exception:  # session closed during shutdown
+            log.warning("could not publish on %s", key(self.prefix, stream_id, "result"))
+
+    def _error(
+        self, e: BaseException, stream_id: str | None, source: str, ts: int | None
+    ) -> dict[str, Any]:
+        if isinstance(e, ServiceError):
+            code, message, status = e.code, e.message, e.status
+        else:
+            log.exception("zenoh %s failed", source, exc_info=e)
+            code, message, status = "internal_error", f"{type(e).__name__}: {e}", 500
+        self._count(source, status, code)
+        return error_object(code, message, stream_id, source, ts, status)
+
+    def _on_done(
+        self, fut: Future, ok: Callable[[Any], None], err: Callable[[BaseException], None]
+    ) -> None:
+        def done(f: Future) -> None:
+            e = f.exception()
+            if e is not None:
+                err(e)
+            else:
+                ok(f.result())
+
+        fut.add_done_callback(done)
+
+    @staticmethod
+    def _payload(obj: Any) -> bytes:
+        return obj.payload.to_bytes() if obj.payload is not None else b""
+
+    def _parse_frame(self, payload: bytes) -> tuple[dict[str, bytes], FrameMeta]:
+        try:
+            images, meta = decode_frame(payload)
+        except ValueError as e:
+            raise ServiceError(400, "bad_frame", str(e)) from None
+        try:
+            return images, FrameMeta.model_validate(meta)
+        except ValidationError as e:
+            raise ServiceError(422, "invalid_meta", _validation_message(e, "meta")) from None
+
+    @staticmethod
+    def _parse_calibration(payload: bytes) -> StreamCreate:
+        try:
+            obj = json.loads(payload)
+        except (ValueError, UnicodeDecodeError) as e:
+            raise ServiceError(
+                400, "bad_calibration", f"calibration payload is not JSON ({e})"
+            ) from None
+        try:
+            return StreamCreate.model_validate(obj)
+        except ValidationError as e:
+            raise ServiceError(
+                422, "validation_error", _validation_message(e, "calibration")
+            ) from None
+
+    @staticmethod
+    def _reply_json(query: Any, obj: dict[str, Any]) -> None:
+        try:
+            query.reply(query.key_expr, dumps_json(obj), encoding=_JSON)
+        finally:
+            query.drop()
+
+    @staticmethod
+    def _reply_err(query: Any, obj: dict[str, Any]) -> None:
+        try:
+            query.reply_err(dumps_json(obj), encoding=_JSON)
+        finally:
+            query.drop()
+
+    # --- calibration --------------------------------------------------------------------------
+    def _on_calibration_sample(self, sample: Any) -> None:
+        sid: str | None = None
+        try:
+            sid = self._stream_id(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.DELETE:
+                fut = self.engine.submit_delete(sid)
+                self._on_done(
+                    fut,
+                    lambda _: self._count("calibration", 200),
+                    lambda e: self._publish(sid, self._error(e, sid, "calibration", None)),
+                )
+                return
+            body = self._parse_calibration(self._payload(sample))
+            fut = self.engine.submit_register(sid, body)
+            self._on_done(
+                fut,
+                lambda _: self._count("calibration", 200),
+                lambda e: self._publish(sid, self._error(e, sid, "calibration", None)),
+            )
+        except Exception as e:
+            if sid is not None:
+                self._publish(sid, self._error(e, sid, "calibration", None))
+            else:
+                self._error(e, None, "calibration", None)
+
+    def _on_calibration_query(self, query: Any) -> None:
+        sid: str | None = None
+        try:
+            sid = self._stream_id(query.key_expr)
+            body = self._parse_calibration(self._payload(query))
+            fut = self.engine.submit_register(sid, body)
+
+            def ok(status: dict[str, Any]) -> None:
+                self._count("calibration", 201 if status["created"] else 200)
+                self._reply_json(query, status)
+
+            self._on_done(
+                fut, ok, lambda e: self._reply_err(query, self._error(e, sid, "calibration", None))
+            )
+        except Exception as e:
+            self._reply_err(query, self._error(e, sid, "calibration", None))
+
+    # --- frames -------------------------------------------------------------------------------
+    def _on_frame_sample(self, sample: Any) -> None:
+        sid: str | None = None
+        ts: int | None = None
+        t0 = time.perf_counter()
+        try:
+            sid = self._stream_id(sample.key_expr)
+            images, meta = self._parse_frame(self._payload(sample))
+            ts = meta.timestamp
+            fut = self.engine.submit_frame(sid, images, meta, "zenoh")
+
+            def ok(result: dict[str, Any]) -> None:
+                self._count("frame", 200)
+                self.engine.metrics.request_seconds.labels(
+                    transport="zenoh", route="frame"
+                ).observe(time.perf_counter() - t0)
+                self._publish(sid, result)
+
+            self._on_done(fut, ok, lambda e: self._publish(sid, self._error(e, sid, "frame", ts)))
+        except Exception as e:
+            if sid is not None:
+                self._publish(sid, self._error(e, sid, "frame", ts))
+            else:
+                self._error(e, None, "frame", ts)
+
+    def _on_infer_query(self, query: Any) -> None:
+        sid: str | None = None
+        ts: int | None = None
+        t0 = time.perf_counter()
+        try:
+            sid = self._stream_id(query.key_expr)
+            images, meta = self._parse_frame(self._payload(query))
+            ts = meta.timestamp
+            fut = self.engine.submit_frame(sid, images, meta, "zenoh")
+
+            def ok(result: dict[str, Any]) -> None:
+                self._count("infer", 200)
+                self.engine.metrics.request_seconds.labels(
+                    transport="zenoh", route="infer"
+                ).observe(time.perf_counter() - t0)
+                self._reply_json(query, result)
+
+            self._on_done(
+                fut, ok, lambda e: self._reply_err(query, self._error(e, sid, "infer", ts))
+            )
+        except Exception as e:
+            self._reply_err(query, self._error(e, sid, "infer", ts))
+
+    # --- state and status ---------------------------------------------------------------------
+    def _on_state_query(self, query: Any) -> None:
+        sid: str | None = None
+        try:
+            sid = self._stream_id(query.key_expr)
+            blob = self._payload(query)
+            if blob:
+                fut = self.engine.submit_put_state(sid, blob)
+
+                def restored(out: dict[str, Any]) -> None:
+                    self._count("state", 201 if out["created"] else 200)
+                    self._reply_json(query, out)
+
+                self._on_done(
+                    fut,
+                    restored,
+                    lambda e: self._reply_err(query, self._error(e, sid, "state", None)),
+                )
+            else:
+                fut = self.engine.submit_get_state(sid)
+
+                def snapshot(data: bytes) -> None:
+                    self._count("state", 200)
+                    try:
+                        query.reply(query.key_expr, data, encoding=_OCTET)
+                    finally:
+                        query.drop()
+
+                self._on_done(
+                    fut,
+                    snapshot,
+                    lambda e: self._reply_err(query, self._error(e, sid, "state", None)),
+                )
+        except Exception as e:
+            self._reply_err(query, self._error(e, sid, "state", None))
+
+    def _on_status_query(self, query: Any) -> None:
+        sid: str | None = None
+        try:
+            sid = self._stream_id(query.key_expr)
+            status = self.engine.status(sid)
+            self._count("status", 200)
+            self._reply_json(query, status)
+        except Exception as e:
+            self._reply_err(query, self._error(e, sid, "status", None))
