@@ -16,9 +16,9 @@ dataroot (the synthetic world of ``world/`` or real nuScenes) itself, without th
   frame, holding the instance id (0 = free); steps past the scene's end are all 0 and flagged by
   ``occupancy_valid``;
 - ego future (6 steps) and the command (rule below);
-- map masks and thing instances from ``maps/vector/<location>.json`` (``uniad.map_raster``). When a
-  dataroot has no vector map for a scene's location (e.g. real nuScenes without a converted map),
-  the map targets are empty and ``Sample.has_map`` is False.
+- map masks and thing instances from ``maps/vector/<location>.json`` (``uniad.map_raster``), or
+  for real nuScenes from the map expansion ``maps/expansion/<location>.json``. When a dataroot
+  has neither for a scene's location, the map targets are empty and ``Sample.has_map`` is False.
 
 Command rule: the ego's position 3 s (6 keyframes) ahead in the current ego frame gives
 ``command_from_future(y)``. When the scene ends earlier, that position is extrapolated at
@@ -63,7 +63,13 @@ from uniad.conventions import (
 )
 from uniad.ego_motion import can_bus_vector, prev2curr
 from uniad.geometry import apply, box_footprint, ego2img, invert, quat_to_matrix, transform
-from uniad.map_raster import VectorMap, draw_polygon, load_vector_map, rasterize
+from uniad.map_raster import (
+    VectorMap,
+    draw_polygon,
+    load_nuscenes_expansion,
+    load_vector_map,
+    rasterize,
+)
 
 #: Tables this reader needs (``<dataroot>/<version>/<name>.json``).
 REQUIRED_TABLES: tuple[str, ...] = (
@@ -338,10 +344,20 @@ class NuScenesDataset:
         return str(self._get("log", sc["log_token"]).get("location", ""))
 
     def vector_map(self, location: str) -> VectorMap | None:
-        """The vector map of a location (cached), or None when the dataroot has none."""
+        """The vector map of a location (cached), or None when the dataroot has none.
+
+        ``maps/vector/<location>.json`` first, else the nuScenes map expansion
+        ``maps/expansion/<location>.json`` (converted by ``uniad.map_raster``).
+        """
         if location not in self._maps:
             path = self.dataroot / "maps" / "vector" / f"{location}.json"
-            self._maps[location] = load_vector_map(path) if path.is_file() else None
+            expansion = self.dataroot / "maps" / "expansion" / f"{location}.json"
+            if path.is_file():
+                self._maps[location] = load_vector_map(path)
+            elif expansion.is_file():
+                self._maps[location] = load_nuscenes_expansion(expansion, location)
+            else:
+                self._maps[location] = None
         return self._maps[location]
 
     @cached_property

@@ -141,6 +141,63 @@ def load_vector_map(path: str | Path) -> VectorMap:
     return parse_vector_map(d, where=str(path))
 
 
+def vector_map_from_nuscenes_expansion(d: dict[str, Any], location: str = "") -> VectorMap:
+    """Convert a nuScenes map-expansion JSON (``maps/expansion/<location>.json``) to a VectorMap.
+
+    Dividers: ``lane_divider`` and ``road_divider`` lines (MapTR's "divider"); road boundaries:
+    the exterior rings and holes of every ``drivable_area`` polygon, as closed polylines (the
+    contour of the drivable surface); crossings: ``ped_crossing`` polygons; drivable area: the
+    exterior rings of the ``drivable_area`` polygons (holes are not subtracted from the
+    drivable mask). Lane centrelines (arcline paths) are not converted (``lanes`` is empty).
+    """
+    try:
+        nodes = {n["token"]: (float(n["x"]), float(n["y"])) for n in d["node"]}
+        lines = {ln["token"]: ln["node_tokens"] for ln in d["line"]}
+        polys = {p["token"]: p for p in d["polygon"]}
+
+        def pts(tokens: list[str]) -> np.ndarray:
+            return np.asarray([nodes[t] for t in tokens], dtype=np.float64).reshape(-1, 2)
+
+        def ring(tokens: list[str]) -> np.ndarray:
+            a = pts(tokens)
+            return np.vstack([a, a[:1]]) if len(a) else a
+
+        dividers = [pts(lines[r["line_token"]]) for r in d.get("lane_divider", [])]
+        dividers += [pts(lines[r["line_token"]]) for r in d.get("road_divider", [])]
+        drivable, boundaries = [], []
+        for r in d.get("drivable_area", []):
+            for pt in r["polygon_tokens"]:
+                poly = polys[pt]
+                drivable.append(pts(poly["exterior_node_tokens"]))
+                boundaries.append(ring(poly["exterior_node_tokens"]))
+                boundaries += [ring(h["node_tokens"]) for h in poly.get("holes", [])]
+        crossings = [
+            pts(polys[r["polygon_token"]]["exterior_node_tokens"])
+            for r in d.get("ped_crossing", [])
+        ]
+    except (KeyError, TypeError) as e:
+        raise MapFormatError(
+            f"nuScenes map expansion {location or ''}: missing or malformed record field {e}"
+        ) from None
+    return VectorMap(
+        location=location,
+        lane_dividers=[a for a in dividers if len(a) >= 2],
+        road_boundaries=[a for a in boundaries if len(a) >= 2],
+        ped_crossings=[a for a in crossings if len(a) >= 3],
+        drivable_area=[a for a in drivable if len(a) >= 3],
+    )
+
+
+def load_nuscenes_expansion(path: str | Path, location: str = "") -> VectorMap:
+    """Read and convert a nuScenes map-expansion file (see ``vector_map_from_nuscenes_expansion``)."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise MapFormatError(f"nuScenes map expansion {path} could not be read: {e}") from None
+    return vector_map_from_nuscenes_expansion(d, location or path.stem)
+
+
 # --- geometry helpers ------------------------------------------------------------------------
 def _clip_segment(
     p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: np.ndarray

@@ -267,3 +267,34 @@ def test_ego_size_from_world_info(handmade_root, tmp_path):
     d = NuScenesDataset(root)
     s = d.load_annotations(d.scene_samples("scene-0001")[0])
     np.testing.assert_allclose(s.ego_size, [1.73, 4.08, 1.56], atol=1e-6)
+
+
+def test_nuscenes_map_expansion_is_used_when_there_is_no_vector_map(handmade_root, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(handmade_root, root)
+    vec = json.loads((root / "maps" / "vector" / "handmade-town.json").read_text())
+    shutil.rmtree(root / "maps" / "vector")
+    # the same road in expansion form: drivable rectangle and the lane divider x = 101.75
+    nodes = {
+        "a": (94, 0),
+        "b": (108, 0),
+        "c": (108, 200),
+        "d": (94, 200),
+        "l1": (101.75, 0),
+        "l2": (101.75, 200),
+    }
+    exp = {
+        "node": [{"token": k, "x": x, "y": y} for k, (x, y) in nodes.items()],
+        "line": [{"token": "ld", "node_tokens": ["l1", "l2"]}],
+        "polygon": [{"token": "da", "exterior_node_tokens": ["a", "b", "c", "d"], "holes": []}],
+        "drivable_area": [{"token": "dr", "polygon_tokens": ["da"]}],
+        "lane_divider": [{"token": "x", "line_token": "ld", "lane_divider_segments": []}],
+    }
+    (root / "maps" / "expansion").mkdir(parents=True)
+    (root / "maps" / "expansion" / "handmade-town.json").write_text(json.dumps(exp))
+    d = NuScenesDataset(root)
+    s = d.load(d.scene_samples("scene-0001")[0], with_images=False)
+    ref = NuScenesDataset(handmade_root).load(d.scene_samples("scene-0001")[0], with_images=False)
+    assert s.has_map and vec["lane_dividers"]
+    np.testing.assert_array_equal(s.map_masks[LANE_DIVIDER], ref.map_masks[LANE_DIVIDER])
+    np.testing.assert_array_equal(s.map_masks[-1], ref.map_masks[-1])

@@ -17,10 +17,12 @@ from uniad.map_raster import (
     MapFormatError,
     VectorMap,
     clip_polyline,
+    load_nuscenes_expansion,
     load_vector_map,
     parse_vector_map,
     rasterize,
     split_polyline,
+    vector_map_from_nuscenes_expansion,
 )
 
 # 10 x 10 cells of 1 m over [-5, 5]^2: cell (iy, ix) has its centre at (ix - 4.5, iy - 4.5)
@@ -128,3 +130,50 @@ def test_vector_map_file_round_trip_and_format_errors(tmp_path):
         parse_vector_map({"format": "uniad-vector-map", "version": 1, "ped_crossings": [[[0, 0]]]})
     with pytest.raises(MapFormatError, match="does not exist"):
         load_vector_map(tmp_path / "missing.json")
+
+
+def nuscenes_expansion() -> dict:
+    """A minimal nuScenes map-expansion dict: a 10 x 4 m drivable rectangle with a hole, one
+    lane divider, one road divider and one crossing."""
+    xy = {
+        "a": (-5, -2), "b": (5, -2), "c": (5, 2), "d": (-5, 2),  # drivable exterior
+        "h1": (1, -1), "h2": (2, -1), "h3": (2, 1),  # a hole
+        "l1": (-5, 0.5), "l2": (5, 0.5), "r1": (-5, -1.5), "r2": (5, -1.5),
+        "p1": (-3, -2), "p2": (-2, -2), "p3": (-2, 2), "p4": (-3, 2),
+    }  # fmt: skip
+    return {
+        "node": [{"token": k, "x": x, "y": y} for k, (x, y) in xy.items()],
+        "line": [
+            {"token": "ld", "node_tokens": ["l1", "l2"]},
+            {"token": "rd", "node_tokens": ["r1", "r2"]},
+        ],
+        "polygon": [
+            {
+                "token": "da",
+                "exterior_node_tokens": ["a", "b", "c", "d"],
+                "holes": [{"node_tokens": ["h1", "h2", "h3"]}],
+            },
+            {"token": "pc", "exterior_node_tokens": ["p1", "p2", "p3", "p4"], "holes": []},
+        ],
+        "drivable_area": [{"token": "dr", "polygon_tokens": ["da"]}],
+        "lane_divider": [{"token": "x", "line_token": "ld", "lane_divider_segments": []}],
+        "road_divider": [{"token": "y", "line_token": "rd", "road_segment_token": ""}],
+        "ped_crossing": [{"token": "z", "polygon_token": "pc", "road_segment_token": ""}],
+    }
+
+
+def test_nuscenes_expansion_conversion(tmp_path):
+    path = tmp_path / "boston-seaport.json"
+    path.write_text(json.dumps(nuscenes_expansion()))
+    m = load_nuscenes_expansion(path)
+    assert m.location == "boston-seaport"
+    assert len(m.lane_dividers) == 2 and len(m.ped_crossings) == 1 and len(m.drivable_area) == 1
+    assert len(m.road_boundaries) == 2  # the exterior ring and the hole, closed
+    np.testing.assert_array_equal(m.road_boundaries[0][0], m.road_boundaries[0][-1])
+    masks, things = rasterize(m, ego(), GRID)
+    assert masks[LANE_DIVIDER][5].all() and masks[LANE_DIVIDER][3].all()  # y = 0.5 and -1.5
+    assert masks[DRIVABLE_AREA][3:7].all() and not masks[DRIVABLE_AREA][[0, 1, 8, 9]].any()
+    assert masks[PED_CROSSING][3:7, 2].all()  # x in [-3, -2]: column 2
+    assert sorted(label for label, _ in things).count(ROAD_BOUNDARY) >= 2
+    with pytest.raises(MapFormatError, match="malformed"):
+        vector_map_from_nuscenes_expansion({"node": []}, "x")
