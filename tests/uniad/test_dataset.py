@@ -298,3 +298,34 @@ def test_nuscenes_map_expansion_is_used_when_there_is_no_vector_map(handmade_roo
     assert s.has_map and vec["lane_dividers"]
     np.testing.assert_array_equal(s.map_masks[LANE_DIVIDER], ref.map_masks[LANE_DIVIDER])
     np.testing.assert_array_equal(s.map_masks[-1], ref.map_masks[-1])
+
+
+def test_small_world_matches_the_official_devkit(small_dataset):
+    """Boxes in the ego frame and velocities agree with nuscenes-devkit on the same dataroot."""
+    devkit = pytest.importorskip("nuscenes.nuscenes")
+    from pyquaternion import Quaternion
+
+    nusc = devkit.NuScenes(
+        version=small_dataset.version, dataroot=str(small_dataset.dataroot), verbose=False
+    )
+    tok = small_dataset.scene_samples(small_dataset.scene_names()[0])[5]
+    s = small_dataset.load_annotations(tok)
+    rec = nusc.get("sample", tok)
+    ep = nusc.get("ego_pose", nusc.get("sample_data", rec["data"]["CAM_FRONT"])["ego_pose_token"])
+    checked = 0
+    for ann_tok in rec["anns"]:
+        ann = nusc.get("sample_annotation", ann_tok)
+        if ann["instance_token"] not in s.gt_instance_tokens:
+            continue
+        r = s.gt_instance_tokens.index(ann["instance_token"])
+        box = nusc.get_box(ann_tok)
+        box.velocity = nusc.box_velocity(ann_tok)
+        box.translate(-np.asarray(ep["translation"]))
+        box.rotate(Quaternion(ep["rotation"]).inverse)
+        np.testing.assert_allclose(s.gt_boxes[r, :3], box.center, atol=1e-4)
+        np.testing.assert_allclose(s.gt_boxes[r, 3:6], box.wlh, atol=1e-5)
+        yaw = box.orientation.yaw_pitch_roll[0]
+        assert abs((s.gt_boxes[r, 6] - yaw + np.pi) % (2 * np.pi) - np.pi) < 1e-4
+        np.testing.assert_allclose(s.gt_boxes[r, 7:9], np.nan_to_num(box.velocity[:2]), atol=1e-4)
+        checked += 1
+    assert checked == s.num_boxes > 0
