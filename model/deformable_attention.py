@@ -85,6 +85,7 @@ def ms_deform_attn_naive(
     b, _, nh, dh = value.shape
     _, q, _, nl, npnt, _ = sampling_locations.shape
     out = value.new_zeros(b, q, nh, dh)
+    locs = sampling_locations.detach()  # python-float interpolation: no gradient to locations
     starts = [0]
     for h, w in spatial_shapes:
         starts.append(starts[-1] + h * w)
@@ -94,8 +95,8 @@ def ms_deform_attn_naive(
             for qi in range(q):
                 for hi in range(nh):
                     for pi in range(npnt):
-                        x = float(sampling_locations[bi, qi, hi, lvl, pi, 0]) * w - 0.5
-                        y = float(sampling_locations[bi, qi, hi, lvl, pi, 1]) * h - 0.5
+                        x = float(locs[bi, qi, hi, lvl, pi, 0]) * w - 0.5
+                        y = float(locs[bi, qi, hi, lvl, pi, 1]) * h - 0.5
                         x0, y0 = math.floor(x), math.floor(y)
                         acc = value.new_zeros(dh)
                         for yy in (y0, y0 + 1):

@@ -1,0 +1,111 @@
+"""The grid_sample deformable attention against a naive bilinear reference."""
+
+import pytest
+import torch
+
+from model.deformable_attention import (
+    MSDeformableAttention3D,
+    MultiScaleDeformableAttention,
+    ms_deform_attn,
+    ms_deform_attn_naive,
+)
+
+
+def _random_inputs(shapes, b=2, q=5, nh=2, dh=3, p=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    s = sum(h * w for h, w in shapes)
+    value = torch.randn(b, s, nh, dh, generator=g)
+    # locations partly outside [0, 1] so the zero padding is exercised too
+    loc = torch.rand(b, q, nh, len(shapes), p, 2, generator=g) * 1.4 - 0.2
+    wts = torch.rand(b, q, nh, len(shapes), p, generator=g)
+    return value, loc, wts
+
+
+@pytest.mark.parametrize("shapes", [[(4, 6)], [(5, 7), (3, 2), (1, 1)]])
+def test_grid_sample_matches_naive(shapes):
+    value, loc, wts = _random_inputs(shapes)
+    fast = ms_deform_attn(value, shapes, loc, wts)
+    slow = ms_deform_attn_naive(value, shapes, loc, wts)
+    assert fast.shape == (2, 5, 6)
+    torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
+
+
+def test_sample_at_pixel_centre_reads_that_pixel():
+    h, w = 3, 4
+    value = torch.arange(h * w, dtype=torch.float32).view(1, h * w, 1, 1)
+    # pixel (row 1, col 2) has its centre at ((2 + 0.5) / w, (1 + 0.5) / h)
+    loc = torch.tensor([(2 + 0.5) / w, (1 + 0.5) / h]).view(1, 1, 1, 1, 1, 2)
+    out = ms_deform_attn(value, [(h, w)], loc, torch.ones(1, 1, 1, 1, 1))
+    assert out.item() == pytest.approx(1 * w + 2)
+
+
+def test_level_count_mismatch_is_an_error():
+    value, loc, wts = _random_inputs([(4, 6)])
+    with pytest.raises(ValueError, match="levels"):
+        ms_deform_attn(value, [(4, 6), (2, 3)], loc, wts)
+
+
+def test_module_uses_naive_math_for_centre_and_box_references():
+    torch.manual_seed(0)
+    attn = MultiScaleDeformableAttention(embed_dims=8, num_heads=2, num_levels=2, num_points=3)
+    for p in attn.parameters():  # non-trivial offsets and weights
+        torch.nn.init.normal_(p, std=0.3)
+    shapes = [(4, 5), (2, 3)]
+    query = torch.randn(1, 4, 8)
+    value = torch.randn(1, 26, 8)
+    for ref in (torch.rand(1, 4, 2, 2), torch.rand(1, 4, 2, 4) * 0.5 + 0.25):
+        out = attn(query, value, ref, shapes)
+        loc, wts = attn.sampling(query, ref, shapes)
+        v = attn.value_proj(value).view(1, 26, 2, 4)
+        expected = query + attn.output_proj(ms_deform_attn_naive(v, shapes, loc, wts))
+        torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_levels_on_one_map_equal_the_map_repeated_per_level():
+    torch.manual_seed(1)
+    attn = MultiScaleDeformableAttention(embed_dims=8, num_heads=2, num_levels=3, num_points=2)
+    for p in attn.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    query, value, ref = torch.randn(1, 6, 8), torch.randn(1, 12, 8), torch.rand(1, 6, 1, 2)
+    shared = attn(query, value, ref, [(3, 4)])
+    repeated = attn(query, value.repeat(1, 3, 1), ref.expand(1, 6, 3, 2), [(3, 4)] * 3)
+    torch.testing.assert_close(shared, repeated, atol=1e-5, rtol=1e-5)
+
+
+def test_temporal_queues_average_over_previous_and_current():
+    torch.manual_seed(2)
+    attn = MultiScaleDeformableAttention(
+        embed_dims=8, num_heads=2, num_levels=1, num_points=2, num_queues=2
+    )
+    assert attn.sampling_offsets.weight.shape == (2 * 2 * 1 * 2 * 2, 16)
+    q, ref = torch.randn(1, 12, 8), torch.rand(1, 12, 1, 2)
+    prev = torch.randn(1, 12, 8)
+    value = torch.stack([prev, q], 1).reshape(2, 12, 8)
+    out = attn(q, value, ref, [(3, 4)])
+    # changing the previous queue changes the result (it is attended to) ...
+    value2 = torch.stack([prev + 1, q], 1).reshape(2, 12, 8)
+    assert not torch.allclose(out, attn(q, value2, ref, [(3, 4)]))
+    # ... and the output is the mean of the two queues' attention
+    loc, wts = attn.sampling(torch.cat([prev, q], -1), ref, [(3, 4)])
+    v = attn.value_proj(value).view(2, 12, 2, 4)
+    per_queue = ms_deform_attn_naive(v, [(3, 4)], loc, wts)
+    torch.testing.assert_close(
+        out, q + attn.output_proj(per_queue.mean(0, keepdim=True)), atol=1e-5, rtol=1e-5
+    )
+
+
+def test_pillar_anchors_share_points():
+    torch.manual_seed(3)
+    attn = MSDeformableAttention3D(embed_dims=8, num_heads=2, num_levels=1, num_points=4)
+    for p in attn.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    q, value = torch.randn(1, 3, 8), torch.randn(1, 20, 8)
+    ref = torch.rand(1, 3, 2, 2)  # 2 anchors -> 2 points each
+    out = attn(q, value, ref, [(4, 5)])
+    off = attn.sampling_offsets(q).view(1, 3, 2, 1, 2, 2, 2) / torch.tensor([5.0, 4.0])
+    loc = (ref[:, :, None, None, None] + off).view(1, 3, 2, 1, 4, 2)
+    wts = attn.attention_weights(q).view(1, 3, 2, 4).softmax(-1).view(1, 3, 2, 1, 4)
+    expected = ms_deform_attn_naive(attn.value_proj(value).view(1, 20, 2, 4), [(4, 5)], loc, wts)
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="multiple"):
+        attn(q, value, torch.rand(1, 3, 3, 2), [(4, 5)])
