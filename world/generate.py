@@ -13,6 +13,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -126,6 +127,65 @@ def _attr(agent: Any, speed: float) -> str:
     return "vehicle.moving" if speed > 0.3 else "vehicle.stopped"
 
 
+@dataclass
+class SceneWorld:
+    """One scene's town, recorded simulation, appearance, ground texture and renderer.
+
+    Built deterministically from ``(seed, index)``; ``render(f)`` draws keyframe ``f`` exactly as
+    the generator does (agent ``k`` of ``rec.agents`` has instance id ``k + 1`` in the id buffers).
+    """
+
+    seed: int
+    index: int
+    town: Any
+    rec: Any
+    app: Appearance
+    ground: Any
+    renderer: Renderer
+    dists: np.ndarray  # (T, A) distance of every agent to the ego
+
+    @classmethod
+    def build(
+        cls, seed: int, index: int, image_size_wh: tuple[int, int], frames: int
+    ) -> SceneWorld:
+        rng = np.random.default_rng([int(seed), int(index)])
+        town = build_town(rng, f"synth-town-{seed}-{index:04d}")
+        rec = simulate(town, rng, frames)
+        app = Appearance.sample(rng)
+        res = 0.1 if image_size_wh[0] >= 800 else 0.2
+        ground = paint_ground(town, rng, res)
+        ego_xy = rec.ego[:, :2]
+        dists = np.hypot(
+            rec.states[..., 0] - ego_xy[:, None, 0], rec.states[..., 1] - ego_xy[:, None, 1]
+        )
+        return cls(
+            int(seed), int(index), town, rec, app, ground, _renderer(tuple(image_size_wh)), dists
+        )
+
+    def ego2local(self, f: int) -> np.ndarray:
+        """(4, 4) ego pose of keyframe ``f`` in the town's local frame."""
+        ex, ey, eyaw, _ = self.rec.ego[f]
+        return transform([ex, ey, 0.0], yaw_to_quat(eyaw))
+
+    def box(self, f: int, k: int) -> np.ndarray:
+        """Box [x, y, z, w, l, h, yaw] of agent ``k`` at keyframe ``f`` (local frame, z = centre)."""
+        x, y, yaw, _v = self.rec.states[f, k]
+        w, ln, h = self.rec.agents[k].size
+        return np.array([x, y, h / 2, w, ln, h, yaw])
+
+    def render(self, f: int) -> tuple[list[np.ndarray], list[np.ndarray], dict[int, float]]:
+        """Keyframe ``f``: six BGR images, six int32 id buffers and the unoccluded areas per id."""
+        objs = []
+        for k, a in enumerate(self.rec.agents):
+            if self.dists[f, k] > RENDER_RANGE_M:
+                continue
+            parts = object_parts(a.cls, self.box(f, k), a.colour, seed=a.id * 7919 + self.index)
+            objs.append(RenderObject(k + 1, parts))
+        frng = np.random.default_rng([self.seed, self.index, f, 7])
+        images, ids = self.renderer.render(self.ego2local(f), objs, self.app, self.ground, frng)
+        return images, ids, dict(self.renderer.last_areas)
+
+
 def generate_scene(job: dict[str, Any]) -> dict[str, Any]:
     """Simulate, render and write the JPEGs of one scene; return its table rows.
 
@@ -136,15 +196,10 @@ def generate_scene(job: dict[str, Any]) -> dict[str, Any]:
     size = tuple(job["image_size_wh"])
     frames = int(job["frames"])
     root = Path(job["dataroot"])
-    rng = np.random.default_rng([seed, i])
     name = f"scene-{i:04d}"
     location = f"synth-town-{seed}-{i:04d}"
-    town = build_town(rng, location)
-    rec = simulate(town, rng, frames)
-    app = Appearance.sample(rng)
-    res = 0.1 if size[0] >= 800 else 0.2
-    ground = paint_ground(town, rng, res)
-    renderer = _renderer(size)  # type: ignore[arg-type]
+    sc = SceneWorld.build(seed, i, size, frames)  # type: ignore[arg-type]
+    town, rec = sc.town, sc.rec
     l2g = town.local2global
     theta = math.atan2(l2g[1, 0], l2g[0, 0])
     tabs: dict[str, list[dict[str, Any]]] = {
@@ -187,10 +242,7 @@ def generate_scene(job: dict[str, Any]) -> dict[str, Any]:
         }
     )
     # which agents are annotated: contiguous range of frames where they come within range
-    ego_xy = rec.ego[:, :2]
-    dists = np.hypot(
-        rec.states[..., 0] - ego_xy[:, None, 0], rec.states[..., 1] - ego_xy[:, None, 1]
-    )
+    dists = sc.dists
     in_range = dists < ANNOTATION_RANGE_M
     first = np.where(in_range.any(0), in_range.argmax(0), -1)
     last = np.where(in_range.any(0), frames - 1 - in_range[::-1].argmax(0), -1)
@@ -207,25 +259,12 @@ def generate_scene(job: dict[str, Any]) -> dict[str, Any]:
     ann_rows: dict[tuple[int, int], dict[str, Any]] = {}
     for f in range(frames):
         ts = t0 + int(round(f * STEP_S * 1e6))
-        ex, ey, eyaw, _ = rec.ego[f]
-        ego2local = transform([ex, ey, 0.0], yaw_to_quat(eyaw))
-        objs = []
-        boxes = {}
-        for k, a in enumerate(rec.agents):
-            x, y, yaw, _v = rec.states[f, k]
-            if dists[f, k] > RENDER_RANGE_M:
-                continue
-            w, ln, h = a.size
-            box = np.array([x, y, h / 2, w, ln, h, yaw])
-            boxes[k] = box
-            rgb = a.colour
-            objs.append(RenderObject(k + 1, object_parts(a.cls, box, rgb, seed=a.id * 7919 + i)))
-        frng = np.random.default_rng([seed, i, f, 7])
-        images, ids = renderer.render(ego2local, objs, app, ground, frng)
+        eyaw = rec.ego[f, 2]
+        ego2local = sc.ego2local(f)
+        images, ids, areas = sc.render(f)
         counts = np.zeros(len(rec.agents) + 1, np.int64)
         for idb in ids:
             counts += np.bincount(idb.ravel(), minlength=len(rec.agents) + 1)
-        areas = renderer.last_areas
         ego_global = l2g @ ego2local
         ego_tok = {}
         for cam, img in zip(CAMERAS, images, strict=True):

@@ -36,6 +36,7 @@ _FACES = (
     (3, 0, 4, 7),  # left
     (0, 3, 2, 1),  # bottom
 )
+_FACE_IDX = np.asarray(_FACES)
 
 
 @dataclass
@@ -207,14 +208,7 @@ class Renderer:
         local2ego = np.eye(4) if objects_in_ego_frame else invert(ego2local)
         bgs = self._backgrounds(app)
         light_ego = local2ego[:3, :3] @ app.light_dir if not objects_in_ego_frame else app.light_dir
-        # object parts in the ego frame, once for all cameras
-        prepared = []
-        for ob in objects:
-            parts = []
-            for p in ob.parts:
-                c = p.corners @ local2ego[:3, :3].T + local2ego[:3, 3]
-                parts.append((p, c))
-            prepared.append((ob.id, parts))
+        prepared = self._prepare(objects, local2ego, app, light_ego)
         images, ids = [], []
         self.last_areas: dict[int, float] = {}
         for cam, (alpha, haze, base) in zip(self.cams, bgs, strict=True):
@@ -250,66 +244,110 @@ class Renderer:
             ids.append(idb)
         return images, ids
 
+    def _prepare(
+        self,
+        objects: list[RenderObject],
+        local2ego: np.ndarray,
+        app: Appearance,
+        light_ego: np.ndarray,
+    ) -> dict | None:
+        """All parts in the ego frame with their face normals, centres and shaded colours."""
+        corners, colours, obj_idx, layer = [], [], [], []
+        for n, ob in enumerate(objects):
+            for p in ob.parts:
+                corners.append(p.corners)
+                fc = [p.face_colours.get(fi, p.colour) for fi in range(6)]
+                colours.append(fc)
+                obj_idx.append(n)
+                layer.append(p.layer)
+        if not corners:
+            return None
+        c = np.asarray(corners, np.float64) @ local2ego[:3, :3].T + local2ego[:3, 3]  # (P, 8, 3)
+        faces = c[:, _FACE_IDX]  # (P, 6, 4, 3)
+        nrm = np.cross(faces[:, :, 2] - faces[:, :, 0], faces[:, :, 3] - faces[:, :, 1])
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+        fc = faces.mean(2)
+        centre = c.mean(1)
+        flip = ((fc - centre[:, None]) * nrm).sum(-1) < 0
+        nrm[flip] *= -1
+        shade = app.ambient + app.diffuse * np.maximum(0.0, nrm @ light_ego)
+        shade[:, 0] += 0.08
+        col = np.minimum(255.0, np.asarray(colours, np.float64) * (shade * app.gain)[..., None])
+        return {
+            "corners": c,
+            "normals": nrm,
+            "face_centres": fc,
+            "centres": centre,
+            "colours": col,
+            "obj": np.asarray(obj_idx),
+            "layer": np.asarray(layer),
+            "ids": np.asarray([ob.id for ob in objects]),
+        }
+
     def _draw_objects(
         self, img, idb, cam, prepared, app: Appearance, light_ego: np.ndarray
     ) -> None:
+        if prepared is None:
+            return
         e2c = cam["e2c"]
         cam_pos = cam["cam_pos"]
         planes = cam["planes"]
         k = cam["K"]
-        items = []
-        for oid, parts in prepared:
-            allc = np.concatenate([c for _, c in parts], 0)
-            cc = allc @ e2c[:3, :3].T + e2c[:3, 3]
-            # cull objects entirely outside one frustum plane
-            d = cc @ planes[:, :3].T + planes[:, 3]
-            if (d < 0).all(axis=0).any():
-                continue
-            centre = allc.mean(0)
-            items.append((float(np.linalg.norm(centre - cam_pos)), oid, parts))
-        items.sort(key=lambda t: -t[0])
+        c = prepared["corners"]
+        cc = c @ e2c[:3, :3].T + e2c[:3, 3]  # (P, 8, 3) camera frame
+        dpl = cc @ planes[:, :3].T + planes[:, 3]  # (P, 8, 5)
+        obj = prepared["obj"]
+        n_obj = len(prepared["ids"])
+        # cull whole objects outside one frustum plane
+        outside_part = (dpl < 0).all(axis=1)  # (P, 5)
+        obj_out = np.ones((n_obj, 5), bool)
+        np.logical_and.at(obj_out, obj, outside_part)
+        keep_obj = ~obj_out.any(1)
+        if not keep_obj.any():
+            return
+        front = ((cam_pos - prepared["face_centres"]) * prepared["normals"]).sum(
+            -1
+        ) > 1e-6  # (P, 6)
+        fd = dpl[:, _FACE_IDX]  # (P, 6, 4, 5)
+        f_in = (fd >= 0).all(axis=(2, 3))
+        f_out = (fd < 0).all(axis=2).any(-1)
+        fcc = cc[:, _FACE_IDX]  # (P, 6, 4, 3)
+        z = np.maximum(fcc[..., 2:3], 1e-6)
+        uv_all = (fcc[..., :2] / z) @ k[:2, :2].T + k[:2, 2]  # valid where f_in
+        # painter's order: objects far to near, parts by (layer, far to near)
+        od = np.zeros(n_obj)
+        cnt = np.zeros(n_obj)
+        pd = np.linalg.norm(prepared["centres"] - cam_pos, axis=1)
+        np.add.at(od, obj, pd)
+        np.add.at(cnt, obj, 1)
+        od /= np.maximum(cnt, 1)
+        order = np.lexsort((-pd, prepared["layer"], -od[obj]))
         areas = self.last_areas
-        for _dist, oid, parts in items:
-            hull_pts = []
-            order = sorted(
-                parts, key=lambda pc: (pc[0].layer, -float(np.linalg.norm(pc[1].mean(0) - cam_pos)))
-            )
-            for part, corners in order:
-                centre = corners.mean(0)
-                cc = corners @ e2c[:3, :3].T + e2c[:3, 3]
-                for fi, face in enumerate(_FACES):
-                    q = corners[list(face)]
-                    n = np.cross(q[1] - q[0], q[2] - q[0])
-                    nn = np.linalg.norm(n)
-                    if nn < 1e-9:
-                        n = np.cross(q[2] - q[0], q[3] - q[0])
-                        nn = np.linalg.norm(n)
-                        if nn < 1e-9:
-                            continue
-                    n = n / nn
-                    fc = q.mean(0)
-                    if float(n @ (fc - centre)) < 0:
-                        n = -n
-                    if float(n @ (cam_pos - fc)) <= 1e-6:
-                        continue  # back face
-                    poly = clip_polygon(cc[list(face)], planes)
+        hulls: dict[int, list[np.ndarray]] = {}
+        ids = prepared["ids"]
+        cols = prepared["colours"]
+        for pi in order:
+            o = obj[pi]
+            if not keep_obj[o]:
+                continue
+            oid = int(ids[o])
+            for fi in range(6):
+                if not front[pi, fi] or f_out[pi, fi]:
+                    continue
+                if f_in[pi, fi]:
+                    uv = uv_all[pi, fi]
+                else:
+                    poly = clip_polygon(fcc[pi, fi], planes)
                     if poly is None:
                         continue
-                    uv = poly[:, :2] / poly[:, 2:3]
-                    uv = uv @ k[:2, :2].T + k[:2, 2]
-                    pts = np.round(uv * 16.0).astype(np.int32).reshape(-1, 1, 2)
-                    col = part.face_colours.get(fi, part.colour)
-                    shade = app.ambient + app.diffuse * max(0.0, float(n @ light_ego))
-                    if fi == 0:
-                        shade += 0.08
-                    colour = tuple(float(min(255.0, v * shade * app.gain)) for v in col)
-                    cv2.fillPoly(img, [pts], colour, lineType=cv2.LINE_AA, shift=4)
-                    cv2.fillPoly(idb, [pts], int(oid), lineType=cv2.LINE_8, shift=4)
-                    hull_pts.append(uv)
-            if hull_pts:
-                hp = np.concatenate(hull_pts, 0).astype(np.float32)
-                area = float(cv2.contourArea(cv2.convexHull(hp)))
-                areas[oid] = areas.get(oid, 0.0) + area
+                    uv = (poly[:, :2] / poly[:, 2:3]) @ k[:2, :2].T + k[:2, 2]
+                pts = np.round(uv * 16.0).astype(np.int32).reshape(-1, 1, 2)
+                cv2.fillPoly(img, [pts], tuple(cols[pi, fi]), lineType=cv2.LINE_AA, shift=4)
+                cv2.fillPoly(idb, [pts], oid, lineType=cv2.LINE_8, shift=4)
+                hulls.setdefault(oid, []).append(uv)
+        for oid, pts_list in hulls.items():
+            hp = np.concatenate(pts_list, 0).astype(np.float32)
+            areas[oid] = areas.get(oid, 0.0) + float(cv2.contourArea(cv2.convexHull(hp)))
 
     def _post(self, img: np.ndarray, app: Appearance, rng: np.random.Generator) -> np.ndarray:
         f = img.astype(np.float32)

@@ -22,7 +22,7 @@ from uniad.conventions import STEP_S
 from world.town import HALF_ROAD, LANE_W, SIDEWALK_W, Town
 
 DT = 0.1
-WARMUP_S = 3.0
+WARMUP_S = 2.0
 #: Ego size (w, l, h): a compact car like the nuScenes Renault Zoe.
 EGO_SIZE = (1.73, 4.08, 1.56)
 
@@ -108,6 +108,8 @@ class Simulator:
         self.rng = rng
         self.agents: list[Agent] = []
         self.ego_turns: list[str] = []
+        self._n_steps = 0
+        self._cached_leaders: list[tuple[float, float, int]] | None = None
         self._spawn()
 
     # --- routes ------------------------------------------------------------------------------
@@ -232,7 +234,7 @@ class Simulator:
         ego_xy = np.array([self.ego.x, self.ego.y])
         # moving vehicles
         for ln in segs:
-            n = int(rng.poisson(ln.length / 35.0))
+            n = int(rng.poisson(ln.length / 40.0))
             if n == 0:
                 continue
             ss = np.sort(rng.uniform(0.0, ln.length, n))
@@ -265,7 +267,7 @@ class Simulator:
             for side in (1.0, -1.0):
                 s = 22.0
                 while s < length - 22.0:
-                    if rng.random() < 0.35:
+                    if rng.random() < 0.25:
                         cls = "car" if rng.random() < 0.85 else "truck"
                         a = self._new(cls, "static", attr="vehicle.parked")
                         p = pa + d * s + perp * side * (off + (a.size[0] - 1.8) / 2)
@@ -297,8 +299,8 @@ class Simulator:
                 if j < i:
                     continue
                 length = float(np.hypot(*np.diff(poly, axis=0).T).sum())
-                for _ in range(int(rng.poisson(length / 28.0))):
-                    standing = rng.random() < 0.2
+                for _ in range(int(rng.poisson(length / 40.0))):
+                    standing = rng.random() < 0.2 and (i, j) not in town.crossing_pairs
                     a = self._new(
                         "pedestrian",
                         "static" if standing else "ped",
@@ -333,15 +335,21 @@ class Simulator:
         speeds = np.array([a.v for a in everyone])
         yaws = np.array([a.yaw for a in everyone])
         out = []
-        for a in movers:
+        # candidates in front of each mover (one vectorised test for all)
+        mp_ = np.array([[a.x, a.y, a.yaw] for a in movers])
+        rel = pos[None] - mp_[:, None, :2]
+        cy, sy = np.cos(mp_[:, 2])[:, None], np.sin(mp_[:, 2])[:, None]
+        fwd = rel[..., 0] * cy + rel[..., 1] * sy
+        side = -rel[..., 0] * sy + rel[..., 1] * cy
+        cand_all = (fwd > -2.0) & (fwd < 45.0) & (np.abs(side) < 30.0)
+        for m_i, a in enumerate(movers):
             best = (1e9, 0.0, -1)
             i0 = int(np.searchsorted(a.cum, a.s, side="right") - 1)
             i0 = max(i0, 0)
             i1 = int(np.searchsorted(a.cum, a.s + 40.0)) + 1
             seg_a = a.pts[i0 : i1 + 1]
             if len(seg_a) >= 2:
-                near = np.hypot(pos[:, 0] - a.x, pos[:, 1] - a.y) < 48.0
-                idx = np.nonzero(near)[0]
+                idx = np.nonzero(cand_all[m_i])[0]
                 if len(idx):
                     p0, p1 = seg_a[:-1], seg_a[1:]
                     d = p1 - p0
@@ -378,11 +386,38 @@ class Simulator:
             out.append(best)
         return out
 
+    def _project(self, a: Agent) -> None:
+        """Set ``a.s`` to the projection of the agent's position onto its path near ``a.s``."""
+        i0 = max(int(np.searchsorted(a.cum, a.s, side="right") - 3), 0)
+        i1 = min(int(np.searchsorted(a.cum, a.s + 5.0)) + 2, len(a.pts) - 1)
+        p0, p1 = a.pts[i0:i1], a.pts[i0 + 1 : i1 + 1]
+        d = p1 - p0
+        ll = np.maximum((d**2).sum(1), 1e-9)
+        t = np.clip(((np.array([a.x, a.y]) - p0) * d).sum(1) / ll, 0, 1)
+        dist = np.hypot(*(p0 + t[:, None] * d - [a.x, a.y]).T)
+        k = int(dist.argmin())
+        a.s = float(a.cum[i0 + k] + t[k] * math.sqrt(ll[k]))
+
     def step(self) -> None:
         """Advance every agent by ``DT``."""
+        self._n_steps += 1
         movers = [self.ego] + [a for a in self.agents if a.mode == "vehicle"]
-        everyone = [self.ego] + self.agents
-        leaders = self._leaders(movers, everyone)
+        # parked vehicles, cones and standing pedestrians are off the lanes: never obstacles
+        everyone = [self.ego] + [a for a in self.agents if a.mode != "static"]
+        if self._n_steps % 2 == 1 or self._cached_leaders is None:
+            leaders = self._leaders(movers, everyone)
+        else:
+            # between full searches: same leaders, gaps advanced by the relative speed
+            leaders = []
+            for a, (gap, vl, j) in zip(movers, self._cached_leaders, strict=True):
+                if j >= 0:
+                    o = everyone[j]
+                    vl = o.v * math.cos(o.yaw - a.yaw)
+                gap = gap - (a.v - vl) * DT if gap < 1e8 else gap
+                if j == -2:
+                    gap = a.stop_s - a.s - a.size[1] / 2 if a.stop_s >= 0 else 1e9
+                leaders.append((gap, vl, j))
+        self._cached_leaders = list(leaders)
         # break mutual blocking: the mover listed first (lower index) ignores the other
         index_of = {id(a): k for k, a in enumerate(everyone)}
         lead_of = {index_of[id(a)]: ld[2] for a, ld in zip(movers, leaders, strict=True)}
@@ -416,16 +451,10 @@ class Simulator:
             a.yaw = (a.yaw + a.v * curv * DT + math.pi) % (2 * math.pi) - math.pi
             a.x += a.v * math.cos(a.yaw) * DT
             a.y += a.v * math.sin(a.yaw) * DT
-            # progress: project onto the path near the previous s
-            i0 = max(int(np.searchsorted(a.cum, a.s, side="right") - 2), 0)
-            i1 = min(int(np.searchsorted(a.cum, a.s + 5.0)) + 2, len(a.pts) - 1)
-            p0, p1 = a.pts[i0:i1], a.pts[i0 + 1 : i1 + 1]
-            d = p1 - p0
-            ll = np.maximum((d**2).sum(1), 1e-9)
-            t = np.clip(((np.array([a.x, a.y]) - p0) * d).sum(1) / ll, 0, 1)
-            dist = np.hypot(*(p0 + t[:, None] * d - [a.x, a.y]).T)
-            k = int(dist.argmin())
-            a.s = float(a.cum[i0 + k] + t[k] * math.sqrt(ll[k]))
+            # progress along the path; re-projected onto the path every few steps
+            a.s += a.v * DT
+            if self._n_steps % 5 == 0:
+                self._project(a)
             self._extend(a, a is self.ego)
         for a in self.agents:
             if a.mode != "ped":

@@ -65,6 +65,7 @@ class Town:
     lanes: dict[str, Lane]
     ped_nodes: np.ndarray  # (P, 2)
     ped_edges: dict[int, list[tuple[int, np.ndarray]]]  # node -> [(other, polyline (K, 2))]
+    crossing_pairs: set[tuple[int, int]]  # pedestrian edges (i, j) that cross a road
     lane_dividers: list[np.ndarray]
     center_lines: list[np.ndarray]  # subset of lane dividers painted as solid centre lines
     dashed_lines: list[np.ndarray]  # subset painted dashed
@@ -313,6 +314,7 @@ def build_town(rng: np.random.Generator, location: str) -> Town:
         return ped_index[key]
 
     ped_edges: dict[int, list[tuple[int, np.ndarray]]] = {}
+    crossing_pairs: set[tuple[int, int]] = set()
 
     def link(i: int, j: int, via: list[np.ndarray] | None = None) -> None:
         poly = np.array([ped_nodes[i], *(via or []), ped_nodes[j]])
@@ -331,7 +333,9 @@ def build_town(rng: np.random.Generator, location: str) -> Town:
                 )
             )
             crossing_dirs.append(d.copy())
-            link(pnode(k, d, 1), pnode(k, d, -1))
+            i, j = pnode(k, d, 1), pnode(k, d, -1)
+            link(i, j)
+            crossing_pairs.update({(i, j), (j, i)})
         for d in arms[k]:
             for s in (1, -1):
                 d2 = _perp(d) * s  # the quadrant side of this ped node
@@ -377,6 +381,7 @@ def build_town(rng: np.random.Generator, location: str) -> Town:
         lanes=lanes,
         ped_nodes=np.asarray(ped_nodes),
         ped_edges=ped_edges,
+        crossing_pairs=crossing_pairs,
         lane_dividers=lane_dividers,
         center_lines=center_lines,
         dashed_lines=dashed_lines,
