@@ -23,14 +23,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-
-def focal_cost(logits: Tensor, labels: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
-    """Official ``FocalLossCost``: (N, C) logits, (G,) labels -> (N, G) cost."""
-    p = logits.sigmoid()
-    eps = 1e-12
-    neg = -(1 - p + eps).log() * (1 - alpha) * p.pow(gamma)
-    pos = -(p + eps).log() * alpha * (1 - p).pow(gamma)
-    return pos[:, labels] - neg[:, labels]
+from model.losses.common import focal_cost
 
 
 @torch.no_grad()

@@ -68,8 +68,9 @@ class MultiheadAttention(nn.Module):
         b, lq, d = query.shape
         lk = key.shape[1]
         h, dh = self.num_heads, d // self.num_heads
-        w_q, w_k, w_v = self.in_proj_weight.chunk(3, dim=0)
-        b_q, b_k, b_v = self.in_proj_bias.chunk(3, dim=0)
+        w, bias = self.in_proj_weight, self.in_proj_bias  # slices, not chunk: plain ONNX Slice
+        w_q, w_k, w_v = w[:d], w[d : 2 * d], w[2 * d :]
+        b_q, b_k, b_v = bias[:d], bias[d : 2 * d], bias[2 * d :]
         q = F.linear(query, w_q, b_q).view(b, lq, h, dh).transpose(1, 2)  # (B, h, Lq, dh)
         k = F.linear(key, w_k, b_k).view(b, lk, h, dh).transpose(1, 2)  # (B, h, Lk, dh)
         v = F.linear(value, w_v, b_v).view(b, lk, h, dh).transpose(1, 2)
