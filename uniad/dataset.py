@@ -38,6 +38,7 @@ is installed and their scene names are in the dataroot; ``split="all"`` always w
 from __future__ import annotations
 
 import json
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -62,7 +63,7 @@ from uniad.conventions import (
     command_index,
 )
 from uniad.ego_motion import can_bus_vector, prev2curr
-from uniad.geometry import apply, box_footprint, ego2img, invert, quat_to_matrix, transform
+from uniad.geometry import apply, ego2img, invert, quat_to_matrix, transform
 from uniad.map_raster import (
     VectorMap,
     draw_polygon,
@@ -94,6 +95,37 @@ OCC_CLASSES: tuple[str, ...] = tuple(c for c in CLASSES if c not in STATIC_CLASS
 #: devkit ``box_velocity`` default: annotations further apart than this give no velocity.
 VELOCITY_MAX_TIME_DIFF_S = 1.5
 _COMMAND_STEPS = int(round(COMMAND_HORIZON_S / STEP_S))
+
+
+_OCC_LABELS = np.asarray([CLASSES.index(c) for c in OCC_CLASSES], dtype=np.int64)
+#: Samples whose global box arrays are kept (a load reads its own and 4 future samples).
+_BOX_CACHE_SAMPLES = 256
+
+
+def footprints(boxes: np.ndarray) -> np.ndarray:
+    """Ground footprints (N, 4, 2) of boxes (N, >= 7) in BOX_FIELDS order.
+
+    Vectorised ``uniad.geometry.box_footprint`` (same corner order: front-left, front-right,
+    back-right, back-left).
+    """
+    b = np.asarray(boxes, dtype=np.float64)
+    dx = np.array([1.0, 1.0, -1.0, -1.0])[None] * b[:, 4:5] / 2  # along the heading (l)
+    dy = np.array([1.0, -1.0, -1.0, 1.0])[None] * b[:, 3:4] / 2  # across it (w)
+    c, s = np.cos(b[:, 6:7]), np.sin(b[:, 6:7])
+    return np.stack([b[:, 0:1] + c * dx - s * dy, b[:, 1:2] + s * dx + c * dy], axis=-1)
+
+
+@dataclass
+class _GlobalBoxes:
+    """The labelled annotations of one sample in the global frame (N rows)."""
+
+    instance_tokens: list[str]
+    labels: np.ndarray  # (N,) int64
+    ids: np.ndarray  # (N,) int64
+    centres: np.ndarray  # (N, 3)
+    sizes: np.ndarray  # (N, 3) w, l, h
+    rotations: np.ndarray  # (N, 3, 3) box -> global
+    velocities: np.ndarray  # (N, 3) global, NaN -> 0
 
 
 class DatasetError(ValueError):
@@ -201,6 +233,8 @@ class NuScenesDataset:
             )
         self.split = split
         self._maps: dict[str, VectorMap | None] = {}
+        self._pose_cache: dict[str, np.ndarray] = {}
+        self._gb_cache: OrderedDict[str, _GlobalBoxes] = OrderedDict()
 
     # --- construction ------------------------------------------------------------------------
     def _versions(self) -> list[str]:
@@ -393,10 +427,13 @@ class NuScenesDataset:
 
     def ego_pose(self, sample_token: str) -> np.ndarray:
         """(4, 4) reference ego-to-global pose of a keyframe (LIDAR_TOP, else CAM_FRONT)."""
+        if sample_token in self._pose_cache:
+            return self._pose_cache[sample_token].copy()
         data = self._sd.get(sample_token, {})
         for ch in ("LIDAR_TOP", "CAM_FRONT", *CAMERAS):
             if ch in data:
-                return self._pose_of(data[ch])
+                self._pose_cache[sample_token] = self._pose_of(data[ch])
+                return self._pose_cache[sample_token].copy()
         self.scene_of(sample_token)
         raise DatasetError(f"sample {sample_token} has no keyframe sample_data to take a pose from")
 
@@ -408,10 +445,6 @@ class NuScenesDataset:
         return int(self._get("sample", sample_token)["timestamp"])
 
     # --- targets -----------------------------------------------------------------------------
-    def _ann_box_global(self, a: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-        """(centre (3,), rotation (3, 3)) of an annotation in the global frame."""
-        return np.asarray(a["translation"], dtype=np.float64), quat_to_matrix(a["rotation"])
-
     def box_velocity(self, a: dict[str, Any]) -> np.ndarray:
         """Global (3,) velocity of an annotation by the devkit's rule (NaN when undefined)."""
         prev, nxt = a.get("prev", ""), a.get("next", "")
@@ -427,30 +460,45 @@ class NuScenesDataset:
             return np.full(3, np.nan)
         return (np.asarray(last["translation"]) - np.asarray(first["translation"])) / dt
 
-    def _boxes(
-        self, anns: list[dict[str, Any]], g2e: np.ndarray, with_velocity: bool
-    ) -> np.ndarray:
-        """(N, 9) float64 boxes of annotations in the ego frame of ``g2e`` (global -> ego)."""
-        out = np.zeros((len(anns), 9))
-        for k, a in enumerate(anns):
-            c, r = self._ann_box_global(a)
-            out[k, :3] = apply(g2e, c[None])[0]
-            w, l, h = a["size"]
-            out[k, 3:6] = (w, l, h)
-            out[k, 6] = np.arctan2((g2e[:3, :3] @ r)[1, 0], (g2e[:3, :3] @ r)[0, 0])
-            if with_velocity:
-                v = self.box_velocity(a)
-                v = np.nan_to_num(g2e[:3, :3] @ np.nan_to_num(v, nan=0.0))
-                out[k, 7:9] = v[:2]
-        return out
-
-    def _labelled(self, sample_token: str) -> list[tuple[dict[str, Any], int]]:
-        """Annotations of a sample with a detection class, as (record, label)."""
-        out = []
+    def _global_boxes(self, sample_token: str) -> _GlobalBoxes:
+        """The labelled annotations of a sample as global-frame arrays (LRU-cached)."""
+        gb = self._gb_cache.get(sample_token)
+        if gb is not None:
+            self._gb_cache.move_to_end(sample_token)
+            return gb
+        anns, labels = [], []
         for a in self._anns.get(sample_token, []):
             lab = self._instance_label.get(a["instance_token"])
             if lab is not None:
-                out.append((a, lab))
+                anns.append(a)
+                labels.append(lab)
+        n = len(anns)
+        gb = _GlobalBoxes(
+            instance_tokens=[a["instance_token"] for a in anns],
+            labels=np.asarray(labels, dtype=np.int64),
+            ids=np.asarray([self._instance_id[a["instance_token"]] for a in anns], dtype=np.int64),
+            centres=np.asarray([a["translation"] for a in anns], dtype=np.float64).reshape(n, 3),
+            sizes=np.asarray([a["size"] for a in anns], dtype=np.float64).reshape(n, 3),
+            rotations=np.asarray([quat_to_matrix(a["rotation"]) for a in anns]).reshape(n, 3, 3),
+            velocities=np.nan_to_num(
+                np.asarray([self.box_velocity(a) for a in anns]).reshape(n, 3), nan=0.0
+            ),
+        )
+        self._gb_cache[sample_token] = gb
+        if len(self._gb_cache) > _BOX_CACHE_SAMPLES:
+            self._gb_cache.popitem(last=False)
+        return gb
+
+    @staticmethod
+    def _boxes_in(gb: _GlobalBoxes, g2e: np.ndarray) -> np.ndarray:
+        """(N, 9) float64 boxes (BOX_FIELDS) of ``gb`` in the ego frame of ``g2e`` (global -> ego)."""
+        r = g2e[:3, :3]
+        out = np.zeros((len(gb.labels), 9))
+        out[:, :3] = gb.centres @ r.T + g2e[:3, 3]
+        out[:, 3:6] = gb.sizes
+        m = np.einsum("ij,njk->nik", r, gb.rotations)  # box -> ego rotation, (N, 3, 3)
+        out[:, 6] = np.arctan2(m[:, 1, 0], m[:, 0, 0])
+        out[:, 7:9] = (gb.velocities @ r.T)[:, :2]
         return out
 
     def _occupancy(
@@ -458,17 +506,15 @@ class NuScenesDataset:
     ) -> tuple[np.ndarray, np.ndarray]:
         occ = np.zeros((OCC_STEPS, *grid.shape), dtype=np.int32)
         valid = np.zeros(OCC_STEPS, dtype=bool)
-        occ_labels = {CLASSES.index(c) for c in OCC_CLASSES}
         for k in range(OCC_STEPS):
             if i + k >= len(tokens):
                 break
             valid[k] = True
-            anns = [a for a, lab in self._labelled(tokens[i + k]) if lab in occ_labels]
-            boxes = self._boxes(anns, g2e, with_velocity=False)
-            for a, box in zip(anns, boxes, strict=True):
-                draw_polygon(
-                    occ[k], box_footprint(box), grid, self._instance_id[a["instance_token"]]
-                )
+            gb = self._global_boxes(tokens[i + k])
+            keep = np.isin(gb.labels, _OCC_LABELS)
+            boxes = self._boxes_in(gb, g2e)[keep]
+            for poly, iid in zip(footprints(boxes), gb.ids[keep], strict=True):
+                draw_polygon(occ[k], poly, grid, int(iid))
         return occ, valid
 
     def _ego_future(self, tokens: list[str], i: int, g2e: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -566,16 +612,14 @@ class NuScenesDataset:
             s2es.append(s2e)
         imgs = np.stack(images) if with_images else np.zeros((6, 0, 0, 3), dtype=np.uint8)
 
-        labelled = self._labelled(sample_token)
-        anns = [a for a, _ in labelled]
-        n = len(anns)
-        boxes = self._boxes(anns, g2e, with_velocity=True).astype(np.float32)
+        gb = self._global_boxes(sample_token)
+        n = len(gb.labels)
+        boxes = self._boxes_in(gb, g2e).astype(np.float32)
         fut = np.zeros((n, MOTION_STEPS, 2), dtype=np.float32)
         fut_valid = np.zeros((n, MOTION_STEPS), dtype=bool)
         past = np.zeros((n, PAST_STEPS, 2), dtype=np.float32)
         past_valid = np.zeros((n, PAST_STEPS), dtype=bool)
-        for r, a in enumerate(anns):
-            inst = a["instance_token"]
+        for r, inst in enumerate(gb.instance_tokens):
             for k in range(1, MOTION_STEPS + 1):
                 later = self._ann_at.get((inst, tokens[i + k])) if i + k < len(tokens) else None
                 if later is not None:
@@ -616,10 +660,8 @@ class NuScenesDataset:
             can_bus=can,
             command=command,
             gt_boxes=boxes.reshape(n, 9),
-            gt_labels=np.asarray([lab for _, lab in labelled], dtype=np.int64),
-            gt_instance_ids=np.asarray(
-                [self._instance_id[a["instance_token"]] for a in anns], dtype=np.int64
-            ),
+            gt_labels=gb.labels.copy(),
+            gt_instance_ids=gb.ids.copy(),
             gt_future_traj=fut,
             gt_future_valid=fut_valid,
             gt_past_traj=past,
@@ -632,7 +674,7 @@ class NuScenesDataset:
             ego_size=self.ego_size.copy(),
             has_map=vmap is not None,
             occupancy_valid=occ_valid,
-            gt_instance_tokens=[a["instance_token"] for a in anns],
+            gt_instance_tokens=list(gb.instance_tokens),
             image_paths=paths,
             location=location,
             grid=grid,

@@ -329,3 +329,15 @@ def test_small_world_matches_the_official_devkit(small_dataset):
         np.testing.assert_allclose(s.gt_boxes[r, 7:9], np.nan_to_num(box.velocity[:2]), atol=1e-4)
         checked += 1
     assert checked == s.num_boxes > 0
+
+
+def test_footprints_match_geometry_box_footprint():
+    from uniad.dataset import footprints
+    from uniad.geometry import box_footprint
+
+    rng = np.random.default_rng(0)
+    boxes = np.c_[
+        rng.normal(size=(5, 3)) * 10, rng.uniform(0.5, 5, (5, 3)), rng.uniform(-4, 4, (5, 3))
+    ]
+    np.testing.assert_allclose(footprints(boxes), np.stack([box_footprint(b) for b in boxes]))
+    assert footprints(np.zeros((0, 9))).shape == (0, 4, 2)
