@@ -77,7 +77,8 @@ class ResNet(nn.Module):
     Args:
         depth: 18, 34, 50 or 101.
         base_width: channels of the stem and of stage 1's 3x3 convolutions (64 in torchvision).
-        out_stages: 1-based stages to return (stage k has stride 2 ** (k + 1)).
+        out_stages: 1-based stages to return (stage k has stride 2 ** (k + 1)); stages after
+            the last one returned are not built.
         frozen_stages: stem (0 -> nothing; 1 -> stem and stage 1; k -> stem and stages 1..k)
             get ``requires_grad = False`` and their BatchNorms stay in eval mode.
         norm_eval: keep every BatchNorm in eval mode during training (statistics frozen).
@@ -114,7 +115,8 @@ class ResNet(nn.Module):
         inplanes = base_width
         self.out_channels: list[int] = []
         stage_channels = []
-        for i, n in enumerate(counts):
+        # stages after the last requested one are not built (they would get no gradient)
+        for i, n in enumerate(counts[: max(self.out_stages)]):
             planes = base_width * 2**i
             stride = 1 if i == 0 else 2
             layers = []
@@ -144,7 +146,10 @@ class ResNet(nn.Module):
         if self.frozen_stages < 0:
             return []
         mods: list[nn.Module] = [self.conv1, self.bn1]
-        mods += [getattr(self, f"layer{i}") for i in range(1, self.frozen_stages + 1)]
+        mods += [
+            getattr(self, f"layer{i}")
+            for i in range(1, min(self.frozen_stages, max(self.out_stages)) + 1)
+        ]
         return mods
 
     def _freeze(self) -> None:
