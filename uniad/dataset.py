@@ -294,7 +294,8 @@ class NuScenesDataset:
         self._scene_of: dict[str, tuple[str, int]] = {}
         self._scene_record: dict[str, dict[str, Any]] = {}
         for sc in t["scene"]:
-            tokens, tok = [], sc["first_sample_token"]
+            tokens: list[str] = []
+            tok = sc["first_sample_token"]
             while tok:
                 if len(tokens) > len(t["sample"]):
                     raise DatasetError(f"scene {sc['name']}: the sample.next chain has a cycle")
@@ -374,7 +375,7 @@ class NuScenesDataset:
         """The map location (log.location) of a scene."""
         sc = self._scene_record.get(scene_name)
         if sc is None:
-            self.scene_samples(scene_name)  # raises the unknown-scene error
+            raise DatasetError(f"unknown scene {scene_name!r} in {self.table_root}")
         return str(self._get("log", sc["log_token"]).get("location", ""))
 
     def vector_map(self, location: str) -> VectorMap | None:
@@ -517,7 +518,9 @@ class NuScenesDataset:
                 draw_polygon(occ[k], poly, grid, int(iid))
         return occ, valid
 
-    def _ego_future(self, tokens: list[str], i: int, g2e: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _ego_future(
+        self, tokens: list[str], i: int, g2e: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, int]:
         n = len(tokens)
         traj = np.zeros((PLAN_STEPS, 2), dtype=np.float32)
         valid = np.zeros(PLAN_STEPS, dtype=bool)
@@ -598,17 +601,17 @@ class NuScenesDataset:
                 raise DatasetError(
                     f"calibrated_sensor {cs['token']} of {ch} has no camera_intrinsic"
                 )
-            k = np.asarray(cs["camera_intrinsic"], dtype=np.float64).copy()
+            kmat = np.asarray(cs["camera_intrinsic"], dtype=np.float64).copy()
             if image_size_wh is not None:
                 if min(native) <= 0:
                     raise DatasetError(
                         f"sample_data {sd['token']} of {ch} has no width/height to scale from"
                     )
-                k[0] *= image_size_wh[0] / native[0]
-                k[1] *= image_size_wh[1] / native[1]
+                kmat[0] *= image_size_wh[0] / native[0]
+                kmat[1] *= image_size_wh[1] / native[1]
             # camera -> its own ego pose -> global -> the reference ego frame
             s2e = g2e @ self._pose_of(sd) @ transform(cs["translation"], cs["rotation"])
-            ks.append(k)
+            ks.append(kmat)
             s2es.append(s2e)
         imgs = np.stack(images) if with_images else np.zeros((6, 0, 0, 3), dtype=np.uint8)
 

@@ -280,13 +280,13 @@ def line_thickness_px(grid: BEVGrid) -> int:
 def draw_polyline(mask: np.ndarray, xy_ego: np.ndarray, grid: BEVGrid) -> None:
     """Draw an ego-frame polyline (P, 2) into a uint8 (H, W) mask, ``MAP_LINE_WIDTH_M`` wide."""
     cv2.polylines(
-        mask, [_to_pixels(xy_ego, grid)], False, 1, line_thickness_px(grid), cv2.LINE_8, _SHIFT
+        mask, [_to_pixels(xy_ego, grid)], False, (1,), line_thickness_px(grid), cv2.LINE_8, _SHIFT
     )
 
 
 def draw_polygon(mask: np.ndarray, xy_ego: np.ndarray, grid: BEVGrid, value: int = 1) -> None:
     """Fill an ego-frame polygon (P, 2) into an (H, W) uint8 / int32 mask with ``value``."""
-    cv2.fillPoly(mask, [_to_pixels(xy_ego, grid)], value, cv2.LINE_8, _SHIFT)
+    cv2.fillPoly(mask, [_to_pixels(xy_ego, grid)], (int(value),), cv2.LINE_8, _SHIFT)
 
 
 def rasterize(
