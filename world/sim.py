@@ -64,6 +64,8 @@ class Agent:
     ped_cum: np.ndarray | None = None
     ped_s: float = 0.0
     lat: float = 0.0  # sideways offset from the walking line
+    ox: float = 0.0  # current offset vector from the walking line
+    oy: float = 0.0
 
 
 @dataclass
@@ -316,7 +318,8 @@ class Simulator:
                     x, y, yaw = _interp(a.ped_poly, a.ped_cum, a.ped_s)
                     # stay off the walking line a little so pedestrians do not overlap
                     lat = float(rng.uniform(-0.8, 0.8))
-                    a.x, a.y, a.yaw = x - math.sin(yaw) * lat, y + math.cos(yaw) * lat, yaw
+                    a.ox, a.oy = -math.sin(yaw) * lat, math.cos(yaw) * lat
+                    a.x, a.y, a.yaw = x + a.ox, y + a.oy, yaw
                     a.v = 0.0 if standing else a.v0
                     a.lat = lat
                     if standing:
@@ -469,9 +472,14 @@ class Simulator:
                 a.ped_poly = poly
                 a.ped_cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
             x, y, yaw = _interp(a.ped_poly, a.ped_cum, a.ped_s)
-            lat = a.lat
-            a.x, a.y = x - math.sin(yaw) * lat, y + math.cos(yaw) * lat
-            a.yaw = yaw
+            # the sideways offset follows turns smoothly (time constant ~1 s), no jumps
+            tx, ty = -math.sin(yaw) * a.lat, math.cos(yaw) * a.lat
+            a.ox += (tx - a.ox) * 0.1
+            a.oy += (ty - a.oy) * 0.1
+            nx_, ny_ = x + a.ox, y + a.oy
+            if math.hypot(nx_ - a.x, ny_ - a.y) > 1e-3:
+                a.yaw = math.atan2(ny_ - a.y, nx_ - a.x)
+            a.x, a.y = nx_, ny_
 
 
 def simulate(town: Town, rng: np.random.Generator, frames: int) -> Recording:
