@@ -1,0 +1,54 @@
+"""``uniad bench``: CPU latency benchmark (see bench/runner.py)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "bench",
+        help="CPU latency: per module and end to end, onnxruntime vs torch eager, service path",
+        description="Benchmark (not a test): latency percentiles over a real synthetic scene, "
+        "onnxruntime and PyTorch eager through the same runtime, FLOPs and achieved GFLOP/s "
+        "against measured matmul peaks, and the HTTP / zenoh service path.",
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--models", metavar="DIR", help="export directory (default: bundled model)")
+    src.add_argument("--config", metavar="NAME", help="benchmark a config with random weights")
+    p.add_argument(
+        "--checkpoint",
+        metavar="CKPT",
+        help="weights for the torch side (default: DIR/checkpoint.pt)",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="writes bench.json, bench.md, latency_breakdown.png",
+    )
+    p.add_argument(
+        "--data", metavar="DIR", help="nuScenes-format dataroot (default: generate one scene)"
+    )
+    p.add_argument("--scene", metavar="NAME", help="scene of --data (default: the first)")
+    p.add_argument("--frames", type=int, default=20, help="timed frames (default 20)")
+    p.add_argument("--warmup", type=int, default=3, help="warm-up frames (default 3)")
+    p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-torch", action="store_true", help="skip the PyTorch eager comparison")
+    p.add_argument("--no-service", action="store_true", help="skip the HTTP / zenoh service path")
+    p.add_argument(
+        "--no-full-size", action="store_true", help="service path without 1600x900 images"
+    )
+    p.add_argument(
+        "--streams", default="1,2,4,8", help="concurrent stream counts (default 1,2,4,8)"
+    )
+    p.add_argument("--service-frames", type=int, default=8, help="frames per stream (default 8)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from bench.runner import run_bench
+
+    return run_bench(args)

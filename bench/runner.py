@@ -1,0 +1,368 @@
+"""``uniad bench``: per-module and end-to-end CPU latency, onnxruntime vs torch eager, in one run.
+
+Both backends run through the same runtime orchestrator (``service.runtime.Runtime``; the torch
+side swaps in ``export.torch_backend.TorchBackend``), on the keyframes of a real synthetic scene,
+so tracking state and agent counts are what a served stream sees. Per-module times are the
+runtime's own ``timing_ms`` stages. The service path starts the real server (``uniad serve``) in a
+subprocess on 127.0.0.1 and measures HTTP multipart and zenoh clients at several concurrent
+stream counts. This is a benchmark, not a test: nothing here asserts a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from bench.machine import cpu_info, measure_peaks, peak_rss_mib
+from bench.report import chart, markdown, percentiles
+from uniad.conventions import CAMERAS, COMMANDS
+from uniad.geometry import matrix_to_quat
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _scene(
+    data: str | None, scene: str | None, n: int, size_wh: tuple[int, int], seed: int, tmp: Path
+):
+    """(dataroot, scene name) with at least ``n`` keyframes; generates one if none is given."""
+    from uniad.dataset import NuScenesDataset
+
+    if data is None:
+        from world.generate import generate_world
+
+        root = generate_world(
+            tmp / f"scene_{size_wh[0]}x{size_wh[1]}",
+            scenes=1,
+            seed=seed,
+            image_size_wh=size_wh,
+            frames=max(n, 4),
+            workers=1,
+            val_fraction=0.0,
+            progress=False,
+        )
+        data = str(root)
+    ds = NuScenesDataset(data)
+    names = ds.scene_names()
+    name = scene or names[0]
+    if name not in names:
+        raise SystemExit(f"uniad bench: scene {name!r} not in {data}; scenes: {', '.join(names)}")
+    return ds, name
+
+
+def runtime_frames(ds: Any, scene: str, n: int) -> tuple[dict[str, Any], list[Any]]:
+    """(calibration, [service.runtime.Frame]) of the first ``n`` keyframes of a scene."""
+    from service.runtime import Frame
+
+    tokens = ds.scene_samples(scene)[:n]
+    frames, cal = [], None
+    for t in tokens:
+        s = ds.load(t)
+        if cal is None:
+            cal = {
+                cam: {
+                    "intrinsic": np.asarray(s.intrinsics[i]).tolist(),
+                    "translation": np.asarray(s.sensor2ego[i][:3, 3]).tolist(),
+                    "rotation": matrix_to_quat(np.asarray(s.sensor2ego[i][:3, :3])).tolist(),
+                }
+                for i, cam in enumerate(CAMERAS)
+            }
+        frames.append(
+            Frame(
+                images={cam: s.images[i] for i, cam in enumerate(CAMERAS)},
+                timestamp_us=int(s.timestamp_us),
+                command=COMMANDS[int(s.command)],
+                ego_translation=np.asarray(s.ego2global[:3, 3]),
+                ego_rotation=matrix_to_quat(np.asarray(s.ego2global[:3, :3])),
+                scene=scene,
+            )
+        )
+    return cal, frames
+
+
+def time_runtime(
+    rt: Any, cal: dict[str, Any], frames: list[Any], warmup: int, desc: str
+) -> dict[str, Any]:
+    """Step a stream through ``frames``; percentiles of every timing stage after ``warmup``."""
+    state = rt.new_state(cal)
+    stages: dict[str, list[float]] = {}
+    e2e: list[float] = []
+    tracks: list[int] = []
+    for i, fr in enumerate(tqdm(frames, desc=desc, unit="frame", leave=False)):
+        t0 = time.perf_counter()
+        state, res = rt.step(state, fr)
+        wall = (time.perf_counter() - t0) * 1000.0
+        if i < warmup:
+            continue
+        e2e.append(wall)
+        tracks.append(len(res.get("tracks") or []))
+        for k, v in (res.get("timing_ms") or {}).items():
+            if k != "total":
+                stages.setdefault(k, []).append(float(v))
+    return {
+        "end_to_end_ms": percentiles(e2e),
+        "modules_ms": {k: percentiles(v) for k, v in stages.items()},
+        "tracks_per_frame": {"min": min(tracks, default=0), "max": max(tracks, default=0)},
+    }
+
+
+def graph_gflops(backend: Any, cfg: Any) -> dict[str, float]:
+    """FLOPs of every task graph (torch's FlopCounterMode on the graph modules), GFLOPs."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from model.graphs import example_inputs
+
+    out = {}
+    for name, module in backend.graphs.items():
+        inputs = example_inputs(cfg, name)
+        with torch.no_grad(), FlopCounterMode(display=False) as fc:
+            module(*inputs)
+        out[name] = round(fc.get_total_flops() / 1e9, 3)
+    return out
+
+
+# --- service path ----------------------------------------------------------------------------
+class _Server:
+    """``uniad serve`` in a subprocess on loopback, stopped on exit."""
+
+    def __init__(self, models_dir: Path, threads: int, streams: int) -> None:
+        self.port, self.zport = _free_port(), _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.zenoh = f"tcp/127.0.0.1:{self.zport}"
+        cmd = [
+            sys.executable,
+            "-m",
+            "uniad.cli",
+            "serve",
+            "--models",
+            str(models_dir),
+            "--port",
+            str(self.port),
+            "--zenoh-listen",
+            self.zenoh,
+            "--threads",
+            str(threads),
+            "--max-concurrent-streams",
+            str(streams),
+            "--log-level",
+            "warning",
+        ]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    def __enter__(self) -> _Server:
+        import httpx
+
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(
+                    f"uniad serve exited: {self.proc.stderr.read().decode()[-2000:]}"
+                )
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        raise RuntimeError("uniad serve did not become ready within 120 s")
+
+    def __exit__(self, *exc: object) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def _service_run(
+    server: _Server,
+    transport: str,
+    streams: int,
+    frames: list[Any],
+    cal: dict[str, Any],
+    label: str,
+) -> dict[str, Any]:
+    """``streams`` clients, each sending ``frames`` in order on its own stream (closed loop)."""
+    from clients.http_client import HttpClient
+    from clients.zenoh_client import ZenohClient
+
+    lat: list[float] = []
+    decode: list[float] = []
+    overhead: list[float] = []
+    lost = [0]
+    lock = threading.Lock()
+
+    def client(k: int) -> None:
+        sid = f"bench-{transport}-{label}-{streams}-{k}"
+        c = HttpClient(server.url, sid) if transport == "http" else ZenohClient(server.zenoh, sid)
+        try:
+            c.register_stream(cal)
+            for fr in frames:
+                t0 = time.perf_counter()
+                try:
+                    res = c.send_frame(fr.images, fr.meta)
+                except Exception:  # noqa: BLE001 - a lost frame is counted, not fatal
+                    with lock:
+                        lost[0] += 1
+                    continue
+                ms = (time.perf_counter() - t0) * 1000.0
+                tm = res.get("timing_ms") or {}
+                compute = float(tm.get("total", 0.0)) - float(tm.get("decode", 0.0))
+                with lock:
+                    lat.append(ms)
+                    decode.append(float(tm.get("decode", 0.0)))
+                    overhead.append(ms - compute - float(tm.get("queue", 0.0)))
+        finally:
+            c.close()
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(streams)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    return {
+        "transport": transport,
+        "image_size": label,
+        "streams": streams,
+        "frames": streams * len(frames),
+        "lost": lost[0],
+        "latency_ms": percentiles(lat),
+        "throughput_fps": round(len(lat) / wall, 3) if wall > 0 else None,
+        "decode_ms_p50": percentiles(decode)["p50"],
+        "overhead_ms_p50": percentiles(overhead)["p50"],
+        "overhead_note": "client latency - (server total - decode) - queue: decode + transport + HTTP/zenoh + JSON",
+    }
+
+
+def service_bench(
+    models_dir: Path, scenes: dict[str, tuple[Any, str]], streams: list[int], n: int, threads: int
+) -> dict[str, Any]:
+    from clients.replay import scene_frames
+
+    runs = []
+    with _Server(models_dir, threads, max(streams)) as server:
+        for label, (ds, name) in scenes.items():
+            cal, it, _ = scene_frames(ds.dataroot, name, max_frames=n)
+            frames = list(it)
+            for transport in ("http", "zenoh"):
+                for k in streams:
+                    runs.append(_service_run(server, transport, k, frames, cal, label))
+                    r = runs[-1]
+                    print(
+                        f"  {transport:5s} {label:9s} streams={k}: p50 {r['latency_ms']['p50']:.1f} ms, "
+                        f"{r['throughput_fps']} fps, lost {r['lost']}"
+                    )
+    return {"runs": runs, "frames_per_stream": n}
+
+
+# --- the command -----------------------------------------------------------------------------
+def run_bench(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp_ctx = tempfile.TemporaryDirectory(prefix="uniad-bench-")
+    tmp = Path(tmp_ctx.name)
+    threads = int(args.threads)
+    report: dict[str, Any] = {"machine": cpu_info(), "threads": threads}
+
+    model = cfg = None
+    if args.config:
+        from export.cli import load_model
+        from export.exporter import export_model
+
+        model, cfg, _ = load_model(None, args.config, seed=args.seed)
+        models_dir = tmp / f"uniad-{args.config}"
+        export_model(model, cfg, models_dir, progress=True)
+        report["weights"] = f"random init (seed {args.seed})"
+    else:
+        from service.runtime import bundled_models_dir
+
+        models_dir = Path(args.models) if args.models else bundled_models_dir()
+        report["weights"] = str(models_dir)
+
+    from service.runtime import Runtime
+
+    rt = Runtime(models_dir, threads=threads)
+    report["config"] = rt.config["name"]
+    hi, wi = rt.config["image_size_hw"]
+    n = args.warmup + args.frames
+    ds, scene = _scene(args.data, args.scene, n, (int(wi), int(hi)), args.seed, tmp)
+    report.update({"scene": scene, "frames": args.frames, "warmup": args.warmup})
+    cal, frames = runtime_frames(ds, scene, n)
+    if len(frames) <= args.warmup:
+        raise SystemExit(
+            f"uniad bench: scene {scene!r} has {len(frames)} keyframes, need > {args.warmup}"
+        )
+
+    print(f"onnxruntime ({threads} threads), {len(frames)} frames of {scene} ...")
+    report["onnxruntime"] = time_runtime(rt, cal, frames, args.warmup, "onnxruntime")
+    report["peak_rss_mib_onnxruntime"] = round(peak_rss_mib(), 1)
+
+    report["gflops"] = {}
+    if not args.no_torch:
+        from export.torch_backend import TorchBackend
+
+        if model is None:
+            ckpt = Path(args.checkpoint) if args.checkpoint else models_dir / "checkpoint.pt"
+            if not ckpt.is_file():
+                raise SystemExit(
+                    f"uniad bench: the torch comparison needs the checkpoint of {models_dir} "
+                    f"({ckpt} is missing); pass --checkpoint CKPT or --no-torch"
+                )
+            backend = TorchBackend.from_checkpoint(ckpt, threads=threads)
+            cfg_obj = None
+        else:
+            backend = TorchBackend.from_model(model, cfg, threads=threads)
+            cfg_obj = cfg
+        trt = Runtime(models_dir, threads=threads, backend=backend)
+        print(f"torch eager ({threads} threads) ...")
+        report["torch"] = time_runtime(trt, cal, frames, args.warmup, "torch")
+        from model.config import UniADConfig
+
+        report["gflops"] = graph_gflops(backend, cfg_obj or UniADConfig.from_dict(rt.config))
+        o, t = (
+            report["onnxruntime"]["end_to_end_ms"]["p50"],
+            report["torch"]["end_to_end_ms"]["p50"],
+        )
+        report["speedup_onnxruntime_over_torch"] = round(t / o, 3) if o > 0 else None
+    else:
+        report["torch"] = None
+        report["speedup_onnxruntime_over_torch"] = None
+    report["peak_rss_mib"] = round(peak_rss_mib(), 1)
+
+    print("matmul peaks ...")
+    report["peaks"] = measure_peaks(threads)
+
+    report["service"] = {}
+    if not args.no_service:
+        streams = [int(x) for x in str(args.streams).split(",") if x.strip()]
+        sizes = {f"{wi}x{hi}": (ds, scene)}
+        if not args.no_full_size:
+            sizes["1600x900"] = _scene(None, None, args.service_frames, (1600, 900), args.seed, tmp)
+        print(f"service path: streams {streams}, {args.service_frames} frames per stream ...")
+        report["service"] = service_bench(models_dir, sizes, streams, args.service_frames, threads)
+
+    (out / "bench.json").write_text(json.dumps(report, indent=2))
+    md = markdown(report)
+    (out / "bench.md").write_text(md)
+    chart(report, out / "latency_breakdown.png")
+    print(md)
+    print(f"wrote {out / 'bench.json'}, {out / 'bench.md'}, {out / 'latency_breakdown.png'}")
+    tmp_ctx.cleanup()
+    return 0
