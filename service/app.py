@@ -80,7 +80,7 @@ class BodyLimitMiddleware:
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
-                    raise StarletteHTTPException(413, self._message(f"more than {seen} bytes"))
+                    raise StarletteHTTPException(413, self._message(f"at least {seen} bytes"))
             return message
 
         await self.app(scope, limited_receive, send)

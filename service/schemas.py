@@ -237,5 +237,4 @@ class ModelsPublic(BaseModel):
 
 
 class HealthPublic(BaseModel):
-    status: str
-    detail: str | None = None
+    status: str = Field(description="ok (/healthz) or ready (/readyz)")

@@ -77,6 +77,17 @@ def parse_meta(raw: bytes | str) -> FrameMeta:
         raise ServiceError(422, "invalid_meta", validation_message(e, "meta")) from None
 
 
+def _find_status(e: BaseException, status: int) -> BaseException | None:
+    """The exception with ``status_code == status`` in ``e`` or its exception groups, if any."""
+    if getattr(e, "status_code", None) == status:
+        return e
+    for sub in getattr(e, "exceptions", ()):
+        found = _find_status(sub, status)
+        if found is not None:
+            return found
+    return None
+
+
 async def read_frame(request: Request) -> tuple[dict[str, bytes], FrameMeta]:
     """The multipart body -> (camera -> encoded image bytes, meta)."""
     ctype = request.headers.get("content-type", "")
@@ -89,11 +100,10 @@ async def read_frame(request: Request) -> tuple[dict[str, bytes], FrameMeta]:
         )
     try:
         form = await request.form(max_files=len(CAMERAS) + 2, max_fields=len(CAMERAS) + 2)
-    except ServiceError:
-        raise
     except Exception as e:
-        if getattr(e, "status_code", None) == 413:
-            raise
+        too_large = _find_status(e, 413)
+        if too_large is not None:  # the body limit fired while the parser read the body
+            raise too_large from None
         raise ServiceError(400, "bad_request", f"malformed multipart body: {e}") from None
     images: dict[str, bytes] = {}
     meta_raw: bytes | str | None = None
