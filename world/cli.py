@@ -43,6 +43,12 @@ def _show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    from world.bench import main
+
+    return main(args)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``world generate`` and ``world show`` to the ``uniad`` parser."""
     p = subparsers.add_parser("world", help="the synthetic nuScenes-format driving world")
@@ -74,4 +80,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--no-boxes", action="store_true", help="do not draw projected GT boxes on the images"
     )
     s.set_defaults(func=_show)
+    b = sub.add_parser(
+        "bench", help="time the generator (N scenes per image size), print JSON figures"
+    )
+    b.add_argument("--scenes", type=int, default=4, help="scenes per size (default 4)")
+    b.add_argument("--frames", type=int, default=40, help="keyframes per scene (default 40)")
+    b.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    b.add_argument("--sizes", default="224x128,1600x900", help="comma-separated WxH list")
+    b.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    b.add_argument("--out", default=None, help="also write the JSON figures to this file")
+    b.set_defaults(func=_bench)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
