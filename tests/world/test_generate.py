@@ -260,3 +260,49 @@ def test_show_writes_a_picture(
         == 2
     )
     assert "out of range" in capsys.readouterr().err
+
+
+def test_written_annotations_project_onto_the_rendered_agents(small_world: Path) -> None:
+    """End to end: the devkit's boxes (from the written tables) cover the renderer's id pixels."""
+    from nuscenes.nuscenes import NuScenes
+    from nuscenes.utils.geometry_utils import view_points
+
+    from tests.fixtures.world import SMALL_WORLD
+    from world.generate import SceneWorld, token
+
+    nus = NuScenes(version=VERSION, dataroot=str(small_world), verbose=False)
+    scene = next(s for s in nus.scene if s["name"] == "scene-0000")
+    f = 5
+    tok = scene["first_sample_token"]
+    for _ in range(f):
+        tok = nus.get("sample", tok)["next"]
+    sample = nus.get("sample", tok)
+    sc = SceneWorld.build(
+        SMALL_WORLD["seed"], 0, SMALL_WORLD["image_size_wh"], SMALL_WORLD["frames"]
+    )
+    _images, ids, _areas = sc.render(f)
+    inst_of = {
+        token(SMALL_WORLD["seed"], "scene-0000", "instance", k): k + 1
+        for k in range(len(sc.rec.agents))
+    }
+    checked = 0
+    for ci, cam in enumerate(CAMERAS):
+        _path, boxes, k = nus.get_sample_data(sample["data"][cam])
+        for b in boxes:
+            ann = nus.get("sample_annotation", b.token)
+            oid = inst_of[ann["instance_token"]]
+            drawn = ids[ci] == oid
+            corners = b.corners()
+            if drawn.sum() < 20 or (corners[2] < 0.5).any():
+                continue
+            uv = view_points(corners, k, normalize=True)[:2].T.astype(np.float32)
+            m = np.zeros(ids[ci].shape, np.uint8)
+            cv2.fillConvexPoly(
+                m, cv2.convexHull(np.round(uv * 16).astype(np.int32)), 1, cv2.LINE_8, 4
+            )
+            m = cv2.dilate(m, np.ones((5, 5), np.uint8)).astype(bool)
+            assert (drawn & m).sum() == drawn.sum(), (
+                f"{cam}: annotation {b.token} misses its pixels"
+            )
+            checked += 1
+    assert checked >= 5
