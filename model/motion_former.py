@@ -655,3 +655,48 @@ def build_motion_head(cfg: UniADConfig) -> MotionHead:
         ffn_dim=m.ffn_dim,
         grid=cfg.grid(),
     )
+
+
+# --- official checkpoint names ------------------------------------------------------------------
+#: Official prediction/planning tensors with no counterpart here, and why.
+UNMAPPED_OFFICIAL_PREDICTION: dict[str, str] = {
+    "motion_head.layer_track_query_fuser.": "unused by the official forward (it takes the last "
+    "track-query layer, track_query[:, -1])",
+    "occ_head.transformer_decoder.post_norm.": "unused by the official forward (OccHead calls the "
+    "decoder layers one by one and never applies post_norm)",
+}
+
+#: Our tensors that are copies of an official tensor of another module (converted by copying).
+COPIED_FROM_OFFICIAL: dict[str, str] = {
+    "occ_head.boxes_query_embedding_layer.": "motion_head.boxes_query_embedding_layer.",
+    "planning_head.positional_encoding.": "pts_bbox_head.positional_encoding.",
+}
+
+#: Our tensors that the official state dict does not hold (loaded from a file officially).
+OURS_ONLY_PREDICTION: dict[str, str] = {
+    "motion_head.kmeans_anchors": "official: read from motion_anchor_infos_mode6.pkl, here a "
+    "buffer computed from the training data (model.anchors)",
+}
+
+
+def official_name_map_prediction(our_state_dict_keys: list[str]) -> dict[str, str]:
+    """Official ``uniad_base_e2e.pth`` name of every ``motion_head.*``, ``occ_head.*`` and
+    ``planning_head.*`` key of ours that has one.
+
+    Names are identical except ``COPIED_FROM_OFFICIAL`` (two of ours read the same official
+    tensor as another module); ``OURS_ONLY_PREDICTION`` keys and keys outside the three heads
+    are left out. Shapes are equal in the ``base`` config (tested).
+    """
+    out: dict[str, str] = {}
+    for key in our_state_dict_keys:
+        if not key.startswith(("motion_head.", "occ_head.", "planning_head.")):
+            continue
+        if key in OURS_ONLY_PREDICTION:
+            continue
+        for ours, official in COPIED_FROM_OFFICIAL.items():
+            if key.startswith(ours):
+                out[key] = official + key[len(ours) :]
+                break
+        else:
+            out[key] = key
+    return out
