@@ -186,13 +186,22 @@ def evaluate_tracking(
 
     Returns ``{"amota", "amotp", "recall", "ids", "motar", "mota", "motp", "classes",
     "per_class": {CLASS: {"amota", "amotp", "recall", "ids"}}}`` (NaN where the devkit gives NaN;
-    ``classes`` empty and everything NaN when the scenes have no trackable GT).
+    ``classes`` empty and everything NaN when the scenes have no trackable GT; the devkit's
+    worst values and ``no_predictions: True`` when the submission has no box at all).
     """
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.tracking.evaluate import TrackingEval
 
     version = version or find_version(dataroot)
     cfg = config_factory(TRACKING_CONFIG)
+    submitted = json.loads(Path(result_path).read_text()).get("results", {})
+    if not any(submitted.values()):
+        # the devkit cannot run without a single box; every metric takes the value the devkit
+        # gives an undefined metric of a class with GT (its ``metric_worst``), IDS is 0
+        worst = cfg.metric_worst
+        out = {k: float(worst[k]) for k in ("amota", "amotp", "recall", "motar", "mota", "motp")}
+        out["ids"] = 0.0
+        return {**out, "classes": [], "per_class": {}, "no_predictions": True}
     with contextlib.ExitStack() as stack:
         eval_set = stack.enter_context(devkit_split(scene_names))
         if not verbose:  # the devkit prints its progress with print()

@@ -1,0 +1,57 @@
+"""``uniad eval``: the paper's metrics on a split, through the served runtime (docs/METRICS.md)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "eval",
+        help="replay a split through the runtime and compute the paper's metrics",
+        description=(
+            "Replays every scene of a split through service.runtime.Runtime (the ONNX path) and "
+            "writes DIR/metrics.json, DIR/metrics.md and PNG plots of the error per horizon."
+        ),
+    )
+    p.add_argument("--data", required=True, type=Path, help="nuScenes-format dataroot")
+    p.add_argument("--split", required=True, choices=("train", "val", "all"))
+    p.add_argument("--models", type=Path, default=None, help="export dir (default: bundled)")
+    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument("--max-scenes", type=int, default=None, help="only the first N scenes")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from metrics.evaluate import evaluate_split, write_json
+    from metrics.report import markdown_report, write_plots
+
+    if not args.data.is_dir():
+        print(f"error: --data {args.data} is not a directory; pass a nuScenes-format dataroot")
+        return 2
+    try:
+        metrics = evaluate_split(
+            args.data,
+            args.split,
+            args.out,
+            models=args.models,
+            max_scenes=args.max_scenes,
+            threads=args.threads,
+            progress=not args.no_progress,
+        )
+    except ValueError as e:  # DatasetError, ManifestError and bad arguments
+        print(f"error: {e}")
+        return 2
+    write_json(metrics, args.out / "metrics.json")
+    text = markdown_report(metrics)
+    (args.out / "metrics.md").write_text(text)
+    plots = write_plots(metrics, args.out)
+    print(text)
+    print(
+        f"wrote {args.out / 'metrics.json'}, {args.out / 'metrics.md'}, "
+        + ", ".join(p.name for p in plots)
+    )
+    return 0

@@ -1,0 +1,189 @@
+"""The evaluation glue: results built from ground truth score perfectly, shifted ones exactly;
+``uniad eval`` end to end through the runtime on the small world with the nano export."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from metrics.evaluate import MOTION_KEYS, OCC_KEYS, Evaluator
+from service.result import occupancy_json, rle_encode
+from uniad.conventions import CLASSES, MAP_CLASSES, BEVGrid
+
+#: A coarse grid keeps the rasters cheap (50 x 50 cells of 2.048 m).
+GRID = BEVGrid().downsample(4)
+
+
+def _gt_result(sample: Any, shift_y: float = 0.0) -> dict[str, Any]:
+    """A result (ARCHITECTURE.md schema) that repeats the sample's ground truth; forecasts and
+    plans shifted by ``shift_y`` metres."""
+    boxes = sample.gt_boxes.astype(np.float64)
+    ids = sample.gt_instance_ids
+    tracks = [
+        {
+            "id": int(i),
+            "label": CLASSES[int(lab)],
+            "score": 0.9,
+            "center": b[0:3].tolist(),
+            "size": b[3:6].tolist(),
+            "yaw": float(b[6]),
+            "velocity": b[7:9].tolist(),
+        }  # fmt: skip
+        for i, lab, b in zip(ids, sample.gt_labels, boxes, strict=True)
+    ]
+    shift = np.array([0.0, shift_y])
+    forecasts = [
+        {"track_id": int(i), "modes": [{"probability": 1.0, "trajectory": (f + shift).tolist()}]}
+        for i, f in zip(ids, sample.gt_future_traj.astype(np.float64), strict=True)
+    ]
+    occ = occupancy_json(sample.occupancy > 0, sample.grid)
+    occ["instances"] = [
+        {"track_id": int(i), "data": rle_encode(sample.occupancy == i)}
+        for i in np.unique(sample.occupancy[sample.occupancy > 0])
+    ]
+    g = sample.grid
+    map_obj = {
+        "classes": list(MAP_CLASSES),
+        "shape": list(g.shape),
+        "range_m": [[g.x_min, g.x_max], [g.y_min, g.y_max]],
+        "encoding": "rle",
+        "masks": {c: rle_encode(sample.map_masks[k]) for k, c in enumerate(MAP_CLASSES)},
+    }
+    plan = (sample.ego_future_traj.astype(np.float64) + shift).tolist()
+    return {
+        "tracks": tracks,
+        "forecasts": forecasts,
+        "occupancy": occ,
+        "map": map_obj,
+        "plan": {"command": "straight", "trajectory": plan, "trajectory_raw": plan},
+    }
+
+
+@pytest.fixture(scope="module")
+def gt_samples(small_world: Path) -> list[list[Any]]:
+    from uniad.dataset import NuScenesDataset
+
+    ds = NuScenesDataset(small_world, split="all")
+    return [
+        [ds.load(t, grid=GRID, with_images=False) for t in ds.scene_samples(s)]
+        for s in ds.scene_names()
+    ]
+
+
+def _evaluate(scenes: list[list[Any]], shift_y: float = 0.0) -> dict[str, Any]:
+    ev = Evaluator(GRID)
+    for samples in scenes:
+        for s in samples:
+            ev.add(s, _gt_result(s, shift_y))
+        ev.end_scene()
+    return ev.compute(tracking={})
+
+
+def test_ground_truth_result_scores_perfectly(gt_samples: list[list[Any]]) -> None:
+    m = _evaluate(gt_samples)
+    mo = m["motion"]
+    assert mo["groups"]["vehicle"]["num_tp"] > 0
+    assert (mo["min_ade"], mo["min_fde"], mo["miss_rate"], mo["epa"]) == (0.0, 0.0, 0.0, 1.0)
+    assert m["motion"]["groups"]["all"]["epa"] == 1.0
+    present = [c for c, v in m["map"]["iou"].items() if not math.isnan(v)]
+    assert "drivable_area" in present
+    assert all(m["map"]["iou"][c] == 1.0 for c in present)
+    for k in OCC_KEYS:
+        assert m["occupancy"][k] == 1.0
+    assert m["occupancy"]["num_samples"] > 0
+    pl = m["planning"]
+    assert pl["num_samples"] > 0
+    assert pl["l2"] == {"1s": 0.0, "2s": 0.0, "3s": 0.0, "avg": 0.0}
+    assert pl["collision"]["avg"] == 0.0  # the world's ego does not drive through agents
+    # the baselines are scored on the same keyframes and are worse or equal
+    b = m["baselines"]
+    assert b["planning_constant_velocity"]["num_samples"] == pl["num_samples"]
+    assert b["planning_constant_velocity"]["l2"]["avg"] >= 0.0
+    assert b["motion_constant_position"]["min_ade"] > 0.0
+    assert b["occupancy_constant_velocity"]["iou_far"] <= 1.0
+
+
+def test_shifted_result_gives_exact_errors(gt_samples: list[list[Any]]) -> None:
+    m = _evaluate(gt_samples, shift_y=1.0)
+    assert m["motion"]["min_ade"] == pytest.approx(1.0)
+    assert m["motion"]["min_fde"] == pytest.approx(1.0)
+    assert m["motion"]["miss_rate"] == 0.0
+    for h in ("1s", "2s", "3s", "avg"):
+        assert m["planning"]["l2"][h] == pytest.approx(1.0)
+        assert m["baselines"]["planning_raw"]["l2"][h] == pytest.approx(1.0)
+
+
+def _contract_keys() -> dict[str, Any]:
+    plan = {"l2": ["1s", "2s", "3s", "avg"], "collision": ["1s", "2s", "3s", "avg"]}
+    return {
+        "tracking": ["amota", "amotp", "recall", "ids"],
+        "map": {"iou": list(MAP_CLASSES)},
+        "motion": list(MOTION_KEYS),
+        "occupancy": list(OCC_KEYS),
+        "planning": plan,
+        "baselines": {
+            "motion_constant_velocity": list(MOTION_KEYS),
+            "motion_constant_position": list(MOTION_KEYS),
+            "planning_constant_velocity": plan,
+            "planning_raw": plan,
+            "occupancy_constant_velocity": list(OCC_KEYS),
+        },
+    }
+
+
+def _leaves(spec: Any, d: dict[str, Any], path: str = "") -> list[tuple[str, dict, Any]]:
+    """(path, containing block, value) of every contract key; asserts each is present."""
+    out = []
+    for k in spec:
+        assert k in d, f"metrics.json lacks {path}{k}"
+        if isinstance(spec, dict):
+            out += _leaves(spec[k], d[k], f"{path}{k}.")
+        else:
+            out.append((f"{path}{k}", d, d[k]))
+    return out
+
+
+@pytest.mark.slow
+def test_uniad_eval_end_to_end(
+    small_world: Path, request: pytest.FixtureRequest, tmp_path: Path, capsys: Any
+) -> None:
+    from uniad.cli import main
+
+    try:
+        models_dir, _ = request.getfixturevalue("nano_export")
+    except pytest.FixtureLookupError:
+        pytest.skip("the nano_export fixture (tests/fixtures/models.py) has not landed yet")
+    except ModuleNotFoundError as e:
+        if not str(e.name).startswith(("model.", "export.")):
+            raise
+        pytest.skip(f"nano_export needs {e.name}, which has not landed yet")
+    out = tmp_path / "eval"
+    rc = main(
+        ["eval", "--data", str(small_world), "--split", "val", "--models", str(models_dir),
+         "--out", str(out), "--threads", "2", "--no-progress"]
+    )  # fmt: skip
+    printed = capsys.readouterr().out
+    assert rc == 0
+    assert "AMOTA" in printed and "minADE" in printed and "avg L2" in printed
+    m = json.loads((out / "metrics.json").read_text())
+    leaves = _leaves(_contract_keys(), m)
+    assert len(leaves) == 4 + 4 + 4 + 4 + 8 + 4 + 4 + 8 + 8 + 4
+    for path, block, v in leaves:
+        if v is None:
+            # documented: ADE / FDE / MR are undefined without a matched agent (an untrained
+            # model rarely puts a track within 1 m of one); everything else is always defined
+            assert path.rsplit(".", 1)[-1] in ("min_ade", "min_fde", "miss_rate"), f"{path} null"
+            assert block["groups"]["vehicle"]["num_tp"] == 0, f"{path} null despite matches"
+        else:
+            assert isinstance(v, int | float) and math.isfinite(v), f"{path} = {v!r}"
+    assert m["meta"]["frames"] == 16 and m["meta"]["split"] == "val"
+    assert m["planning"]["num_samples"] > 0
+    assert (out / "metrics.md").read_text().startswith("# UniAD evaluation")
+    for name in ("motion_ade_per_step", "planning_l2_per_step", "planning_collision_per_step"):
+        assert (out / f"{name}.png").stat().st_size > 1000
+    assert (out / "tracking_submission.json").exists()
