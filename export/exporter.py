@@ -66,7 +66,9 @@ def _export_one(
             )
         return "torch.onnx (dynamo=False)"
     except Exception as legacy_error:  # noqa: BLE001 - fall back to the other exporter
-        log.warning("legacy ONNX export of %s failed (%s); trying dynamo=True", path.stem, legacy_error)
+        log.warning(
+            "legacy ONNX export of %s failed (%s); trying dynamo=True", path.stem, legacy_error
+        )
         try:
             prog = torch.onnx.export(
                 module,
@@ -116,7 +118,9 @@ def _value_shape(v: onnx.ValueInfoProto) -> tuple[tuple[int | str, ...], int]:
     return dims, t.elem_type
 
 
-def conform_io(model: onnx.ModelProto, spec: dict[str, list[tuple[str, tuple[int, ...], str]]]) -> None:
+def conform_io(
+    model: onnx.ModelProto, spec: dict[str, list[tuple[str, tuple[int, ...], str]]]
+) -> None:
     """Make the graph's inputs exactly the contract's (in order, re-adding unused ones) and
     check inputs and outputs against it; raises :class:`ExportError` on a mismatch."""
     g = model.graph
@@ -134,6 +138,10 @@ def conform_io(model: onnx.ModelProto, spec: dict[str, list[tuple[str, tuple[int
         raise ExportError(f"graph {name!r} has inputs {extra} that the contract does not list")
     del g.input[:]
     g.input.extend(new_inputs)
+    # The tracer leaves some dims symbolic (e.g. behind Where); the contract fixes them all.
+    for values, kind in ((g.input, "inputs"), (g.output, "outputs")):
+        for v, (_, shape, _) in zip(values, spec[kind], strict=False):
+            _pin_shape(v, shape)
     for kind, values in (("inputs", list(g.input)), ("outputs", list(g.output))):
         got = [(v.name, *_value_shape(v)) for v in values]
         want = [(n, tuple(s), _DTYPES[d]) for n, s, d in spec[kind]]
@@ -142,6 +150,17 @@ def conform_io(model: onnx.ModelProto, spec: dict[str, list[tuple[str, tuple[int
                 f"graph {name!r} {kind} {got} differ from uniad/graph_spec.py {want} "
                 "(names, static shapes, dtypes); fix model/graphs.py"
             )
+
+
+def _pin_shape(v: onnx.ValueInfoProto, shape: tuple[int, ...]) -> None:
+    """Replace symbolic dims of ``v`` by the contract's static ``shape`` (static dims stay)."""
+    t = v.type.tensor_type
+    if len(t.shape.dim) != len(shape):
+        return  # rank mismatch: reported by the comparison below
+    for d, want in zip(t.shape.dim, shape, strict=True):
+        if not d.HasField("dim_value"):
+            d.Clear()
+            d.dim_value = int(want)
 
 
 def set_metadata(model: onnx.ModelProto, props: dict[str, str]) -> None:
@@ -236,9 +255,14 @@ def export_model(
         training=training,
         source=source,
         opset=opset,
-        exporter=kinds[0] if len(kinds) == 1 else ", ".join(f"{g}: {e}" for g, e in exporters.items()),
-        extra={"torch_version": torch.__version__, "onnx_version": onnx.__version__,
-               "simplified": bool(simplify)},  # fmt: skip
+        exporter=kinds[0]
+        if len(kinds) == 1
+        else ", ".join(f"{g}: {e}" for g, e in exporters.items()),
+        extra={
+            "torch_version": torch.__version__,
+            "onnx_version": onnx.__version__,
+            "simplified": bool(simplify),
+        },  # fmt: skip
     )
     write_manifest(out, manifest)
     return manifest

@@ -39,16 +39,21 @@ def graph_parity(
     traces: Iterable[dict[str, dict[str, dict[str, np.ndarray]]]],
     reference: Backend,
     other: Backend,
-) -> dict[str, dict[str, float]]:
-    """``{graph: {output: max abs diff}}`` over all recorded frames, both backends fed the same."""
-    worst: dict[str, dict[str, float]] = {}
+) -> dict[str, dict[str, dict[str, float]]]:
+    """``{graph: {output: {"max_abs_diff", "max_abs_ref"}}}`` over all recorded frames, both
+    backends fed the same inputs (``max_abs_ref``: the reference output's largest magnitude,
+    to judge the difference against)."""
+    worst: dict[str, dict[str, dict[str, float]]] = {}
     for trace in traces:
         for graph, io in trace.items():
             a = reference.run(graph, io["inputs"])
             b = other.run(graph, io["inputs"])
             w = worst.setdefault(graph, {})
             for name in a:
-                w[name] = max(w.get(name, 0.0), max_abs_diff(a[name], b[name]))
+                e = w.setdefault(name, {"max_abs_diff": 0.0, "max_abs_ref": 0.0})
+                e["max_abs_diff"] = max(e["max_abs_diff"], max_abs_diff(a[name], b[name]))
+                ref = np.abs(np.asarray(a[name], np.float64))
+                e["max_abs_ref"] = max(e["max_abs_ref"], float(ref.max()) if ref.size else 0.0)
     return worst
 
 
@@ -118,7 +123,9 @@ def compare_runs(
         "plan_max_m": worst("plan_max_m"),
         "plan_raw_max_m": worst("plan_raw_max_m"),
         "occupancy_equal_fraction_min": worst("occupancy_equal_fraction", min),
-        "per_graph_max_abs_diff": {g: max(v.values()) for g, v in per_graph.items()},
+        "per_graph_max_abs_diff": {
+            g: max(e["max_abs_diff"] for e in v.values()) for g, v in per_graph.items()
+        },
     }
     return {
         "summary": summary,
@@ -129,12 +136,16 @@ def compare_runs(
     }
 
 
-def synthetic_frames(n: int, image_size_wh: tuple[int, int] = (224, 128), seed: int = 0) -> list[Frame]:
+def synthetic_frames(
+    n: int, image_size_wh: tuple[int, int] = (224, 128), seed: int = 0
+) -> list[Frame]:
     """``n`` frames of a stream without a dataset: smooth random images that change slowly,
     the default rig, the ego driving 2.5 m per 0.5 s along +x with a slight turn."""
     rng = np.random.default_rng(seed)
     w, h = image_size_wh
-    base = {c: rng.integers(0, 255, (h // 8 + 1, w // 8 + 1, 3)).astype(np.float32) for c in CAMERAS}
+    base = {
+        c: rng.integers(0, 255, (h // 8 + 1, w // 8 + 1, 3)).astype(np.float32) for c in CAMERAS
+    }
     frames = []
     for i in range(n):
         images = {}
