@@ -11,6 +11,16 @@ from model.deformable_attention import (
 )
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One intra-op thread: on a shared 2-core machine, OpenMP threads spinning against other
+    processes make these small ops tens of times slower. Restored afterwards."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _random_inputs(shapes, b=2, q=5, nh=2, dh=3, p=3, seed=0):
     g = torch.Generator().manual_seed(seed)
     s = sum(h * w for h, w in shapes)

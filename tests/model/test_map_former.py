@@ -12,12 +12,22 @@ import torch
 from model.config import base, nano
 from model.losses.common import dice_loss, generalized_box_iou, sigmoid_focal_loss
 from model.losses.map_loss import hungarian_match, map_loss, masks_to_boxes
-from model.map_former import build_map_former
+from model.map_former import MapFormer, build_map_former
 from uniad.graph_spec import graph_specs
 
 CFG = nano()
 HW, D = CFG.bev.bev_h * CFG.bev.bev_w, CFG.embed_dims
 TSV = pathlib.Path(__file__).resolve().parents[2] / "model/reference/uniad_base_e2e_state_dict.tsv"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One intra-op thread: on a shared 2-core machine, OpenMP threads spinning against other
+    processes make these small ops tens of times slower. Restored afterwards."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
@@ -114,25 +124,39 @@ def test_matching_assigns_the_obvious_pairs():
     assert empty_p.numel() == empty_g.numel() == 0
 
 
-def _targets():
-    h, w = CFG.bev.bev_h, CFG.bev.bev_w
+def _targets(h, w):
     masks = torch.zeros(3, h, w, dtype=torch.bool)
-    masks[0, 10:12, 4:40] = True  # a divider along x
-    masks[1, 30:46, 30:33] = True  # a boundary along y
-    masks[2, 20:26, 20:30] = True  # a crossing
+    masks[0, h // 5 : h // 5 + 2, 2 : w - 4] = True  # a divider along x
+    masks[1, h // 2 :, w // 2 : w // 2 + 2] = True  # a boundary along y
+    masks[2, h // 3 : h // 2, w // 3 : w // 2] = True  # a crossing
     stuff = torch.zeros(1, h, w, dtype=torch.bool)
-    stuff[0, 5:45] = True
+    stuff[0, 2 : h - 2] = True
     return torch.tensor([0, 1, 2]), masks, stuff
 
 
 def test_loss_decreases_when_overfitting_one_sample():
     torch.manual_seed(0)
-    model = build_map_former(CFG).train()
-    bev = torch.randn(1, HW, D)
-    labels, masks, stuff = _targets()
+    # a smaller MapFormer than nano keeps this fast on a shared CPU
+    model = MapFormer(
+        embed_dims=32,
+        bev_h=20,
+        bev_w=20,
+        num_thing_queries=8,
+        num_stuff_queries=1,
+        num_thing_classes=3,
+        encoder_layers=1,
+        location_layers=2,
+        mask_layers=1,
+        stuff_mask_layers=1,
+        num_heads=4,
+        num_points=4,
+        ffn_dim=64,
+    ).train()
+    bev = torch.randn(1, 400, 32)
+    labels, masks, stuff = _targets(20, 20)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     history = []
-    for _ in range(25):
+    for _ in range(40):
         losses = map_loss(model(bev), labels, masks, stuff)
         total = sum(losses.values())
         opt.zero_grad()
@@ -148,7 +172,7 @@ def test_loss_decreases_when_overfitting_one_sample():
 def test_loss_terms_are_finite_with_no_things_and_reject_wrong_sizes(model):
     model.train()
     out = model(torch.randn(1, HW, D))
-    _, _, stuff = _targets()
+    _, _, stuff = _targets(CFG.bev.bev_h, CFG.bev.bev_w)
     empty = torch.zeros(0, CFG.bev.bev_h, CFG.bev.bev_w, dtype=torch.bool)
     losses = map_loss(out, torch.zeros(0, dtype=torch.long), empty, stuff)
     assert all(torch.isfinite(v) for v in losses.values())
