@@ -13,7 +13,7 @@ import json
 import math
 import multiprocessing as mp
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ from uniad.conventions import (
     default_rig,
 )
 from uniad.geometry import transform, yaw_to_quat
-from world.render import Appearance, Renderer, RenderObject, object_parts, paint_ground
+from world.render import Appearance, Part, Renderer, RenderObject, object_parts, paint_ground
 from world.sim import simulate
 from world.town import build_town
 
@@ -143,6 +143,7 @@ class SceneWorld:
     ground: Any
     renderer: Renderer
     dists: np.ndarray  # (T, A) distance of every agent to the ego
+    _templates: dict[int, list[Part]] = field(default_factory=dict)
 
     @classmethod
     def build(
@@ -179,7 +180,19 @@ class SceneWorld:
         for k, a in enumerate(self.rec.agents):
             if self.dists[f, k] > RENDER_RANGE_M:
                 continue
-            parts = object_parts(a.cls, self.box(f, k), a.colour, seed=a.id * 7919 + self.index)
+            if k not in self._templates:  # the parts in the agent's own frame, built once
+                w, ln, h = a.size
+                origin = np.array([0.0, 0.0, h / 2, w, ln, h, 0.0])
+                self._templates[k] = object_parts(
+                    a.cls, origin, a.colour, seed=a.id * 7919 + self.index
+                )
+            x, y, yaw, _v = self.rec.states[f, k]
+            c, s = math.cos(yaw), math.sin(yaw)
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            parts = [
+                Part(p.corners @ rot.T + [x, y, 0.0], p.colour, p.face_colours, p.layer)
+                for p in self._templates[k]
+            ]
             objs.append(RenderObject(k + 1, parts))
         frng = np.random.default_rng([self.seed, self.index, f, 7])
         images, ids = self.renderer.render(self.ego2local(f), objs, self.app, self.ground, frng)

@@ -165,6 +165,7 @@ class Renderer:
             )
         self._scene_cache: tuple[tuple, list] | None = None
         self.last_areas: dict[int, float] = {}
+        self._noise: np.ndarray | None = None
 
     # --- per-scene backgrounds ----------------------------------------------------------------
     def _backgrounds(self, app: Appearance) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -355,7 +356,18 @@ class Renderer:
         f *= gain
         if rng.random() < app.blur_prob:
             f = cv2.GaussianBlur(f, (3, 3), float(rng.uniform(0.4, 0.9)))
-        f += rng.standard_normal(f.shape, dtype=np.float32) * np.float32(app.noise_sigma)
+        # sensor noise: a random window of a fixed noise bank (much cheaper than fresh normals)
+        w, h = self.size
+        if self._noise is None:
+            bank = np.random.default_rng(20231).standard_normal(
+                (h + 32, w + 32, 3), dtype=np.float32
+            )
+            self._noise = bank
+        dx, dy = (int(v) for v in rng.integers(0, 32, 2))
+        noise = self._noise[dy : dy + h, dx : dx + w]
+        if rng.random() < 0.5:
+            noise = noise[::-1, ::-1]
+        f += noise * np.float32(app.noise_sigma)
         return np.clip(f, 0, 255).astype(np.uint8)
 
 

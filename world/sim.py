@@ -13,6 +13,7 @@ The simulation runs at ``DT`` s and records a keyframe every ``STEP_S`` s.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -63,6 +64,10 @@ class Agent:
     ped_poly: np.ndarray | None = None
     ped_cum: np.ndarray | None = None
     ped_s: float = 0.0
+    pl: list = field(default_factory=list)  # the path as Python lists (fast scalar lookups)
+    cl: list = field(default_factory=list)
+    ped_pl: list = field(default_factory=list)
+    ped_cl: list = field(default_factory=list)
     lat: float = 0.0  # sideways offset from the walking line
     ox: float = 0.0  # current offset vector from the walking line
     oy: float = 0.0
@@ -92,14 +97,14 @@ def _path_from(town: Town, route: list[str]) -> tuple[np.ndarray, np.ndarray]:
     return p, np.concatenate([[0.0], np.cumsum(seg)])
 
 
-def _interp(pts: np.ndarray, cum: np.ndarray, s: float) -> tuple[float, float, float]:
-    s = min(max(s, 0.0), float(cum[-1]))
-    i = int(np.searchsorted(cum, s, side="right") - 1)
-    i = min(max(i, 0), len(pts) - 2)
+def _interp(pts: list[list[float]], cum: list[float], s: float) -> tuple[float, float, float]:
+    """Point (x, y) and heading at arc length ``s`` of a polyline given as Python lists."""
+    n = len(pts)
+    s = min(max(s, 0.0), cum[-1])
+    i = min(max(bisect.bisect_right(cum, s) - 1, 0), n - 2)
+    (x0, y0), (x1, y1) = pts[i], pts[i + 1]
     t = (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
-    p = pts[i] + t * (pts[i + 1] - pts[i])
-    d = pts[i + 1] - pts[i]
-    return float(p[0]), float(p[1]), math.atan2(d[1], d[0])
+    return x0 + t * (x1 - x0), y0 + t * (y1 - y0), math.atan2(y1 - y0, x1 - x0)
 
 
 class Simulator:
@@ -140,6 +145,7 @@ class Simulator:
             n_before = len(a.route)
             self._choose_next(a, is_ego)
             a.pts, a.cum = _path_from(self.town, a.route)
+            a.pl, a.cl = a.pts.tolist(), a.cum.tolist()
             if a.stop_s == -2.0:
                 # stop line = start of the new connector = end of the previous segment
                 a.stop_s = old_len if n_before > 0 else -1.0
@@ -154,6 +160,7 @@ class Simulator:
             if a.stop_s >= 0:
                 a.stop_s -= first
             a.pts, a.cum = _path_from(self.town, a.route)
+            a.pl, a.cl = a.pts.tolist(), a.cum.tolist()
 
     # --- spawning ----------------------------------------------------------------------------
     def _colour(self, cls: str) -> tuple[int, int, int]:
@@ -231,7 +238,7 @@ class Simulator:
         self.ego.route = [ego_lane.id]
         self.ego.s = ego_lane.length * float(rng.uniform(0.1, 0.5))
         self._extend(self.ego, True)
-        self.ego.x, self.ego.y, self.ego.yaw = _interp(self.ego.pts, self.ego.cum, self.ego.s)
+        self.ego.x, self.ego.y, self.ego.yaw = _interp(self.ego.pl, self.ego.cl, self.ego.s)
         self.ego.v = self.ego.v0 * 0.8
         ego_xy = np.array([self.ego.x, self.ego.y])
         # moving vehicles
@@ -256,7 +263,7 @@ class Simulator:
                     cls = "car"
                 a = self._new(cls, "vehicle", route=[ln.id], s=float(s))
                 self._extend(a, False)
-                a.x, a.y, a.yaw = _interp(a.pts, a.cum, a.s)
+                a.x, a.y, a.yaw = _interp(a.pl, a.cl, a.s)
                 a.v = a.v0 * float(rng.uniform(0.5, 1.0))
                 a.attr = "cycle.with_rider" if cls == "bicycle" else "vehicle.moving"
         # parked vehicles beyond the sidewalk, parallel to the road
@@ -314,8 +321,9 @@ class Simulator:
                     a.ped_cum = np.concatenate(
                         [[0.0], np.cumsum(np.hypot(*np.diff(a.ped_poly, axis=0).T))]
                     )
+                    a.ped_pl, a.ped_cl = a.ped_poly.tolist(), a.ped_cum.tolist()
                     a.ped_s = float(rng.uniform(0, length))
-                    x, y, yaw = _interp(a.ped_poly, a.ped_cum, a.ped_s)
+                    x, y, yaw = _interp(a.ped_pl, a.ped_cl, a.ped_s)
                     # stay off the walking line a little so pedestrians do not overlap
                     lat = float(rng.uniform(-0.8, 0.8))
                     a.ox, a.oy = -math.sin(yaw) * lat, math.cos(yaw) * lat
@@ -447,7 +455,7 @@ class Simulator:
             a.v = max(0.0, a.v + acc * DT)
             # pure pursuit on the path (kinematic unicycle)
             ld = max(3.0, 0.9 * a.v + 2.0)
-            tx, ty, _ = _interp(a.pts, a.cum, a.s + ld)
+            tx, ty, _ = _interp(a.pl, a.cl, a.s + ld)
             alpha = math.atan2(ty - a.y, tx - a.x) - a.yaw
             alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
             curv = max(-0.35, min(0.35, 2 * math.sin(alpha) / ld))
@@ -471,7 +479,8 @@ class Simulator:
                 a.ped_prev, a.ped_node = a.ped_node, j
                 a.ped_poly = poly
                 a.ped_cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
-            x, y, yaw = _interp(a.ped_poly, a.ped_cum, a.ped_s)
+                a.ped_pl, a.ped_cl = a.ped_poly.tolist(), a.ped_cum.tolist()
+            x, y, yaw = _interp(a.ped_pl, a.ped_cl, a.ped_s)
             # the sideways offset follows turns smoothly (time constant ~1 s), no jumps
             tx, ty = -math.sin(yaw) * a.lat, math.cos(yaw) * a.lat
             a.ox += (tx - a.ox) * 0.1
