@@ -43,7 +43,7 @@ from metrics.occupancy import (
 )
 from metrics.planning import PlanningAccumulator, constant_velocity_plan
 from metrics.tracking import TrackingSubmission
-from service.result import rle_encode
+from service.result import rle_decode, rle_encode
 from uniad.conventions import CLASSES, COMMANDS, PLAN_STEPS, STATIC_CLASSES, BEVGrid
 from uniad.geometry import apply_2d, invert, matrix_to_quat, yaw_of
 
@@ -302,6 +302,20 @@ def occupancy_instances(
     return out
 
 
+def _check_instances(occ: dict[str, Any]) -> None:
+    """The per-track instances must cover exactly the result's merged occupancy."""
+    shape = [int(v) for v in occ["shape"]]
+    union = np.zeros(shape, dtype=bool)
+    for inst in occ["instances"]:
+        union |= rle_decode(inst["data"], shape)
+    if not np.array_equal(union, rle_decode(occ["data"], shape)):
+        raise RuntimeError(
+            "the occupancy instances rebuilt from the occ graph's logits differ from the result's "
+            "merged occupancy: the runtime's merge rule changed; update "
+            "metrics.evaluate.occupancy_instances to match service.runtime"
+        )
+
+
 def _frame(sample: Any, frame_cls: type) -> Any:
     from uniad.conventions import CAMERAS
 
@@ -378,6 +392,7 @@ def evaluate_split(
             if occ is not None:
                 if not occ.get("instances"):
                     occ["instances"] = occupancy_instances(trace, result, rt.occ_logit_threshold)
+                    _check_instances(occ)
                 g = grid_of(occ)
                 if g != sample.grid:  # the result's occupancy grid is not the runtime grid
                     occ_grid = g
