@@ -8,7 +8,7 @@ import threading
 import httpx
 import pytest
 
-from clients.http_client import HttpClient
+from clients.http_client import HttpClient, calibration_json
 from tests.fixtures.service import strip_timing
 
 
@@ -148,3 +148,25 @@ def test_unknown_routes_and_methods_use_the_error_shape(live_service, path: str)
     assert r.status_code in (404, 405)
     body = r.json()
     assert set(body) == {"error"} and set(body["error"]) == {"code", "message"}
+
+
+def test_frame_options_reset_and_inline_calibration(
+    live_service, service_scene, reference_results
+) -> None:
+    calibration, frames = service_scene
+    with HttpClient(live_service.url, "options") as c:
+        c.register_stream(calibration)
+        r0 = c.send_frame(
+            frames[0].images, {**frames[0].meta, "include_map": True, "include_occupancy": False}
+        )
+        assert r0["occupancy"] is None and isinstance(r0["map"], dict)
+        assert strip_timing({**r0, "map": None, "occupancy": None}) == strip_timing(
+            {**reference_results[0], "map": None, "occupancy": None}
+        )
+        inline = calibration_json(calibration)["cameras"]
+        r1 = c.send_frame(frames[1].images, {**frames[1].meta, "cameras": inline})
+        assert strip_timing(r1) == strip_timing(reference_results[1])  # same rig, inline
+        # an earlier timestamp is fine with reset: the stream starts over (no 409)
+        r = c.send_frame(frames[0].images, {**frames[0].meta, "reset": True})
+        assert r["timestamp"] == frames[0].meta["timestamp"]
+        assert c.status()["last_timestamp"] == frames[0].meta["timestamp"]
