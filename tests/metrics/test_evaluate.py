@@ -187,3 +187,64 @@ def test_uniad_eval_end_to_end(
     for name in ("motion_ade_per_step", "planning_l2_per_step", "planning_collision_per_step"):
         assert (out / f"{name}.png").stat().st_size > 1000
     assert (out / "tracking_submission.json").exists()
+
+
+def test_occupancy_instances_from_the_occ_trace() -> None:
+    from metrics.evaluate import _check_instances, occupancy_instances
+    from service.result import rle_decode
+
+    h = w = 8
+    logits = np.full((1, 3, 5, h, w), -5.0, dtype=np.float32)  # (1, Na, To, H, W), 2 live rows
+    logits[0, 0, :, 0:4, 0:4] = 2.0  # agent row 0: top-left block
+    logits[0, 1, :, 2:6, 2:6] = 3.0  # agent row 1 overlaps it and wins where both are on
+    logits[0, 2] = 9.0  # a padded row (agent_mask 0) must be ignored
+    boxes = np.zeros((1, 3, 9), dtype=np.float32)
+    boxes[0, 0, :2] = [10.0, 0.0]
+    boxes[0, 1, :2] = [-4.0, 3.0]
+    trace = {
+        "occ": {
+            "inputs": {"agent_mask": np.array([[1.0, 1.0, 0.0]]), "agent_boxes": boxes},
+            "outputs": {"occ_logits": logits},
+        }
+    }
+    result = {
+        "tracks": [
+            {"id": 21, "label": "car", "score": 0.5, "center": [-4.0, 3.0, 0.0],
+             "size": [2, 4, 1.5], "yaw": 0.0, "velocity": [0, 0]},
+            {"id": 20, "label": "car", "score": 0.5, "center": [10.0, 0.0, 0.0],
+             "size": [2, 4, 1.5], "yaw": 0.0, "velocity": [0, 0]},
+        ]
+    }  # fmt: skip
+    inst = occupancy_instances(trace, result, logit_threshold=0.0)
+    by_id = {i["track_id"]: rle_decode(i["data"], (5, h, w)) for i in inst}
+    assert set(by_id) == {20, 21}
+    assert by_id[21][:, 2:6, 2:6].all() and by_id[21].sum() == 5 * 16
+    assert by_id[20].sum() == 5 * (16 - 4)  # its block minus the overlap taken by row 1
+    merged = (logits[0, :2] > 0.0).any(axis=0)
+    occ = {"shape": [5, h, w], "data": rle_encode(merged), "instances": inst}
+    _check_instances(occ)  # the union is the merged occupancy
+    occ["data"] = rle_encode(np.zeros_like(merged))
+    with pytest.raises(RuntimeError, match="merge rule"):
+        _check_instances(occ)
+
+
+def test_report_and_plots(gt_samples: list[list[Any]], tmp_path: Path) -> None:
+    from metrics.report import markdown_report, write_plots
+
+    m = _evaluate(gt_samples, shift_y=1.0)
+    m["tracking"] = {"amota": 0.25, "amotp": 1.5, "recall": 0.5, "ids": 3.0, "per_class": {}}
+    text = markdown_report(m)
+    header, _, row = text.split("## Main table")[1].strip().splitlines()[2:5]
+    cells = dict(zip(header.strip("|").split("|"), row.strip("|").split("|"), strict=True))
+    cells = {k.strip(): v.strip() for k, v in cells.items()}
+    assert (cells["AMOTA↑"], cells["IDS↓"]) == ("0.250", "3")
+    assert cells["minADE↓"] == "1.000" and cells["avg L2↓"] == "1.00"
+    assert cells["IoU-Drivable↑"] == "1.000" and cells["VPQ-f↑"] == "1.000"
+    assert "constant velocity" in text and "model (raw)" in text
+    paths = write_plots(m, tmp_path)
+    assert [p.name for p in paths] == [
+        "motion_ade_per_step.png",
+        "planning_l2_per_step.png",
+        "planning_collision_per_step.png",
+    ]
+    assert all(p.read_bytes().startswith(b"\x89PNG") for p in paths)
