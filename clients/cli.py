@@ -43,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import os
 
-    from clients.replay import replay
+    from clients.replay import StreamClient, replay
     from clients.wire import ClientError
 
     stream_id = args.stream_id or args.scene
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         if args.http:
             from clients.http_client import HttpClient
 
-            client = HttpClient(
+            client: StreamClient = HttpClient(
                 args.http, stream_id, api_key=args.api_key or os.environ.get("UNIAD_API_KEY")
             )
         else:

@@ -98,7 +98,7 @@ def _draw_occupancy(img: np.ndarray, canvas: BevCanvas, occ: dict[str, Any]) -> 
 def _draw_map(img: np.ndarray, canvas: BevCanvas, mp: dict[str, Any]) -> None:
     if not isinstance(mp, dict) or mp.get("encoding") != "rle":
         return
-    shape = mp.get("shape")
+    shape = list(mp.get("shape") or [])
     for name in ("drivable_area", "ped_crossing", "road_boundary", "lane_divider"):
         runs = (mp.get("masks") or {}).get(name)
         if runs is None:
@@ -176,9 +176,9 @@ def render_bev(
         ("trajectory_raw", (150, 150, 150), lw),
         ("trajectory", (80, 255, 80), lw + 1),
     ):
-        traj = plan.get(key)
-        if traj:
-            pts = np.vstack([[0.0, 0.0], np.asarray(traj, dtype=np.float64).reshape(-1, 2)])
+        waypoints = plan.get(key)
+        if waypoints:
+            pts = np.vstack([[0.0, 0.0], np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)])
             cv2.polylines(
                 img, [canvas.to_px(pts).reshape(-1, 1, 2)], False, colour, width, cv2.LINE_AA
             )

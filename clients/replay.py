@@ -28,6 +28,7 @@ class StreamClient(Protocol):
 
     def register_stream(self, calibration: dict[str, Any]) -> dict[str, Any]: ...
     def send_frame(self, images: dict[str, bytes], meta: dict[str, Any]) -> dict[str, Any]: ...
+    def close(self) -> None: ...
 
 
 @dataclass
@@ -112,7 +113,7 @@ class VideoSink:
         if self._writer is None:
             h, w = img_bgr.shape[:2]
             self._writer = cv2.VideoWriter(
-                str(self.mp4_path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h)
+                str(self.mp4_path), cv2.VideoWriter.fourcc(*"mp4v"), self.fps, (w, h)
             )
             if not self._writer.isOpened():
                 raise OSError(f"OpenCV cannot write MP4 (mp4v) to {self.mp4_path}")

@@ -175,7 +175,7 @@ class ZenohClient:
             self._sub = None
         if self.session is not None:
             self.session.close()
-            self.session = None
+            self.session = None  # type: ignore[assignment]
 
     def __enter__(self) -> ZenohClient:
         return self

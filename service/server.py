@@ -81,6 +81,7 @@ class Service:
     def run(self) -> None:
         """Serve until interrupted (uvicorn handles SIGINT / SIGTERM), then close everything."""
         server = self._open()
+        assert self._sock is not None
         log.info(
             "HTTP on %s, zenoh %s", self.url, self.settings.zenoh_listen if self.zenoh else "off"
         )
