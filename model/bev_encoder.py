@@ -291,8 +291,11 @@ class BEVEncoder(nn.Module):
             and bev_mask (B, 6, HW, Z) float: 1 where depth > eps and the point is inside.
         """
         hi, wi = self.image_size_hw
-        # (B, 6, 1, 1, 4, 4) @ (1, 1, Z, HW, 4, 1) -> (B, 6, Z, HW, 4)
-        cam = (ego2img[:, :, None, None] @ self.ref_3d[None, None, :, :, :, None]).squeeze(-1)
+        z, hw, _ = self.ref_3d.shape
+        # (Z * HW, 4) @ (B, 6, 4, 4)^T -> (B, 6, Z, HW, 4): one matmul, not Z * HW tiny ones
+        cam = (self.ref_3d.reshape(1, 1, z * hw, 4) @ ego2img.transpose(-1, -2)).view(
+            *ego2img.shape[:2], z, hw, 4
+        )
         depth = cam[..., 2:3]
         xy = cam[..., 0:2] / depth.clamp(min=EPS)
         xy = xy / torch.tensor([wi, hi], dtype=cam.dtype, device=cam.device)

@@ -65,7 +65,10 @@ def ms_deform_attn(
         sampled.append(
             F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
         )  # (B*nH, Dh, Q, P)
-    stacked = torch.stack(sampled, dim=-2).flatten(-2)  # (B*nH, Dh, Q, L*P)
+    # one level: no stacking copy
+    stacked = (
+        sampled[0] if nl == 1 else torch.stack(sampled, dim=-2).flatten(-2)
+    )  # (B*nH, Dh, Q, L*P)
     # (B, Q, nH, L, P) -> (B*nH, 1, Q, L*P)
     w_ = attention_weights.permute(0, 2, 1, 3, 4).reshape(b * nh, 1, q, nl * npnt)
     out = (stacked * w_).sum(-1)  # (B*nH, Dh, Q)
