@@ -1,0 +1,141 @@
+"""The exported files: standard ONNX, the graph contract's I/O, metadata, and the manifest."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from onnx import TensorProto, helper
+
+from export.exporter import ExportError, _export_one, conform_io, non_standard_ops
+from model.config import nano
+from service.manifest import load_manifest, sha256_file
+from service.runtime import Runtime
+from uniad.cli import main
+from uniad.conventions import BEVGrid, conventions_dict
+from uniad.graph_spec import GRAPHS, graph_specs
+
+_DT = {"float32": TensorProto.FLOAT, "int64": TensorProto.INT64}
+
+
+@pytest.mark.parametrize("graph", GRAPHS)
+def test_each_file_is_checked_standard_onnx_with_the_contract_io(nano_export, graph: str) -> None:
+    path = nano_export[0] / f"{graph}.onnx"
+    onnx.checker.check_model(str(path), full_check=True)
+    m = onnx.load(str(path))
+    assert non_standard_ops(m) == []
+    assert {o.domain for o in m.opset_import} <= {"", "ai.onnx"}
+    assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    meta = {p.key: p.value for p in m.metadata_props}
+    assert meta["uniad_model"] == "uniad-nano" and meta["uniad_config"] == "nano"
+    assert meta["uniad_graph"] == graph
+    spec = graph_specs(nano().to_dict())[graph]
+    for values, kind in ((m.graph.input, "inputs"), (m.graph.output, "outputs")):
+        got = [
+            (
+                v.name,
+                [d.dim_value for d in v.type.tensor_type.shape.dim],
+                v.type.tensor_type.elem_type,
+            )
+            for v in values
+        ]
+        assert got == [(n, list(s), _DT[d]) for n, s, d in spec[kind]]
+
+
+def test_manifest_records_what_the_runtime_needs(nano_export) -> None:
+    d = nano_export[0]
+    m = json.loads((d / "manifest.json").read_text())
+    assert m["format"] == "uniad-manifest" and m["format_version"] == 1
+    assert m["model"]["name"] == "uniad-nano" and "+" in m["model"]["version"]
+    assert m["config_name"] == "nano"
+    assert m["config"] == json.loads(json.dumps(nano().to_dict()))
+    assert m["graph_order"] == list(GRAPHS)
+    assert m["opset"] >= 17 and m["exporter"].startswith("torch.onnx")
+    for g in m["graphs"].values():
+        assert g["sha256"] == sha256_file(d / g["file"])
+        assert g["size_bytes"] == (d / g["file"]).stat().st_size
+    assert m["classes"][0] == "car" and "drivable_area" in m["map_classes"]
+    assert m["commands"] == ["right", "left", "straight"]
+    assert BEVGrid.from_dict(m["grid"]) == nano().grid()
+    assert m["conventions"] == json.loads(json.dumps(conventions_dict()))
+    assert m["source"]["random_init_seed"] == 0
+    load_manifest(d)  # the runtime's validation accepts it
+
+
+def test_non_standard_ops_are_found() -> None:
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])
+    node = helper.make_node("MultiScaleDeformableAttn", ["x"], ["y"], domain="mmcv")
+    m = helper.make_model(helper.make_graph([node], "g", [x], [y]))
+    assert non_standard_ops(m) == ["mmcv::MultiScaleDeformableAttn"]
+    ok = helper.make_model(
+        helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g", [x], [y])
+    )
+    assert non_standard_ops(ok) == []
+
+
+def test_unused_inputs_are_restored_and_mismatches_raise(tmp_path: Path) -> None:
+    class Toy(torch.nn.Module):
+        def forward(self, a, unused):
+            return (a * 2.0,)
+
+    path = tmp_path / "toy.onnx"
+    args = (torch.ones(1, 3), torch.zeros(1, dtype=torch.int64))
+    _export_one(Toy(), args, path, ["a", "unused"], ["b"], 17)
+    m = onnx.load(str(path))
+    assert [i.name for i in m.graph.input] == ["a"]  # the tracer dropped it
+    spec = {"inputs": [("a", (1, 3), "float32"), ("unused", (1,), "int64")],
+            "outputs": [("b", (1, 3), "float32")]}  # fmt: skip
+    conform_io(m, spec)
+    assert [i.name for i in m.graph.input] == ["a", "unused"]
+    onnx.checker.check_model(m, full_check=True)
+    sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+    (b,) = sess.run(None, {"a": np.ones((1, 3), np.float32), "unused": np.zeros(1, np.int64)})
+    np.testing.assert_array_equal(b, 2.0)
+    bad = {**spec, "outputs": [("b", (1, 4), "float32")]}
+    with pytest.raises(ExportError, match="differ from uniad/graph_spec.py"):
+        conform_io(onnx.load(str(path)), bad)
+
+
+@pytest.mark.slow  # a second full export (about 20-30 s on 2 idle cores)
+def test_cli_export_from_checkpoint_with_simplify(nano_export, tmp_path: Path) -> None:
+    """``uniad export --checkpoint CKPT --simplify`` gives graphs that compute what the
+    fixture's plain export computes (same weights), and a runtime that steps a frame."""
+    from model.graphs import example_inputs
+
+    models_dir, ckpt = nano_export
+    out = tmp_path / "simplified"
+    rc = main(["export", "--config", "nano", "--checkpoint", str(ckpt), "--out", str(out),
+               "--simplify"])  # fmt: skip
+    assert rc == 0
+    m = load_manifest(out)
+    assert m["simplified"] is True and m["source"]["checkpoint"] == str(ckpt)
+    specs = graph_specs(m["config"])
+    for graph in GRAPHS:
+        feeds = {
+            n: a.numpy()
+            for (n, _, _), a in zip(
+                specs[graph]["inputs"], example_inputs(nano(), graph), strict=True
+            )
+        }
+        a = ort.InferenceSession(str(models_dir / f"{graph}.onnx")).run(None, feeds)
+        b = ort.InferenceSession(str(out / f"{graph}.onnx")).run(None, feeds)
+        for x, y in zip(a, b, strict=True):
+            tol = 1e-4 * max(1.0, float(np.abs(x).max()))
+            assert float(np.abs(x - y).max()) <= tol, graph
+    Runtime(out, threads=1)
+
+
+def test_cli_refuses_a_checkpoint_of_another_config(nano_export, tmp_path: Path, capsys) -> None:
+    rc = main(["export", "--config", "tiny", "--checkpoint", str(nano_export[1]), "--out",
+               str(tmp_path / "x")])  # fmt: skip
+    assert rc == 2
+    assert "holds a 'nano' model" in capsys.readouterr().err
+    rc = main(["export", "--config", "nano", "--checkpoint", str(tmp_path / "none.pt"), "--out",
+               str(tmp_path / "x")])  # fmt: skip
+    assert rc == 2

@@ -1,0 +1,90 @@
+"""Manifest validation: a model directory that cannot be served is refused with a clear error."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from service.manifest import MODELS_ENV, ManifestError, bundled_models_dir, sha256_file
+from service.runtime import Runtime
+
+
+@pytest.fixture()
+def model_copy(nano_export, tmp_path: Path) -> Path:
+    d = tmp_path / "model"
+    shutil.copytree(nano_export[0], d)
+    return d
+
+
+def _edit_manifest(d: Path, fn: Callable[[dict], None]) -> None:
+    m = json.loads((d / "manifest.json").read_text())
+    fn(m)
+    (d / "manifest.json").write_text(json.dumps(m))
+
+
+def _flip_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_the_copy_itself_loads(model_copy: Path) -> None:
+    rt = Runtime(model_copy, threads=1)
+    assert rt.model_name == "uniad-nano"
+    assert rt.summary()["graphs"].keys() == rt.manifest["graphs"].keys()
+
+
+@pytest.mark.parametrize(
+    "tamper, match",
+    [
+        (lambda d: shutil.rmtree(d), "does not exist"),
+        (lambda d: (d / "manifest.json").unlink(), "manifest.json is missing"),
+        (lambda d: (d / "manifest.json").write_text("{not json"), "not valid JSON"),
+        (lambda d: _edit_manifest(d, lambda m: m.update(format_version=99)), "format_version 99"),
+        (lambda d: _edit_manifest(d, lambda m: m.update(format="other")), "not a 'uniad-manifest'"),
+        (lambda d: _edit_manifest(d, lambda m: m["graphs"].pop("planner")), "graph 'planner' is missing"),
+        (lambda d: (d / "occ.onnx").unlink(), "occ.onnx is missing"),
+        (lambda d: _flip_byte(d / "map.onnx"), "sha256"),
+        (lambda d: (d / "track.onnx").write_bytes((d / "track.onnx").read_bytes() + b"x"), "bytes, the manifest says"),
+        (
+            lambda d: _edit_manifest(d, lambda m: m["graphs"]["track"]["inputs"][1].update(shape=[1, 8, 128])),
+            "graph 'track' inputs .* do not match the graph contract",
+        ),
+        (
+            lambda d: _edit_manifest(d, lambda m: m["config"]["track"].update(track_capacity=16)),
+            "do not match the graph contract for config 'nano'",
+        ),
+        (lambda d: _edit_manifest(d, lambda m: m["config"].pop("track")), "config is incomplete"),
+    ],
+)  # fmt: skip
+def test_bad_model_dirs_are_refused(model_copy: Path, tamper, match: str) -> None:
+    tamper(model_copy)
+    with pytest.raises(ManifestError, match=match):
+        Runtime(model_copy, threads=1)
+
+
+def test_a_valid_manifest_over_the_wrong_onnx_file_is_refused(model_copy: Path) -> None:
+    shutil.copy(model_copy / "track.onnx", model_copy / "map.onnx")
+
+    def fix(m: dict) -> None:
+        m["graphs"]["map"]["sha256"] = sha256_file(model_copy / "map.onnx")
+        m["graphs"]["map"]["size_bytes"] = (model_copy / "map.onnx").stat().st_size
+
+    _edit_manifest(model_copy, fix)
+    with pytest.raises(ManifestError, match="the ONNX graph has inputs"):
+        Runtime(model_copy, threads=1)
+
+
+def test_models_env_overrides_the_bundled_dir(nano_export, monkeypatch, tmp_path: Path) -> None:
+    monkeypatch.setenv(MODELS_ENV, str(nano_export[0]))
+    assert bundled_models_dir() == nano_export[0]
+    assert Runtime(threads=1).models_dir == nano_export[0]
+    monkeypatch.setenv(MODELS_ENV, str(tmp_path / "nowhere"))
+    with pytest.raises(ManifestError, match="nowhere does not exist"):
+        Runtime()
+    monkeypatch.delenv(MODELS_ENV)
+    assert bundled_models_dir() == Path(__file__).resolve().parents[2] / "models" / "uniad-nano"
