@@ -44,7 +44,7 @@ from metrics.occupancy import (
 from metrics.planning import PlanningAccumulator, constant_velocity_plan
 from metrics.tracking import TrackingSubmission
 from service.result import rle_decode, rle_encode
-from uniad.conventions import CLASSES, COMMANDS, PLAN_STEPS, STATIC_CLASSES, BEVGrid
+from uniad.conventions import CAMERAS, CLASSES, COMMANDS, PLAN_STEPS, STATIC_CLASSES, BEVGrid
 from uniad.geometry import apply_2d, invert, matrix_to_quat, yaw_of
 
 #: Classes whose future boxes are obstacles for the planning collision rate and whose boxes
@@ -317,8 +317,6 @@ def _check_instances(occ: dict[str, Any]) -> None:
 
 
 def _frame(sample: Any, frame_cls: type) -> Any:
-    from uniad.conventions import CAMERAS
-
     e2g = sample.ego2global
     return frame_cls(
         images={cam: sample.images[i] for i, cam in enumerate(CAMERAS)},
@@ -331,8 +329,6 @@ def _frame(sample: Any, frame_cls: type) -> Any:
 
 
 def _calibration(sample: Any) -> dict[str, dict[str, Any]]:
-    from uniad.conventions import CAMERAS
-
     return {
         cam: {
             "intrinsic": np.asarray(sample.intrinsics[i]).tolist(),
@@ -365,7 +361,7 @@ def evaluate_split(
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    ds = NuScenesDataset(data, split=split)
+    ds = NuScenesDataset(Path(data), split=split)
     scenes = ds.scene_names()
     if max_scenes is not None:
         if max_scenes < 1:
@@ -373,7 +369,7 @@ def evaluate_split(
         scenes = scenes[:max_scenes]
     if not scenes:
         raise ValueError(f"split {split!r} of {data} has no scenes; pick another split or 'all'")
-    rt = Runtime(models, threads=threads)
+    rt = Runtime(Path(models) if models is not None else None, threads=threads)
     ev = Evaluator(rt.grid)
     total = sum(len(ds.scene_samples(s)) for s in scenes)
     t0 = time.perf_counter()

@@ -177,10 +177,11 @@ class MotionAccumulator:
             raise ValueError(
                 "gt_xy, gt_labels, gt_traj and gt_valid must have one row per GT agent"
             )
-        pg = [motion_group(str(label)) for label in pred_labels]
-        gg = [motion_group(str(label)) for label in gt_labels]
-        p_idx = [i for i, g in enumerate(pg) if g is not None]
-        g_idx = [j for j, g in enumerate(gg) if g is not None]
+        # "" for classes outside the groups (dropped below)
+        pg = [motion_group(str(label)) or "" for label in pred_labels]
+        gg = [motion_group(str(label)) or "" for label in gt_labels]
+        p_idx = [i for i, g in enumerate(pg) if g]
+        g_idx = [j for j, g in enumerate(gg) if g]
         has_future = gt_valid.any(axis=1)
         for j in g_idx:
             if has_future[j]:
@@ -188,7 +189,7 @@ class MotionAccumulator:
         matches = match_centers(
             pred_xy[p_idx], [pg[i] for i in p_idx], gt_xy[g_idx], [gg[j] for j in g_idx]
         )
-        matched_pred = set()
+        matched_pred: set[int] = set()
         for a, b in matches:
             i, j = p_idx[a], g_idx[b]
             matched_pred.add(i)

@@ -52,7 +52,7 @@ def trajectory_headings(traj: np.ndarray, initial_yaw: float = 0.0) -> np.ndarra
     return yaws
 
 
-def ego_boxes_along(traj: np.ndarray, ego_size: Sequence[float]) -> np.ndarray:
+def ego_boxes_along(traj: np.ndarray, ego_size: Sequence[float] | np.ndarray) -> np.ndarray:
     """Ego boxes (T, 5) ``[x, y, w, l, yaw]`` at the waypoints ``traj`` (T, 2), ``ego_size`` (w, l, ...)."""
     traj = np.asarray(traj, dtype=np.float64).reshape(-1, 2)
     w, l = float(ego_size[0]), float(ego_size[1])
@@ -130,7 +130,7 @@ class PlanningAccumulator:
         plan: np.ndarray,
         gt_traj: np.ndarray,
         gt_valid: np.ndarray,
-        ego_size: Sequence[float],
+        ego_size: Sequence[float] | np.ndarray,
         agent_boxes: Sequence[np.ndarray],
     ) -> bool:
         """Add one keyframe; returns False (and adds nothing) when the GT future is incomplete.

@@ -199,9 +199,14 @@ def evaluate_tracking(
         # the devkit cannot run without a single box; every metric takes the value the devkit
         # gives an undefined metric of a class with GT (its ``metric_worst``), IDS is 0
         worst = cfg.metric_worst
-        out = {k: float(worst[k]) for k in ("amota", "amotp", "recall", "motar", "mota", "motp")}
-        out["ids"] = 0.0
-        return {**out, "classes": [], "per_class": {}, "no_predictions": True}
+        keys = ("amota", "amotp", "recall", "motar", "mota", "motp")
+        return {
+            **{k: float(worst[k]) for k in keys},
+            "ids": 0.0,
+            "classes": [],
+            "per_class": {},
+            "no_predictions": True,
+        }
     with contextlib.ExitStack() as stack:
         eval_set = stack.enter_context(devkit_split(scene_names))
         if not verbose:  # the devkit prints its progress with print()
@@ -235,7 +240,9 @@ def evaluate_tracking(
         c: {k: float(s["label_metrics"][k][c]) for k in ("amota", "amotp", "recall", "ids")}
         for c in present
     }
-    out = {k: float(s[k]) for k in ("amota", "amotp", "recall", "ids", "motar", "mota", "motp")}
+    out: dict[str, Any] = {
+        k: float(s[k]) for k in ("amota", "amotp", "recall", "ids", "motar", "mota", "motp")
+    }
     out["classes"] = present
     out["per_class"] = per_class
     return out

@@ -146,3 +146,13 @@ def test_one_scene_split(small_world: Path, gt_tracks, tmp_path: Path) -> None:
     # the submission holds both scenes; the devkit evaluates only the split's samples
     m = evaluate_tracking(small_world, _submission(frames, tmp_path), scenes[:1], tmp_path)
     assert m["amota"] == pytest.approx(1.0)
+
+
+def test_empty_submission_gets_the_devkit_worst_values(
+    small_world: Path, gt_tracks, tmp_path: Path
+) -> None:
+    frames, scenes = gt_tracks
+    empty = [(tok, [], e2g) for tok, _, e2g, *_ in frames]
+    m = evaluate_tracking(small_world, _submission(empty, tmp_path), scenes, tmp_path)
+    assert m["no_predictions"] is True
+    assert (m["amota"], m["amotp"], m["recall"], m["ids"]) == (0.0, 2.0, 0.0, 0.0)
