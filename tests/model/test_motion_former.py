@@ -277,3 +277,31 @@ def test_base_parameters_have_the_official_shapes() -> None:
         any(k.startswith(p) for p in UNMAPPED_OFFICIAL_PREDICTION) for k in unmapped
     ), unmapped
     assert not any(k.startswith("motion_head.") for k in COPIED_FROM_OFFICIAL)
+
+
+def test_first_goal_is_the_anchor_rotated_by_heading_and_moved_to_the_agent() -> None:
+    torch.manual_seed(0)
+    head = build_motion_head(CFG).eval()
+    steps = (torch.arange(T) + 1.0) / T
+    anchors = torch.zeros(tuple(head.kmeans_anchors.shape))
+    anchors[..., 0] = 10.0 * torch.linspace(0.5, 1.0, K)[:, None] * steps[None, :]  # straight
+    head.set_anchors(anchors.numpy())
+    x = _inputs()
+    x["agent_boxes"][0, 0, :2] = torch.tensor([5.0, -3.0])
+    x["agent_boxes"][0, 0, 6] = np.pi / 2  # heading +y (left)
+    seen = {}
+    layer = head.motionformer.bev_interaction_layers[0]
+    hook = layer.register_forward_pre_hook(lambda m, args: seen.update(goal=args[3]))
+    try:
+        with torch.no_grad():
+            head(**x)
+    finally:
+        hook.remove()
+    grid = CFG.grid()
+    expect = torch.tensor(
+        [[5.0, -3.0 + 10.0 * s] for s in torch.linspace(0.5, 1.0, K).tolist()]
+    )  # (K, 2) metres
+    expect_uv = (expect - torch.tensor([grid.x_min, grid.y_min])) / torch.tensor(
+        [grid.x_max - grid.x_min, grid.y_max - grid.y_min]
+    )
+    torch.testing.assert_close(seen["goal"][0, 0], expect_uv, atol=1e-5, rtol=0)
