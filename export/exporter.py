@@ -277,6 +277,7 @@ def _save_checked(proto: onnx.ModelProto, path: Path) -> None:
             onnx.checker.check_model(str(tmp), full_check=True)
         except onnx.checker.ValidationError as e:
             raise ExportError(f"graph {path.stem!r} fails onnx.checker: {e}") from e
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; the files are served by other users too
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
