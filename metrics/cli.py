@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -30,7 +31,10 @@ def run(args: argparse.Namespace) -> int:
     from metrics.report import markdown_report, write_plots
 
     if not args.data.is_dir():
-        print(f"error: --data {args.data} is not a directory; pass a nuScenes-format dataroot")
+        print(
+            f"error: --data {args.data} is not a directory; pass a nuScenes-format dataroot",
+            file=sys.stderr,
+        )
         return 2
     try:
         metrics = evaluate_split(
@@ -43,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
         )
     except ValueError as e:  # DatasetError, ManifestError and bad arguments
-        print(f"error: {e}")
+        print(f"error: {e}", file=sys.stderr)
         return 2
     write_json(metrics, args.out / "metrics.json")
     text = markdown_report(metrics)

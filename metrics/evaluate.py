@@ -360,7 +360,6 @@ def evaluate_split(
     from uniad.dataset import NuScenesDataset
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     ds = NuScenesDataset(Path(data), split=split)
     scenes = ds.scene_names()
     if max_scenes is not None:
@@ -370,6 +369,7 @@ def evaluate_split(
     if not scenes:
         raise ValueError(f"split {split!r} of {data} has no scenes; pick another split or 'all'")
     rt = Runtime(Path(models) if models is not None else None, threads=threads)
+    out_dir.mkdir(parents=True, exist_ok=True)
     ev = Evaluator(rt.grid)
     total = sum(len(ds.scene_samples(s)) for s in scenes)
     t0 = time.perf_counter()

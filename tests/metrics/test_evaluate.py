@@ -248,3 +248,19 @@ def test_report_and_plots(gt_samples: list[list[Any]], tmp_path: Path) -> None:
         "planning_collision_per_step.png",
     ]
     assert all(p.read_bytes().startswith(b"\x89PNG") for p in paths)
+
+
+def test_uniad_eval_reports_bad_arguments(small_world: Path, tmp_path: Path, capsys: Any) -> None:
+    from uniad.cli import main
+
+    rc = main(["eval", "--data", str(tmp_path / "nope"), "--split", "val", "--out", str(tmp_path)])
+    assert rc == 2
+    assert "is not a directory" in capsys.readouterr().err
+    out = tmp_path / "never"
+    rc = main(
+        ["eval", "--data", str(small_world), "--split", "val", "--out", str(out),
+         "--max-scenes", "0"]
+    )  # fmt: skip
+    assert rc == 2
+    assert "--max-scenes must be >= 1" in capsys.readouterr().err
+    assert not out.exists()
