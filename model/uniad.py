@@ -194,7 +194,12 @@ class UniAD(nn.Module):
         """Alias of ``forward_train`` (the model has no eager inference path)."""
         return self.forward_train(clip, stage)
 
-    def forward_train(self, clip: list[dict[str, Tensor]], stage: int) -> dict[str, Tensor]:
+    def forward_train(
+        self,
+        clip: list[dict[str, Tensor]],
+        stage: int,
+        trace: list[dict[str, Any]] | None = None,
+    ) -> dict[str, Tensor]:
         """Losses of one temporal clip (batch size 1), frames in time order.
 
         Args:
@@ -205,6 +210,11 @@ class UniAD(nn.Module):
                 (5, H, W), ego_future_traj (6, 2), ego_future_valid (6,), ego_size (3,),
                 scene_start (); optional gt_past_traj (N, 4, 2) / gt_past_valid (N, 4).
             stage: 1 (track + map) or 2 (all five tasks; image and BEV encoders frozen).
+            trace: if a list is given, one dict per frame is appended (for tests and
+                debugging): ``bev``, ``track`` (TrackFormer outputs), ``target`` (Nq,) GT index
+                per candidate, ``slot_gt_ids`` (Nt,) / ``slot_mask`` (Nt,) of the slots after
+                the frame, ``agent_queries``, ``map`` and in stage 2 ``motion``, ``occ``,
+                ``planner`` outputs.
 
         Returns:
             ``{name: scalar}`` per loss term (mean over frames) and ``"loss"``, their sum.
@@ -237,6 +247,9 @@ class UniAD(nn.Module):
                     fr["can_bus"].float()[None],
                 )
             losses, tracks, frame_out = self._frame(bev, fr, tracks, prev2curr, stage)
+            if trace is not None:
+                frame_out["bev"] = bev
+                trace.append(frame_out)
             for k, v in losses.items():
                 totals[k] = totals.get(k, 0.0) + v / len(clip)
             prev_bev, prev_valid = bev.detach(), torch.ones(1, device=dev)
@@ -312,7 +325,13 @@ class UniAD(nn.Module):
             memory=torch.cat([memory[:, :, 1:], upd["memory_entry"][:, :, None]], dim=2),
             memory_mask=torch.cat([memory_mask[:, :, 1:], m[..., None]], dim=2),
         )
-        frame_out = {"track": out, "plan": plan, "agent_queries": upd["agent_queries"]}
+        frame_out: dict[str, Any] = {
+            "track": out,
+            "target": target,
+            "slot_gt_ids": plan.gt_ids,
+            "slot_mask": plan.mask,
+            "agent_queries": upd["agent_queries"],
+        }
 
         # --- MapFormer --------------------------------------------------------------------
         map_out = self.seg_head(bev)
@@ -320,7 +339,9 @@ class UniAD(nn.Module):
         frame_out["map"] = map_out
 
         if stage == 2:
-            losses.update(self._stage2(bev, fr, out, plan, upd["agent_queries"], map_out))
+            losses.update(
+                self._stage2(bev, fr, out, plan, upd["agent_queries"], map_out, frame_out)
+            )
         return losses, next_tracks, frame_out
 
     # --- targets -----------------------------------------------------------------------------
@@ -372,6 +393,7 @@ class UniAD(nn.Module):
         plan: Any,
         agent_queries: Tensor,
         map_out: dict[str, Any],
+        frame_out: dict[str, Any],
     ) -> dict[str, Tensor]:
         """Motion, occupancy and planning losses of one frame (stage 2).
 
@@ -449,6 +471,7 @@ class UniAD(nn.Module):
         pl = self.planning_head(
             bev, sdc_query, mo["motion_queries"][:, nt], fr["command"].long().reshape(1)
         )
+        frame_out.update(motion=mo, occ=oo, planner=pl)
         boxes = fr["gt_boxes"].float().reshape(g, 9)
         agents = boxes[:, None, :].repeat(1, tp, 1)  # (G, Tp, 9) future boxes of the agents
         agents[..., :2] = fut[:, :tp]

@@ -1,0 +1,221 @@
+"""UniAD.forward_train on a 3-frame clip: losses, gradients per head, track ids across frames."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model.config import nano
+from model.graphs import rig_ego2img
+from model.uniad import STAGE1_MODULES, STAGE2_FROZEN, STAGE2_ONLY, build_uniad
+from uniad.conventions import MAP_CLASSES
+from uniad.graph_spec import symbols
+
+CAR, PEDESTRIAN = 0, 8
+
+
+def synthetic_clip(cfg, n_frames: int = 3, seed: int = 0) -> list[dict]:
+    """A clip with the ClipDataset keys: random images, the default rig, a few known agents.
+
+    The ego drives 2 m per frame along +x. Instance 11 (car) is 10 m ahead and drives at
+    2 m/s; instance 12 (pedestrian) stands still; instance 13 (car) appears from frame 1 on.
+    """
+    g = torch.Generator().manual_seed(seed)
+    hi, wi = cfg.image_size_hw
+    h, w = cfg.bev.bev_h, cfg.bev.bev_w
+    r = cfg.bev.range_m
+    res = 2 * r / w
+    e2i = torch.from_numpy(rig_ego2img((hi, wi)))
+    step = torch.eye(4)
+    step[0, 3] = -2.0  # previous ego frame -> current: old points are 2 m further back
+    clip = []
+    for t in range(n_frames):
+        boxes = [[10.0 + t, 3.0, 0.8, 1.9, 4.5, 1.6, 0.0, 2.0, 0.0]]
+        labels, ids = [CAR], [11]
+        boxes.append([-5.0 - 2.0 * t, -4.0, 0.9, 0.6, 0.6, 1.8, 0.3, 0.0, 0.0])
+        labels.append(PEDESTRIAN)
+        ids.append(12)
+        if t >= 1:
+            boxes.append([20.0, -8.0, 0.8, 1.9, 4.5, 1.6, 1.0, 0.0, 0.0])
+            labels.append(CAR)
+            ids.append(13)
+        b = torch.tensor(boxes)
+        n = b.shape[0]
+        steps = torch.arange(1, 13, dtype=torch.float32)[None, :, None] * 0.5
+        fut = b[:, None, :2] + steps * b[:, None, 7:9]
+        past = b[:, None, :2] - torch.arange(4, 0, -1.0)[None, :, None] * 0.5 * b[:, None, 7:9]
+        occ = torch.zeros(5, h, w, dtype=torch.int64)
+        for i in range(n):
+            for s in range(5):
+                ix = int((b[i, 0] + b[i, 7] * 0.5 * s + r) / res)
+                iy = int((b[i, 1] + b[i, 8] * 0.5 * s + r) / res)
+                occ[s, max(iy - 1, 0) : iy + 2, max(ix - 1, 0) : ix + 2] = ids[i]
+        map_masks = torch.zeros(len(MAP_CLASSES), h, w, dtype=torch.bool)
+        map_masks[0, h // 2 + 3, :] = True  # a lane divider along x
+        map_masks[1, h // 2 - 6, :] = True  # a road boundary
+        map_masks[3, h // 2 - 6 : h // 2 + 6, :] = True  # drivable area
+        clip.append(
+            {
+                "images": torch.randn(6, 3, hi, wi, generator=g),
+                "ego2img": e2i.clone(),
+                "prev2curr": torch.eye(4) if t == 0 else step.clone(),
+                "can_bus": torch.zeros(18),
+                "command": torch.tensor(2),
+                "gt_boxes": b,
+                "gt_labels": torch.tensor(labels),
+                "gt_instance_ids": torch.tensor(ids),
+                "gt_future_traj": fut,
+                "gt_future_valid": torch.ones(n, 12, dtype=torch.bool),
+                "gt_past_traj": past,
+                "gt_past_valid": torch.ones(n, 4, dtype=torch.bool),
+                "map_masks": map_masks,
+                "map_thing_labels": torch.tensor([0, 1]),
+                "map_thing_masks": map_masks[:2].clone(),
+                "has_map": True,
+                "occupancy": occ,
+                "occupancy_valid": torch.ones(5, dtype=torch.bool),
+                "ego_future_traj": torch.stack([torch.arange(1, 7) * 2.0, torch.zeros(6)], -1),
+                "ego_future_valid": torch.ones(6, dtype=torch.bool),
+                "ego_size": torch.tensor([1.85, 4.08, 1.5]),
+                "scene_start": t == 0,
+            }
+        )
+    return clip
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return nano()
+
+
+def _grad_sum(module: torch.nn.Module) -> float:
+    return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+
+
+def _run(cfg, clip, stage, deterministic_slots=False):
+    torch.manual_seed(0)
+    model = build_uniad(cfg)
+    if deterministic_slots:
+        model.qim_drop = model.qim_fp_ratio = 0.0  # no random track drop / false positives
+    model.freeze_for_stage(stage)
+    model.train()
+    trace: list[dict] = []
+    losses = model.forward_train(clip, stage=stage, trace=trace)
+    losses["loss"].backward()
+    return model, losses, trace
+
+
+# one run per stage, shared by the tests (the CPU is shared: keep the suite small)
+@pytest.fixture(scope="module")
+def stage1(cfg):
+    return _run(cfg, synthetic_clip(cfg), stage=1, deterministic_slots=True)
+
+
+@pytest.fixture(scope="module")
+def stage2(cfg):
+    return _run(cfg, synthetic_clip(cfg), stage=2)
+
+
+def test_stage1_trains_encoders_track_and_map_only(stage1):
+    model, losses, _ = stage1
+    assert torch.isfinite(losses["loss"])
+    assert {"track_cls", "track_box", "track_sdc", "map_cls", "map_mask_dice"} <= set(losses)
+    assert not any(k.startswith(("motion", "occ", "plan")) for k in losses)
+    total = sum(v.detach() for k, v in losses.items() if k != "loss")
+    assert torch.allclose(losses["loss"].detach(), total)
+    for name in STAGE1_MODULES:
+        assert _grad_sum(getattr(model, name)) > 0, f"{name} got no gradient in stage 1"
+    for name in STAGE2_ONLY:
+        mod = getattr(model, name)
+        assert not any(p.requires_grad for p in mod.parameters()), f"{name} trainable in stage 1"
+        assert _grad_sum(mod) == 0
+
+
+def test_stage2_trains_every_head_with_frozen_encoders(stage2):
+    model, losses, trace = stage2
+    assert torch.isfinite(losses["loss"])
+    for prefix in ("track_", "map_", "motion_", "occ_", "plan_"):
+        assert any(k.startswith(prefix) for k in losses), f"no {prefix}* loss in stage 2"
+    for name in ("track_head", "memory_bank", "query_interact", "seg_head", *STAGE2_ONLY):
+        assert _grad_sum(getattr(model, name)) > 0, f"{name} got no gradient in stage 2"
+    for name in STAGE2_FROZEN:
+        mod = getattr(model, name)
+        assert not any(p.requires_grad for p in mod.parameters())
+        assert all(p.grad is None for p in mod.parameters()), f"{name} got gradient in stage 2"
+    assert not trace[0]["bev"].requires_grad  # encoders run without a graph in stage 2
+
+
+def test_outputs_have_documented_shapes(stage2, cfg):
+    _, _, trace = stage2
+    s = symbols(cfg.to_dict())
+    d, nq, nt, k = s["D"], s["Nq"], s["Nt"], s["K"]
+    assert len(trace) == 3
+    for fr in trace:
+        assert fr["bev"].shape == (1, s["H"] * s["W"], d)
+        tr = fr["track"]
+        assert tr["cls_logits"].shape == (1, nq, s["C"])
+        assert tr["box_code"].shape == (1, nq, 10)
+        assert tr["ref_points"].shape == (1, nq, 3)
+        assert tr["sdc_box_code"].shape == (1, 1, 10) and tr["sdc_query"].shape == (1, 1, d)
+        assert len(tr["aux"]) == cfg.track.decoder_layers
+        assert fr["agent_queries"].shape == (1, nt, d)
+        assert fr["map"]["map_queries"].shape == (1, s["M"], d)
+        assert fr["motion"]["traj"].shape == (1, s["Na"] + 1, k, s["T"], 5)
+        assert fr["occ"]["occ_logits"].shape == (1, s["Na"], s["To"], s["H"], s["W"])
+        assert fr["planner"]["plan"].shape == (1, s["Tp"], 2)
+
+
+def test_track_ids_are_carried_from_frame_to_frame(stage1, cfg):
+    _, _, trace = stage1
+    nd = cfg.track.num_det_queries
+    gt_ids_per_frame = [[11, 12], [11, 12, 13], [11, 12, 13]]
+    slots = []
+    for t, fr in enumerate(trace):
+        ids = fr["slot_gt_ids"][fr["slot_mask"] > 0.5].tolist()
+        assert sorted(ids) == gt_ids_per_frame[t], f"frame {t}: slots follow {ids}"
+        slots.append({int(i): s for s, i in enumerate(fr["slot_gt_ids"].tolist()) if i >= 0})
+    # an instance keeps its slot while it exists; 13 gets a new slot when it appears
+    assert slots[0][11] == slots[1][11] == slots[2][11]
+    assert slots[0][12] == slots[1][12] == slots[2][12]
+    assert slots[1][13] == slots[2][13] and slots[1][13] not in (slots[0][11], slots[0][12])
+    # frames 1 and 2: the followed instances are targets of their slot, not of a detection query
+    for t in (1, 2):
+        target = trace[t]["target"]
+        gt_ids = torch.tensor(gt_ids_per_frame[t])
+        det_targets = target[:nd]
+        for inst in (11, 12):
+            assert gt_ids[target[nd + slots[t - 1][inst]]] == inst
+            hit = (det_targets >= 0) & (gt_ids[det_targets.clamp(min=0)] == inst)
+            assert not hit.any(), f"instance {inst} matched to a detection query in frame {t}"
+    # instance 13 was new in frame 1: matched to exactly one detection query
+    assert int((trace[1]["target"][:nd] == 2).sum()) == 1
+
+
+def test_scene_start_resets_tracks(cfg):
+    clip = synthetic_clip(cfg, n_frames=2)
+    clip[1]["scene_start"] = True
+    _, _, trace = _run(cfg, clip, stage=1, deterministic_slots=True)
+    # after the reset every instance is matched to a detection query again, no slot is live
+    target = trace[1]["target"]
+    nd = cfg.track.num_det_queries
+    assert int((target[:nd] >= 0).sum()) == 3 and int((target[nd:] >= 0).sum()) == 0
+
+
+def test_bad_stage_is_rejected(cfg):
+    model = build_uniad(cfg)
+    with pytest.raises(ValueError, match="stage must be 1 or 2"):
+        model.forward_train(synthetic_clip(cfg, n_frames=1), stage=3)
+    with pytest.raises(ValueError, match="stage must be 1 or 2"):
+        model.freeze_for_stage(0)
+
+
+@pytest.mark.slow  # generates the small_world dataroot (shared, session-scoped)
+def test_real_clip_from_small_world(small_dataset, cfg):
+    """The ClipDataset's real frames go through both stages with finite losses."""
+    from model.dataset import ClipDataset
+
+    clips = ClipDataset(small_dataset, cfg, split="all", clip_len=3)
+    assert len(clips) > 0
+    for stage in (1, 2):
+        _, losses, _ = _run(cfg, clips[0], stage=stage)
+        assert torch.isfinite(losses["loss"]), f"stage {stage}: {losses}"
