@@ -61,6 +61,7 @@ def preprocess_cameras(
         img = images[name]
         cal = calibration[name]
         imgs[0, i] = normalize_image(resize_image(img, size_hw))
-        k = scaled_intrinsic(cal.intrinsic, img.shape[:2], size_hw)
-        proj[0, i] = ego2img(k, transform(cal.translation, cal.rotation)).astype(np.float32)
+        k = scaled_intrinsic(cal.intrinsic, (img.shape[0], img.shape[1]), size_hw)
+        sensor2ego = transform(cal.translation.tolist(), cal.rotation.tolist())
+        proj[0, i] = ego2img(k, sensor2ego).astype(np.float32)
     return imgs, proj

@@ -296,16 +296,17 @@ class Runtime:
                 "'cameras' with the frame",
             )
         reset_reason = self._reset_reason(state, frame, ts)
-        ego2global = transform(pos, quat)
+        ego2global = transform(pos.tolist(), quat.tolist())
 
         new = state.copy()
         if reset_reason is not None:
             new.reset_temporal()
         new.calibration = calib
-        first = new.prev_ego2global is None
-        dt = 0.0 if first else (ts - int(new.last_timestamp_us or 0)) / 1e6
-        p2c = np.eye(4) if first else prev2curr(new.prev_ego2global, ego2global)
-        can = can_bus_vector(None if first else new.prev_ego2global, ego2global, dt)
+        prev_pose = new.prev_ego2global
+        first = prev_pose is None
+        dt = 0.0 if prev_pose is None else (ts - int(new.last_timestamp_us or 0)) / 1e6
+        p2c = np.eye(4) if prev_pose is None else prev2curr(prev_pose, ego2global)
+        can = can_bus_vector(prev_pose, ego2global, dt)
         size_hw = (self.sym["Hi"], self.sym["Wi"])
         imgs, e2i = preprocess_cameras(frame.images, calib, size_hw)
         if not first and new.track_mask.any():

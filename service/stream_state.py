@@ -249,6 +249,13 @@ class StreamState:
         expected = set(header.get("array_names", []))
         if set(arrays) != expected or not set(ARRAY_FIELDS) <= expected:
             raise StateError("stream state arrays are incomplete; the snapshot is truncated")
+        try:
+            return cls._from_parts(header, arrays)
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise StateError(f"stream state snapshot is inconsistent: {e!r}") from None
+
+    @classmethod
+    def _from_parts(cls, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> StreamState:
         calibration = None
         if header["has_calibration"]:
             calibration = {
