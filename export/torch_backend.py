@@ -39,7 +39,9 @@ class TorchBackend:
             torch.set_num_threads(int(threads))
 
     @classmethod
-    def from_model(cls, model: torch.nn.Module, cfg: Any, threads: int | None = None) -> TorchBackend:
+    def from_model(
+        cls, model: torch.nn.Module, cfg: Any, threads: int | None = None
+    ) -> TorchBackend:
         """Wrap an assembled model (``model.uniad.build_uniad``) and its UniADConfig."""
         from model.graphs import build_graphs
 
@@ -63,5 +65,7 @@ class TorchBackend:
             out = (out,)
         names = [n for n, _, _ in spec["outputs"]]
         if len(out) != len(names):
-            raise ValueError(f"graph {graph!r} returned {len(out)} outputs, the contract has {names}")
+            raise ValueError(
+                f"graph {graph!r} returned {len(out)} outputs, the contract has {names}"
+            )
         return {n: o.detach().cpu().numpy() for n, o in zip(names, out, strict=True)}
