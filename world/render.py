@@ -166,9 +166,11 @@ class Renderer:
         self._scene_cache: tuple[tuple, list] | None = None
         self.last_areas: dict[int, float] = {}
         self._noise: np.ndarray | None = None
+        self._noise_scaled: tuple[float, np.ndarray] | None = None
 
     # --- per-scene backgrounds ----------------------------------------------------------------
     def _backgrounds(self, app: Appearance) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per camera: (ground weight (H, W) f32, layer weight (H, W) f32, layer (H, W, 3) u8)."""
         key = (app.sky_top, app.sky_horizon, app.haze_m)
         if self._scene_cache and self._scene_cache[0] == key:
             return self._scene_cache[1]
@@ -179,10 +181,11 @@ class Renderer:
             e = np.clip(c["elev"] / math.radians(25.0), 0.0, 1.0)[..., None]
             sky = hor * (1 - e) + top * e
             a = 1.0 - np.exp(-np.minimum(c["ground_dist"], 1e4) / app.haze_m)
-            a = np.where(c["sky"], 1.0, a)[..., None].astype(np.float32)
-            haze = (hor[None, None] * a).astype(np.float32)
-            base = np.where(c["sky"][..., None], sky, 0.0).astype(np.float32)
-            out.append((a, haze, base))
+            a = np.where(c["sky"], 1.0, a).astype(np.float32)
+            # the layer blended over the ground: sky where the ray misses it, haze colour elsewhere
+            layer = np.where(c["sky"][..., None], sky, hor[None, None] * np.ones_like(sky))
+            layer = np.clip(np.round(layer), 0, 255).astype(np.uint8)
+            out.append((np.ascontiguousarray(1.0 - a), a, layer))
         self._scene_cache = (key, out)
         return out
 
@@ -212,7 +215,7 @@ class Renderer:
         prepared = self._prepare(objects, local2ego, app, light_ego)
         images, ids = [], []
         self.last_areas: dict[int, float] = {}
-        for cam, (alpha, haze, base) in zip(self.cams, bgs, strict=True):
+        for cam, (w_ground, w_layer, layer) in zip(self.cams, bgs, strict=True):
             if ground is not None:
                 e2c = cam["e2c"]
                 h_e2i = cam["K"] @ np.stack([e2c[:3, 0], e2c[:3, 1], e2c[:3, 3]], axis=1)
@@ -234,9 +237,7 @@ class Renderer:
                 )
             else:
                 g = np.full((h, w, 3), (90, 100, 100), np.uint8)
-            img = g.astype(np.float32) * (1.0 - alpha) + haze
-            img = np.where(cam["sky"][..., None], base, img)
-            img = np.clip(img, 0, 255).astype(np.uint8)
+            img = cv2.blendLinear(g, layer, w_ground, w_layer)
             idb = np.zeros((h, w), np.int32)
             self._draw_objects(img, idb, cam, prepared, app, light_ego)
             if rng is not None:
