@@ -115,6 +115,7 @@ class OnnxBackend:
         self.sessions: dict[str, Any] = {}
         self.output_names: dict[str, list[str]] = {}
         self.input_names: dict[str, list[str]] = {}
+        self.input_dtypes: dict[str, dict[str, np.dtype]] = {}
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.inter_op_num_threads = 1
@@ -146,9 +147,11 @@ class OnnxBackend:
             self.sessions[name] = sess
             self.input_names[name] = ins
             self.output_names[name] = outs
+            self.input_dtypes[name] = {e["name"]: np.dtype(e["dtype"]) for e in g["inputs"]}
 
     def run(self, graph: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        feeds = {n: inputs[n] for n in self.input_names[graph]}
+        dtypes = self.input_dtypes[graph]
+        feeds = {n: np.asarray(inputs[n], dtype=dtypes[n]) for n in self.input_names[graph]}
         outs = self.sessions[graph].run(self.output_names[graph], feeds)
         return dict(zip(self.output_names[graph], outs, strict=True))
 

@@ -104,15 +104,18 @@ def test_unused_inputs_are_restored_and_mismatches_raise(tmp_path: Path) -> None
 
 @pytest.mark.slow  # a second full export (about 20-30 s on 2 idle cores)
 def test_cli_export_from_checkpoint_with_simplify(nano_export, tmp_path: Path) -> None:
-    """``uniad export --checkpoint CKPT --simplify`` gives graphs that compute what the
-    fixture's plain export computes (same weights), and a runtime that steps a frame."""
+    """``uniad export --checkpoint CKPT --simplify --parity-frames 2`` gives graphs that compute
+    what the fixture's plain export computes (same weights) and a parity report."""
     from model.graphs import example_inputs
 
     models_dir, ckpt = nano_export
     out = tmp_path / "simplified"
     rc = main(["export", "--config", "nano", "--checkpoint", str(ckpt), "--out", str(out),
-               "--simplify"])  # fmt: skip
+               "--simplify", "--parity-frames", "2"])  # fmt: skip
     assert rc == 0
+    parity = json.loads((out / "parity.json").read_text())["summary"]
+    assert parity["frames"] == 2 and parity["same_track_ids_all_frames"]
+    assert parity["plan_max_m"] <= 1e-3
     m = load_manifest(out)
     assert m["simplified"] is True and m["source"]["checkpoint"] == str(ckpt)
     specs = graph_specs(m["config"])
