@@ -266,8 +266,10 @@ class BEVEncoder(nn.Module):
         uv = self._ref_2d()[0, :, 0]  # (HW, 2)
         x = uv[:, 0] * (self.x_range[1] - self.x_range[0]) + self.x_range[0]
         y = uv[:, 1] * (self.y_range[1] - self.y_range[0]) + self.y_range[0]
-        zs = (torch.arange(z_anchors, dtype=torch.float32) + 0.5) / z_anchors
-        zs = zs * (self.z_range[1] - self.z_range[0]) + self.z_range[0]
+        # as BEVFormer: Z anchors evenly from z_min + 0.5 m to z_max - 0.5 m
+        # (linspace(0.5, Zr - 0.5, Z) / Zr with Zr the height of the range, in metres)
+        zr = self.z_range[1] - self.z_range[0]
+        zs = torch.linspace(0.5, zr - 0.5, z_anchors) + self.z_range[0]
         hw = uv.shape[0]
         pts = torch.stack(
             [
