@@ -7,10 +7,13 @@ transports accept connections (tests use this with port 0), ``stop()`` ends ever
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import signal
 import socket
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import uvicorn
@@ -21,6 +24,16 @@ from service.settings import Settings
 from service.zenoh_server import ZenohServer
 
 log = logging.getLogger("uniad.service")
+
+
+class _Server(uvicorn.Server):
+    """uvicorn without its own signal capture: ``Service.run`` handles SIGINT / SIGTERM so that
+    zenoh and the engine are closed and the process exits 0 (uvicorn would re-raise the
+    signal after its shutdown and kill the process before that)."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        yield
 
 
 def bind_socket(host: str, port: int) -> socket.socket:
@@ -50,7 +63,7 @@ class Service:
         self.app = create_app(settings, self.engine)
         self.zenoh: ZenohServer | None = None
         self._sock: socket.socket | None = None
-        self._server: uvicorn.Server | None = None
+        self._server: _Server | None = None
         self._thread: threading.Thread | None = None
 
     @property
@@ -64,7 +77,7 @@ class Service:
         host = self.settings.host
         return f"http://{'[' + host + ']' if ':' in host else host}:{self.port}"
 
-    def _open(self) -> uvicorn.Server:
+    def _open(self) -> _Server:
         self.engine.start()
         if self.settings.zenoh_enabled:
             self.zenoh = ZenohServer(self.engine, self.settings).start()
@@ -75,7 +88,7 @@ class Service:
             access_log=self.settings.log_level in ("debug", "trace"),
             timeout_graceful_shutdown=5,
         )
-        self._server = uvicorn.Server(config)
+        self._server = _Server(config)
         return self._server
 
     def run(self) -> None:
@@ -85,9 +98,17 @@ class Service:
         log.info(
             "HTTP on %s, zenoh %s", self.url, self.settings.zenoh_listen if self.zenoh else "off"
         )
+
+        def stop(signum: int, frame: Any) -> None:
+            log.info("signal %d: shutting down", signum)
+            server.should_exit = True
+
+        previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             server.run(sockets=[self._sock])
         finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
             self._close()
 
     def start(self, timeout: float = 30.0) -> Service:

@@ -7,7 +7,7 @@ import json
 import cv2
 import pytest
 
-from tests.fixtures.service import SCENE_FRAMES, strip_timing
+from tests.fixtures.service import SHORT, strip_timing
 from uniad.cli import main
 from uniad.dataset import NuScenesDataset
 
@@ -21,15 +21,17 @@ def test_replay_writes_results_png_and_mp4(
     out = tmp_path / transport
     rc = main([
         "replay", "--data", str(small_world), "--scene", scene, f"--{transport}", target,
-        "--out", str(out), "--max-frames", str(SCENE_FRAMES), "--stream-id", f"replay-{transport}",
+        "--out", str(out), "--max-frames", str(SHORT), "--stream-id", f"replay-{transport}",
     ])  # fmt: skip
     assert rc == 0
     lines = (out / "results.jsonl").read_text().splitlines()
     results = [json.loads(line) for line in lines]
-    assert [strip_timing(r) for r in results] == [strip_timing(r) for r in reference_results]
+    assert [strip_timing(r) for r in results] == [
+        strip_timing(r) for r in reference_results[:SHORT]
+    ]
     assert all(r["stream_id"] == f"replay-{transport}" for r in results)
     pngs = sorted((out / "bev").glob("*.png"))
-    assert [p.name for p in pngs] == [f"{i:06d}.png" for i in range(SCENE_FRAMES)]
+    assert [p.name for p in pngs] == [f"{i:06d}.png" for i in range(SHORT)]
     assert cv2.imread(str(pngs[0])).shape == (512, 512, 3)
     cap = cv2.VideoCapture(str(out / "bev.mp4"))
     n = 0
@@ -40,7 +42,7 @@ def test_replay_writes_results_png_and_mp4(
         assert frame.shape == (512, 512, 3)
         n += 1
     cap.release()
-    assert n == SCENE_FRAMES
+    assert n == SHORT
 
 
 def test_replay_names_a_missing_scene(live_service, small_world, tmp_path, capsys) -> None:

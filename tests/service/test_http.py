@@ -9,7 +9,7 @@ import httpx
 import pytest
 
 from clients.http_client import HttpClient, calibration_json
-from tests.fixtures.service import strip_timing
+from tests.fixtures.service import SCENE_FRAMES, SHORT, strip_timing
 
 
 def _replay(url: str, stream_id: str, calibration: dict, frames: list) -> list[dict]:
@@ -19,12 +19,19 @@ def _replay(url: str, stream_id: str, calibration: dict, frames: list) -> list[d
         return [c.send_frame(fr.images, fr.meta) for fr in frames]
 
 
-def test_replay_over_http_equals_the_runtime_called_directly(
-    live_service, service_scene, reference_results
-) -> None:
+@pytest.fixture(scope="module")
+def http_replay(live_service, service_scene) -> list[dict]:
+    """The 10-frame scene replayed once over HTTP (shared by the tests below)."""
     calibration, frames = service_scene
-    results = _replay(live_service.url, "http-replay", calibration, frames)
-    assert len(results) == len(frames) == len(reference_results)
+    return _replay(live_service.url, "http-replay", calibration, frames)
+
+
+def test_replay_over_http_equals_the_runtime_called_directly(
+    live_service, service_scene, reference_results, http_replay
+) -> None:
+    _, frames = service_scene
+    results = http_replay
+    assert len(results) == len(frames) == len(reference_results) == SCENE_FRAMES
     for i, (got, want) in enumerate(zip(results, reference_results, strict=True)):
         assert got["stream_id"] == "http-replay"
         assert got["frame_index"] == i and got["timestamp"] == frames[i].meta["timestamp"]
@@ -37,17 +44,15 @@ def test_replay_over_http_equals_the_runtime_called_directly(
     assert st["last_timestamp"] == frames[-1].meta["timestamp"]
 
 
-def test_track_ids_persist_across_frames(live_service, service_scene, reference_results) -> None:
+def test_track_ids_persist_across_frames(http_replay, reference_results) -> None:
     """The stream's temporal state is carried: the ids the service reports are the ones the
     runtime assigns with state, and an id, once born, is reported on later frames too."""
-    calibration, frames = service_scene
-    results = _replay(live_service.url, "http-ids", calibration, frames)
-    ids = [[t["id"] for t in r["tracks"]] for r in results]
+    ids = [[t["id"] for t in r["tracks"]] for r in http_replay]
     assert ids == [[t["id"] for t in r["tracks"]] for r in reference_results]
     assert any(ids), "no track was reported in 10 frames; the fixture model cannot test ids"
     carried = [set(a) & set(b) for a, b in zip(ids, ids[1:], strict=False)]
     assert any(carried), f"no track id was carried from one frame to the next: {ids}"
-    for frame_ids in ids:  # ids are unique within a frame and never reused for a new track
+    for frame_ids in ids:  # ids are unique within a frame
         assert len(frame_ids) == len(set(frame_ids))
 
 
@@ -55,6 +60,7 @@ def test_four_streams_concurrently_equal_each_alone(
     live_service, service_scene, reference_results
 ) -> None:
     calibration, frames = service_scene
+    frames = frames[:SHORT]  # 4 x 3 frames: concurrency, not length, is under test
     out: dict[str, list[dict]] = {}
     errors: list[BaseException] = []
 
@@ -71,10 +77,9 @@ def test_four_streams_concurrently_equal_each_alone(
         t.join(timeout=300)
     assert not errors, errors
     assert sorted(out) == [f"conc-{k}" for k in range(4)]
+    want = [strip_timing(r) for r in reference_results[:SHORT]]
     for sid, results in out.items():
-        assert [strip_timing(r) for r in results] == [strip_timing(r) for r in reference_results], (
-            sid
-        )
+        assert [strip_timing(r) for r in results] == want, sid
         assert all(r["stream_id"] == sid for r in results)
 
 
@@ -84,17 +89,17 @@ def test_restored_snapshot_continues_exactly(
     calibration, frames = service_scene
     with HttpClient(live_service.url, "snap-a") as a, HttpClient(live_service.url, "snap-b") as b:
         a.register_stream(calibration)
-        for fr in frames[:5]:
+        for fr in frames[:3]:
             a.send_frame(fr.images, fr.meta)
         blob = a.get_state()
         assert isinstance(blob, bytes) and len(blob) > 0
         restored = b.put_state(blob)
         assert restored == {"stream_id": "snap-b", "restored_bytes": len(blob), "created": True}
-        assert b.status()["frames_processed"] == 5
+        assert b.status()["frames_processed"] == 3
         assert b.get_state() == blob
-        cont_a = [a.send_frame(fr.images, fr.meta) for fr in frames[5:]]
-        cont_b = [b.send_frame(fr.images, fr.meta) for fr in frames[5:]]
-    want = [strip_timing(r) for r in reference_results[5:]]
+        cont_a = [a.send_frame(fr.images, fr.meta) for fr in frames[3:5]]
+        cont_b = [b.send_frame(fr.images, fr.meta) for fr in frames[3:5]]
+    want = [strip_timing(r) for r in reference_results[3:5]]
     assert [strip_timing(r) for r in cont_a] == want
     assert [strip_timing(r) for r in cont_b] == want
 

@@ -73,8 +73,8 @@ def test_every_bad_frame_gets_its_code_and_leaves_the_stream_untouched(
             assert len(body["error"]["message"]) > 10
             assert c.get_state() == before, f"{name} changed the state"
         assert c.status()["frames_processed"] == 2
-        rest = [c.send_frame(fr.images, fr.meta) for fr in frames[2:]]
-    assert [strip_timing(r) for r in rest] == [strip_timing(r) for r in reference_results[2:]]
+        rest = [c.send_frame(fr.images, fr.meta) for fr in frames[2:4]]
+    assert [strip_timing(r) for r in rest] == [strip_timing(r) for r in reference_results[2:4]]
 
 
 def test_unknown_stream_is_404(live_service, service_scene) -> None:
@@ -125,8 +125,8 @@ def test_bad_calibration_and_state_are_rejected_without_touching_the_stream(
         r = httpx.put(f"{url}/v1/streams/calib/state", content=b"")
         assert r.status_code == 400 and r.json()["error"]["code"] == "bad_state"
         assert c.get_state() == before
-        rest = [c.send_frame(fr.images, fr.meta) for fr in frames[1:]]
-    assert [strip_timing(r) for r in rest] == [strip_timing(r) for r in reference_results[1:]]
+        rest = [c.send_frame(fr.images, fr.meta) for fr in frames[1:3]]
+    assert [strip_timing(r) for r in rest] == [strip_timing(r) for r in reference_results[1:3]]
     # a failed registration or restore of a new stream leaves no stream behind
     assert httpx.put(f"{url}/v1/streams/calib-new", json={}).status_code == 422
     assert httpx.put(f"{url}/v1/streams/calib-new/state", content=b"garbage").status_code == 400

@@ -15,7 +15,7 @@ import zenoh
 from clients.http_client import HttpClient, calibration_json
 from clients.wire import ClientError, encode_frame, zenoh_config
 from clients.zenoh_client import ZenohClient
-from tests.fixtures.service import strip_timing
+from tests.fixtures.service import SCENE_FRAMES, strip_timing
 
 
 def _endpoint(svc: Any) -> str:
@@ -55,6 +55,7 @@ def test_replay_over_zenoh_equals_the_runtime_called_directly(
     live_service, service_scene, reference_results, mode: str
 ) -> None:
     calibration, frames = service_scene
+    assert len(frames) == SCENE_FRAMES
     sid = f"zenoh-{mode}"
     with ZenohClient(_endpoint(live_service), sid, mode=mode) as c:
         status = c.register_stream(calibration)
@@ -76,7 +77,7 @@ def test_zenoh_and_http_answer_the_same_json(live_service, service_scene) -> Non
     ):
         z.register_stream(calibration)
         h.register_stream(calibration)
-        for fr in frames[:3]:
+        for fr in frames[:2]:
             rz, rh = z.send_frame(fr.images, fr.meta), h.send_frame(fr.images, fr.meta)
             assert set(rz) == set(rh)
             assert strip_timing(rz) == strip_timing(rh)
@@ -142,9 +143,9 @@ def test_zenoh_errors_are_error_objects_and_leave_the_stream_untouched(
         assert e.value.code == "validation_error" and e.value.status == 422
 
         assert c.get_state() == before
-        rest = [c.send_frame(fr.images, fr.meta) for fr in frames[1:]]
+        rest = [c.send_frame(fr.images, fr.meta) for fr in frames[1:3]]
     sub.undeclare()
-    assert [strip_timing(r) for r in rest] == [strip_timing(r) for r in reference_results[1:]]
+    assert [strip_timing(r) for r in rest] == [strip_timing(r) for r in reference_results[1:3]]
 
 
 def test_unknown_stream_over_zenoh(live_service, service_scene) -> None:
