@@ -1,7 +1,10 @@
 """ResNet stage shapes and freezing, FPN levels, and the official img_backbone / img_neck names."""
 
+import io
 import pathlib
 
+import numpy as np
+import onnxruntime as ort
 import pytest
 import torch
 
@@ -107,3 +110,25 @@ def test_base_backbone_and_neck_match_official_tensors():
     assert len(unmapped) == 2 * (23 + 3)
     assert set(ours) <= set(official)
     assert all(official[k] == s for k, s in ours.items())
+
+
+class _FPNGraph(torch.nn.Module):
+    def __init__(self, fpn):
+        super().__init__()
+        self.fpn = fpn
+
+    def forward(self, a, b, c):
+        return tuple(self.fpn([a, b, c]))
+
+
+def test_fpn_exports_to_onnx():
+    graph = _FPNGraph(FPN(in_channels=[16, 32, 64], out_channels=8, num_outs=4)).eval()
+    x = (torch.randn(1, 16, 16, 20), torch.randn(1, 32, 8, 10), torch.randn(1, 64, 4, 5))
+    buf = io.BytesIO()
+    torch.onnx.export(graph, x, buf, opset_version=17, dynamo=False)
+    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {i.name: v.numpy() for i, v in zip(sess.get_inputs(), x, strict=True)})
+    with torch.no_grad():
+        want = graph(*x)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w.numpy(), atol=1e-5, rtol=0)

@@ -9,7 +9,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from model.bev_encoder import build_bev_encoder, build_image_encoder
+from model.bev_encoder import BEVEncoder, build_bev_encoder, build_image_encoder
 from model.config import base, nano
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import ego2img, transform
@@ -212,6 +212,56 @@ def test_onnx_export_matches_torch(encoders, rig_ego2img):
     assert "GridSample" in {n.op_type for n in model.graph.node}
     sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
     (got,) = sess.run(None, {k: v.numpy() for k, v in x.items()})
+    with torch.no_grad():
+        want = graph(*args).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-4, rtol=0)
+
+
+class _MultiLevel(torch.nn.Module):
+    def __init__(self, be):
+        super().__init__()
+        self.be = be
+
+    def forward(self, f0, f1, f2, ego2img_, prev_bev, prev_bev_valid, prev2curr, can_bus):
+        return self.be([f0, f1, f2], ego2img_, prev_bev, prev_bev_valid, prev2curr, can_bus)
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+def test_onnx_export_with_three_levels_and_two_layers(rig_ego2img):
+    torch.manual_seed(4)
+    be = BEVEncoder(
+        embed_dims=32,
+        bev_h=10,
+        bev_w=12,
+        x_range=(-20.0, 20.0),
+        y_range=(-20.0, 20.0),
+        z_range=(-2.0, 3.0),
+        image_size_hw=tuple(CFG.image_size_hw),
+        num_levels=3,
+        num_layers=2,
+        num_heads=4,
+        num_points_in_pillar=2,
+        sca_points=4,
+        tsa_points=2,
+        ffn_dim=64,
+    ).eval()
+    hi, wi = CFG.image_size_hw
+    feats = [torch.randn(1, 6, 32, hi // s, wi // s) for s in (8, 16, 32)]
+    args = (
+        *feats,
+        rig_ego2img,
+        torch.randn(1, 120, 32),
+        torch.ones(1),
+        torch.eye(4)[None],
+        torch.randn(1, 18),
+    )
+    graph = _MultiLevel(be)
+    buf = io.BytesIO()
+    torch.onnx.export(graph, args, buf, opset_version=17, dynamo=False)
+    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    (got,) = sess.run(
+        None, {i.name: a.numpy() for i, a in zip(sess.get_inputs(), args, strict=True)}
+    )
     with torch.no_grad():
         want = graph(*args).numpy()
     np.testing.assert_allclose(got, want, atol=1e-4, rtol=0)
