@@ -1,0 +1,197 @@
+"""TrackFormer, memory bank, QIM and the matcher: behaviour from the outside."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model.matcher import assign_targets, hungarian_match, next_slots
+from model.memory_bank import MemoryBank
+from model.query_interaction import QueryInteractionModule
+from model.track_former import MultiheadAttention, TrackFormer, compensate_refs
+
+D, ND, NT, C = 32, 16, 8, 10
+PC = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+
+
+@pytest.fixture(scope="module")
+def track() -> TrackFormer:
+    torch.manual_seed(0)
+    return TrackFormer(
+        embed_dims=D,
+        num_det_queries=ND,
+        num_classes=C,
+        decoder_layers=2,
+        num_heads=4,
+        num_points=4,
+        ffn_dim=64,
+        bev_hw=(20, 20),
+        pc_range=PC,
+    ).eval()
+
+
+def _inputs(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    bev = torch.randn(1, 400, D, generator=g)
+    tq = torch.randn(1, NT, 2 * D, generator=g)
+    tr = 0.2 + 0.6 * torch.rand(1, NT, 3, generator=g)
+    tm = torch.zeros(1, NT)
+    tm[0, :3] = 1.0
+    return bev, tq, tr, tm
+
+
+def test_track_outputs_shapes_and_box_frame(track):
+    bev, tq, tr, tm = _inputs()
+    out = track(bev, tq, tr, tm, return_aux=True)
+    nq = ND + NT
+    assert out["cls_logits"].shape == (1, nq, C)
+    assert out["box_code"].shape == (1, nq, 10)
+    assert out["query_feat"].shape == out["query_pos"].shape == (1, nq, D)
+    assert out["sdc_box_code"].shape == (1, 1, 10) and out["sdc_query"].shape == (1, 1, D)
+    assert len(out["aux"]) == 2 and out["aux"][0]["cls_logits"].shape == (1, nq + 1, C)
+    ref = out["ref_points"]
+    assert ref.min() >= 0 and ref.max() <= 1
+    # box centre (x, y, z in metres) is the refined reference point on the BEV range
+    xyz = track.denormalize(ref)
+    assert torch.allclose(out["box_code"][..., 0:2], xyz[..., 0:2], atol=1e-4)
+    assert torch.allclose(out["box_code"][..., 4], xyz[..., 2], atol=1e-4)
+    # the slots' positional queries pass through unchanged
+    assert torch.equal(out["query_pos"][:, ND:], tq[..., :D])
+
+
+def test_empty_slots_do_not_change_live_candidates(track):
+    bev, tq, tr, tm = _inputs()
+    a = track(bev, tq, tr, tm)
+    tq2, tr2 = tq.clone(), tr.clone()
+    tq2[0, 3:] = torch.randn(NT - 3, 2 * D) * 5  # garbage in the empty slots
+    tr2[0, 3:] = torch.rand(NT - 3, 3)
+    b = track(bev, tq2, tr2, tm)
+    live = slice(0, ND + 3)
+    for k in ("cls_logits", "box_code", "query_feat"):
+        assert torch.allclose(a[k][:, live], b[k][:, live], atol=1e-5), k
+    assert torch.allclose(a["sdc_box_code"], b["sdc_box_code"], atol=1e-5)
+    # while a live slot's query does change the others (self-attention is real)
+    tq3 = tq.clone()
+    tq3[0, 0] += 3.0
+    c = track(bev, tq3, tr, tm)
+    assert not torch.allclose(a["cls_logits"][:, :ND], c["cls_logits"][:, :ND], atol=1e-5)
+
+
+def test_multihead_attention_matches_torch_with_official_names():
+    torch.manual_seed(0)
+    ours = MultiheadAttention(D, 4)
+    ref = torch.nn.MultiheadAttention(D, 4, batch_first=True)
+    ref.load_state_dict(ours.state_dict())  # same tensor names and shapes
+    q, k = torch.randn(2, 5, D), torch.randn(2, 7, D)
+    mask = torch.ones(2, 7)
+    mask[1, 4:] = 0
+    exp, _ = ref(q, k, k, key_padding_mask=mask == 0)
+    assert torch.allclose(ours(q, k, k, mask), exp, atol=1e-5)
+
+
+def test_memory_bank_refines_only_slots_with_fresh_memory():
+    torch.manual_seed(0)
+    mb = MemoryBank(embed_dims=D, num_heads=4, hidden_dim=D)
+    embed, mem = torch.randn(1, 4, D), torch.randn(1, 4, 3, D)
+    tm = torch.tensor([[1.0, 1.0, 1.0, 0.0]])
+    mm = torch.tensor([[[0, 1, 1], [1, 1, 0], [0, 0, 0], [1, 1, 1]]], dtype=torch.float32)
+    aq, entry = mb(embed, tm, mem, mm)
+    assert not torch.allclose(aq[0, 0], embed[0, 0])  # newest entry valid: refined
+    for s in (1, 2, 3):  # stale memory, no memory, or dead slot: unchanged
+        assert torch.allclose(aq[0, s], embed[0, s])
+    assert torch.allclose(entry, mb.save_proj(aq))
+    # masked memory entries are ignored
+    mem2 = mem.clone()
+    mem2[0, 0, 0] += 10.0
+    assert torch.allclose(mb(embed, tm, mem2, mm)[0][0, 0], aq[0, 0], atol=1e-5)
+
+
+def test_qim_next_queries_zero_for_empty_slots_and_update_live():
+    torch.manual_seed(0)
+    qim = QueryInteractionModule(embed_dims=D, num_heads=4, ffn_dim=D)
+    aq, feat, pos = torch.randn(1, 4, D), torch.randn(1, 4, D), torch.randn(1, 4, D)
+    tm = torch.tensor([[1.0, 1.0, 0.0, 0.0]])
+    nxt = qim(aq, feat, pos, tm)
+    assert nxt.shape == (1, 4, 2 * D)
+    assert torch.count_nonzero(nxt[0, 2:]) == 0
+    assert not torch.allclose(nxt[0, 0, :D], pos[0, 0])
+    # an empty slot's content does not reach the live ones
+    aq2 = aq.clone()
+    aq2[0, 3] += 7.0
+    assert torch.allclose(qim(aq2, feat, pos, tm)[0, :2], nxt[0, :2], atol=1e-5)
+
+
+def test_compensate_refs_moves_points_with_the_ego():
+    track = TrackFormer(
+        embed_dims=D,
+        num_det_queries=ND,
+        num_classes=C,
+        decoder_layers=1,
+        num_heads=4,
+        num_points=4,
+        ffn_dim=64,
+        bev_hw=(20, 20),
+        pc_range=PC,
+    )
+    xyz = torch.tensor([[[10.0, 3.0, 0.5]]])
+    ref = track.normalize(xyz)
+    p2c = torch.eye(4)[None]
+    p2c[0, 0, 3] = -2.0  # ego drove 2 m forward
+    p2c[0, :2, :2] = torch.tensor([[0.0, -1.0], [1.0, 0.0]]) @ p2c[0, :2, :2]  # and turned 90 deg
+    out = track.denormalize(compensate_refs(ref, p2c, track))
+    # R(90 deg) @ (10, 3) + (-2, 0) = (-5, 10); z unchanged
+    assert torch.allclose(out, torch.tensor([[[-5.0, 10.0, 0.5]]]), atol=1e-4)
+
+
+def test_hungarian_match_picks_the_obvious_assignment():
+    logits = torch.full((4, C), -5.0)
+    logits[1, 0] = logits[3, 8] = 5.0
+    boxes = torch.zeros(4, 10)
+    boxes[1, :2] = torch.tensor([10.0, 3.0])
+    boxes[3, :2] = torch.tensor([-5.0, -4.0])
+    gt = torch.zeros(2, 10)
+    gt[0, :2] = torch.tensor([-5.0, -4.0])
+    gt[1, :2] = torch.tensor([10.0, 3.0])
+    rows, cols = hungarian_match(logits, boxes, torch.tensor([8, 0]), gt)
+    assert dict(zip(rows.tolist(), cols.tolist(), strict=True)) == {1: 1, 3: 0}
+
+
+def test_assign_targets_inherits_ids_and_matches_only_new_objects():
+    nd, nt = 4, 3
+    logits = torch.full((nd + nt, C), -5.0)
+    boxes = torch.zeros(nd + nt, 10)
+    gt_ids = torch.tensor([7, 9])
+    gt_code = torch.zeros(2, 10)
+    gt_code[1, :2] = torch.tensor([5.0, 5.0])
+    boxes[2, :2] = torch.tensor([5.0, 5.0])  # detection 2 sits on instance 9
+    boxes[0, :2] = torch.tensor([0.0, 0.0])  # detection 0 sits on instance 7 (already tracked)
+    slot_ids = torch.tensor([-1, 7, 3])  # slot 1 follows 7, slot 2 follows a vanished id
+    slot_mask = torch.tensor([0.0, 1.0, 1.0])
+    target = assign_targets(
+        logits, boxes, slot_ids, slot_mask, gt_ids, torch.tensor([0, 0]), gt_code, nd
+    )
+    assert target[nd + 1] == 0  # inherited, whatever the boxes say
+    assert target[nd + 2] == -1  # its instance is gone: background
+    assert target[2] == 1 and int((target[:nd] >= 0).sum()) == 1  # only the new one is matched
+    assert target[nd + 0] == -1
+
+
+def test_next_slots_keeps_positions_and_fills_free_slots():
+    nd, nt = 4, 3
+    target = torch.tensor([-1, -1, 1, -1, -1, 0, -1])  # det 2 -> gt 1; slot 1 -> gt 0
+    gt_ids = torch.tensor([7, 9])
+    scores = torch.rand(nd + nt)
+    centers = torch.zeros(nd + nt, 2)
+    plan = next_slots(target, gt_ids, scores, centers, nd, nt)
+    assert plan.source.tolist() == [2, nd + 1, -1]
+    assert plan.gt_ids.tolist() == [9, 7, -1]
+    assert plan.mask.tolist() == [1.0, 1.0, 0.0]
+    assert plan.continued.tolist() == [False, True, False]
+    # full drop removes every track; fp_ratio 1 adds the unmatched detection nearest to a track
+    dropped = next_slots(target, gt_ids, scores, centers, nd, nt, drop_prob=1.0)
+    assert float(dropped.mask.sum()) == 0
+    centers[3] = torch.tensor([0.1, 0.0])
+    centers[0] = torch.tensor([30.0, 0.0])
+    centers[1] = torch.tensor([-30.0, 0.0])
+    fp = next_slots(target, gt_ids, scores, centers, nd, nt, fp_ratio=1.0)
+    assert fp.source.tolist() == [2, nd + 1, 3] and fp.gt_ids.tolist() == [9, 7, -1]
