@@ -34,7 +34,12 @@ def _show(args: argparse.Namespace) -> int:
 
     try:
         out = show(
-            args.data, args.out, scene=args.scene, sample=args.sample, boxes=not args.no_boxes
+            args.data,
+            args.out,
+            scene=args.scene,
+            sample=args.sample,
+            boxes=not args.no_boxes,
+            width=args.width,
         )
     except ShowError as e:
         print(f"uniad world show: error: {e}", file=sys.stderr)
@@ -78,6 +83,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--out", required=True, help="PNG file to write")
     s.add_argument(
         "--no-boxes", action="store_true", help="do not draw projected GT boxes on the images"
+    )
+    s.add_argument(
+        "--width", type=int, default=1344, help="camera mosaic width in px (default 1344)"
     )
     s.set_defaults(func=_show)
     b = sub.add_parser(

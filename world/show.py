@@ -119,10 +119,12 @@ def show(
     boxes: bool = True,
     bev_px: int = 512,
     bev_range_m: float = 50.0,
+    width: int = 1344,
 ) -> Path:
     """Write a PNG: the six cameras (with projected GT boxes) and a forward-up BEV of the GT.
 
-    The BEV shows the vector map (drivable area, crossings, lane dividers, road boundaries), every
+    ``width`` is the width (px) of the camera mosaic; the BEV is as tall as the mosaic. The BEV
+    shows the vector map (drivable area, crossings, lane dividers, road boundaries), every
     annotated box with its instance number, each agent's future trajectory (up to 12 steps, 6 s)
     and the ego's future (6 steps, 3 s, green). Returns the PNG path.
     """
@@ -191,13 +193,16 @@ def show(
                 k = np.diag([sx, sy, 1.0]) @ k
                 p = ego2img(k, transform(c["translation"], c["rotation"]))
                 _draw_boxes(img, [(b, cls) for _, cls, b in gt], p)
+            fs = max(0.35, img.shape[1] / 560)
+            org = (4, int(14 * fs / 0.4))
+            thick = max(1, int(fs))
             cv2.putText(
-                img, ch, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA
+                img, ch, org, cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), thick, cv2.LINE_AA
             )
             tiles.append(img)
         rows.append(np.hstack(tiles))
     mosaic = np.vstack(rows)
-    target_w = 1344
+    target_w = int(width)
     mosaic = cv2.resize(
         mosaic,
         (target_w, int(round(mosaic.shape[0] * target_w / mosaic.shape[1]))),
@@ -302,6 +307,6 @@ def show(
     pic = np.hstack([mosaic, bev])
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), pic):
+    if not cv2.imwrite(str(out), pic, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise ShowError(f"cannot write {out}; use a .png path in a writable folder")
     return out

@@ -64,6 +64,8 @@ class Agent:
     ped_poly: np.ndarray | None = None
     ped_cum: np.ndarray | None = None
     ped_s: float = 0.0
+    starts: list = field(default_factory=list)  # arc length where each route lane starts
+    hold: str = ""  # the connector lane this vehicle has reserved
     pl: list = field(default_factory=list)  # the path as Python lists (fast scalar lookups)
     cl: list = field(default_factory=list)
     ped_pl: list = field(default_factory=list)
@@ -107,6 +109,38 @@ def _interp(pts: list[list[float]], cum: list[float], s: float) -> tuple[float, 
     return x0 + t * (x1 - x0), y0 + t * (y1 - y0), math.atan2(y1 - y0, x1 - x0)
 
 
+def _connector_conflicts(town: Town, clearance: float = 2.6) -> dict[str, set[str]]:
+    """Per connector lane: the connectors of the same intersection whose paths cross or merge.
+
+    Two connectors conflict when their centrelines come closer than ``clearance`` metres anywhere,
+    unless they start from the same lane (then the vehicles follow each other, which the IDM
+    handles).
+    """
+    by_node: dict[str, list[str]] = {}
+    for lid, ln in town.lanes.items():
+        if ln.kind == "connector":
+            node = lid[1:].split(">")[0].split("-")[1]  # c<u>-<v>-<k>>...: the node is v
+            by_node.setdefault(node, []).append(lid)
+    out: dict[str, set[str]] = {lid: set() for ids in by_node.values() for lid in ids}
+    for ids in by_node.values():
+        dense = {}
+        for lid in ids:
+            c = town.lanes[lid].centerline
+            t = np.linspace(0, 1, 4)[:-1, None]
+            dense[lid] = np.concatenate(
+                [c[i] + t * (c[i + 1] - c[i]) for i in range(len(c) - 1)] + [c[-1:]]
+            )
+        for i, a in enumerate(ids):
+            for b in ids[i + 1 :]:
+                if a.split(">")[0] == b.split(">")[0]:
+                    continue
+                d = np.hypot(*(dense[a][:, None, :] - dense[b][None]).transpose(2, 0, 1))
+                if d.min() < clearance:
+                    out[a].add(b)
+                    out[b].add(a)
+    return out
+
+
 class Simulator:
     """Owns the agents of one scene and advances them by ``DT``."""
 
@@ -117,6 +151,11 @@ class Simulator:
         self.ego_turns: list[str] = []
         self._n_steps = 0
         self._cached_leaders: list[tuple[float, float, int]] | None = None
+        self.conflicts = _connector_conflicts(town)
+        #: connector id -> ids of the vehicles holding it (reserved to drive through)
+        self.holders: dict[str, set[int]] = {}
+        #: connector id -> {vehicle id: step of its request} of the vehicles waiting for it
+        self.requests: dict[str, dict[int, int]] = {}
         self._spawn()
 
     # --- routes ------------------------------------------------------------------------------
@@ -139,6 +178,66 @@ class Simulator:
             if a.stop_s < 0 and self.rng.random() < (0.15 if is_ego else 0.25):
                 a.stop_s = -2.0  # resolved to an s value by _extend
 
+    def _starts(self, route: list[str]) -> list[float]:
+        """Arc length at which each lane of ``route`` starts on the concatenated path."""
+        out, acc = [], 0.0
+        for lid in route:
+            out.append(acc)
+            acc += self.town.lanes[lid].length
+        return out
+
+    def _intersection_gap(self, a: Agent) -> float:
+        """Reserve the next connector of ``a`` near its stop line; the gap to wait at, or 1e9.
+
+        A vehicle within 10 m of the stop line requests its connector and takes it when no
+        conflicting connector is held by another vehicle and no conflicting request is older
+        (first come, first served); it keeps it until its rear has left the connector.
+        """
+        lanes = self.town.lanes
+        if a.hold:
+            if a.hold in a.route:
+                j = a.route.index(a.hold)
+                end = a.starts[j] + lanes[a.hold].length
+                if a.s - a.size[1] / 2 > end:
+                    self.holders[a.hold].discard(a.id)
+                    a.hold = ""
+            else:
+                self.holders[a.hold].discard(a.id)
+                a.hold = ""
+        i = bisect.bisect_right(a.starts, a.s) - 1
+        cur = a.route[i]
+        if lanes[cur].kind == "connector":
+            if a.hold != cur:  # e.g. spawned inside an intersection: take it
+                self._take(a, cur)
+            return 1e9
+        if i + 1 >= len(a.route):
+            return 1e9
+        nxt = a.route[i + 1]
+        gap = a.starts[i + 1] - a.s - a.size[1] / 2
+        if a.hold == nxt or gap > 10.0:
+            return 1e9
+        req = self.requests.setdefault(nxt, {})
+        mine = req.setdefault(a.id, self._n_steps)
+        conflicting = self.conflicts.get(nxt, ())
+        if any(self.holders.get(c) for c in conflicting):
+            return gap
+        # first come, first served: an older request for a conflicting connector goes first
+        for c in conflicting:
+            for other, t in self.requests.get(c, {}).items():
+                if (t, other) < (mine, a.id):
+                    return gap
+        if a.hold:  # still holding the previous connector (long vehicle): wait for it to clear
+            return gap
+        self._take(a, nxt)
+        return 1e9
+
+    def _take(self, a: Agent, lid: str) -> None:
+        self.requests.get(lid, {}).pop(a.id, None)
+        if a.hold:
+            self.holders[a.hold].discard(a.id)
+        a.hold = lid
+        self.holders.setdefault(lid, set()).add(a.id)
+
     def _extend(self, a: Agent, is_ego: bool) -> None:
         while a.cum is None or a.cum[-1] - a.s < 80.0:
             old_len = 0.0 if a.cum is None else float(a.cum[-1])
@@ -146,6 +245,7 @@ class Simulator:
             self._choose_next(a, is_ego)
             a.pts, a.cum = _path_from(self.town, a.route)
             a.pl, a.cl = a.pts.tolist(), a.cum.tolist()
+            a.starts = self._starts(a.route)
             if a.stop_s == -2.0:
                 # stop line = start of the new connector = end of the previous segment
                 a.stop_s = old_len if n_before > 0 else -1.0
@@ -161,6 +261,8 @@ class Simulator:
                 a.stop_s -= first
             a.pts, a.cum = _path_from(self.town, a.route)
             a.pl, a.cl = a.pts.tolist(), a.cum.tolist()
+            a.starts = self._starts(a.route)
+            a.starts = self._starts(a.route)
 
     # --- spawning ----------------------------------------------------------------------------
     def _colour(self, cls: str) -> tuple[int, int, int]:
@@ -397,6 +499,19 @@ class Simulator:
             out.append(best)
         return out
 
+    def _crossing_busy(self, poly: np.ndarray, movers: list[Agent]) -> bool:
+        """Whether a vehicle is on, or about to reach, the crossing segment ``poly`` (2, 2)."""
+        p0, p1 = poly[0], poly[-1]
+        d = p1 - p0
+        ll = float(d @ d)
+        for m in movers:
+            q = np.array([m.x, m.y])
+            t = min(1.0, max(0.0, float((q - p0) @ d) / ll))
+            dist = float(np.hypot(*(p0 + t * d - q)))
+            if dist < m.size[1] / 2 + 1.5 + m.v * 1.5:
+                return True
+        return False
+
     def _project(self, a: Agent) -> None:
         """Set ``a.s`` to the projection of the agent's position onto its path near ``a.s``."""
         i0 = max(int(np.searchsorted(a.cum, a.s, side="right") - 3), 0)
@@ -438,6 +553,9 @@ class Simulator:
             if j >= 0 and lead_of.get(j) == me and me < j:
                 leaders[n] = (1e9, 0.0, -1)
         for a, (gap, vl, _j) in zip(movers, leaders, strict=True):
+            wait = self._intersection_gap(a)
+            if wait < gap:
+                gap, vl = wait, 0.0
             # IDM
             a_max, b, s0, th = 1.5, 2.5, 2.0, 1.2
             v = a.v
@@ -470,6 +588,9 @@ class Simulator:
         for a in self.agents:
             if a.mode != "ped":
                 continue
+            if a.ped_s < 0.6 and (a.ped_prev, a.ped_node) in self.town.crossing_pairs:
+                if self._crossing_busy(a.ped_poly, movers):
+                    continue  # wait at the curb
             a.ped_s += a.v * DT
             while a.ped_s >= a.ped_cum[-1]:
                 a.ped_s -= a.ped_cum[-1]
