@@ -91,8 +91,10 @@ def _draw_occupancy(img: np.ndarray, canvas: BevCanvas, occ: dict[str, Any]) -> 
     for t in range(t_steps - 1, -1, -1):  # future first, so "now" ends on top
         m = canvas.grid_to_image(masks[t]).astype(bool)
         strength = 1.0 - 0.7 * t / max(t_steps - 1, 1)
-        colour = np.array([60, 60, 230], dtype=np.float64) * strength
-        img[m] = (0.45 * img[m] + 0.55 * colour).astype(np.uint8)
+        colour = np.array([60, 60, 240], dtype=np.float64) * strength
+        img[m] = (0.6 * img[m] + 0.4 * colour).astype(
+            np.uint8
+        )  # translucent: grid and boxes stay visible
 
 
 def _draw_map(img: np.ndarray, canvas: BevCanvas, mp: dict[str, Any]) -> None:
@@ -130,9 +132,9 @@ def render_bev(
     img = np.full((size, size, 3), _BACKGROUND, dtype=np.uint8)
     if result.get("map"):
         _draw_map(img, canvas, result["map"])
-    _grid_lines(img, canvas)
     if result.get("occupancy"):
         _draw_occupancy(img, canvas, result["occupancy"])
+    _grid_lines(img, canvas)
     lw = max(1, size // 400)
 
     centers: dict[int, np.ndarray] = {}

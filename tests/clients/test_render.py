@@ -52,7 +52,8 @@ def test_tracks_occupancy_and_plan_are_drawn_where_they_are() -> None:
     car = np.argwhere(_mask(img, CLASS_COLORS["car"]))
     assert len(car) > 5
     assert car[:, 0].mean() < SIZE / 2 and car[:, 1].mean() > SIZE / 2  # ahead and to the right
-    red = np.argwhere((img[:, :, 2] > 120) & (img[:, :, 1] < 100) & (img[:, :, 0] < 100))
+    b, g, r = (img[:, :, k].astype(int) for k in range(3))
+    red = np.argwhere((r > 80) & (r - g > 50) & (r - b > 50))
     assert len(red) > 20 and red[:, 0].mean() > SIZE * 0.75  # behind: lower part
     assert abs(red[:, 1].mean() - SIZE / 2) < 10
     green = np.argwhere(_mask(img, (80, 255, 80), 40))
