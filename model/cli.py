@@ -1,0 +1,76 @@
+"""``uniad info`` and ``uniad train``; torch and the model are imported inside the commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _info(args: argparse.Namespace) -> int:
+    from model.config import CONFIGS
+    from model.flops import model_info
+
+    if args.config not in CONFIGS:
+        print(
+            f"uniad info: error: unknown config {args.config!r}; expected one of {', '.join(CONFIGS)}",
+            file=sys.stderr,
+        )
+        return 2
+    info = model_info(args.config)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"config {info['config']}: {info['total_params'] / 1e6:.2f} M parameters")
+    print(f"{'module':<12} {'params (M)':>11} {'GFLOPs':>10}")
+    for name, m in info["modules"].items():
+        print(f"{name:<12} {m['params'] / 1e6:>11.3f} {m['gflops']:>10.2f}")
+    print("GFLOPs: one frame, matrix products and convolutions only (model/flops.py)")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from model.train import run_training
+
+    if args.steps is not None:  # --steps N sets both stages unless given separately
+        args.steps1 = args.steps if args.steps1 is None else args.steps1
+        args.steps2 = args.steps if args.steps2 is None else args.steps2
+    return run_training(args)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``info`` and ``train`` to the ``uniad`` command line."""
+    p = subparsers.add_parser(
+        "info",
+        help="parameters and FLOPs per module of a config",
+        description="Parameters and GFLOPs (one frame) per module; the model is built on the "
+        "meta device, so even the base config needs no memory for its weights.",
+    )
+    p.add_argument("--config", required=True, help="nano, tiny or base")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=_info)
+
+    t = subparsers.add_parser(
+        "train",
+        help="train a config on a nuScenes-format dataroot (stage 1, stage 2 or both)",
+        description="The paper's two stages on temporal clips; resumable exactly with --resume.",
+    )
+    t.add_argument("--config", required=True, help="nano, tiny or base")
+    t.add_argument(
+        "--data", required=True, help="nuScenes-format dataroot (e.g. uniad world generate)"
+    )
+    t.add_argument("--out", required=True, help="output folder (checkpoints, log.jsonl, curves)")
+    t.add_argument("--resume", action="store_true", help="continue from OUT/latest.pt")
+    t.add_argument("--stage", choices=("1", "2", "both"), default=None, help="default: both")
+    t.add_argument("--minutes", type=float, default=None, help="wall-clock cap of this run")
+    t.add_argument("--steps", type=int, default=None, help="optimisation steps of each stage")
+    t.add_argument("--steps1", type=int, default=None, help="steps of stage 1 (overrides --steps)")
+    t.add_argument("--steps2", type=int, default=None, help="steps of stage 2 (overrides --steps)")
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    t.add_argument("--lr", type=float, default=None)
+    t.add_argument("--queue-len", dest="queue_len", type=int, default=None, help="clip length")
+    t.add_argument("--ckpt-minutes", dest="ckpt_minutes", type=float, default=None)
+    t.add_argument("--log-every", dest="log_every", type=int, default=None)
+    t.add_argument("--cache-dir", dest="cache_dir", default=None, help="decoded-frame cache")
+    t.set_defaults(func=_train)
