@@ -136,10 +136,13 @@ class Service:
         self._close()
 
     def _close(self) -> None:
+        # Stop taking zenoh work, let the engine answer what it accepted, then close zenoh.
+        if self.zenoh is not None:
+            self.zenoh.stop_accepting()
+        self.engine.close()
         if self.zenoh is not None:
             self.zenoh.close()
             self.zenoh = None
-        self.engine.close()
         if self._sock is not None:
             self._sock.close()
 

@@ -84,13 +84,17 @@ class ZenohServer:
         log.info("zenoh listening on %s, keys %s/*/...", self.settings.zenoh_listen, p)
         return self
 
-    def close(self) -> None:
+    def stop_accepting(self) -> None:
+        """Undeclare the subscribers and queryables (the session stays open for replies)."""
         for ent in self._entities:
             try:
                 ent.undeclare()
             except Exception:  # already gone with the session
                 pass
         self._entities = []
+
+    def close(self) -> None:
+        self.stop_accepting()
         if self.session is not None:
             self.session.close()
             self.session = None
