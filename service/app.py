@@ -21,6 +21,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from service.engine import Engine
 from service.errors import ServiceError, error_body
 from service.routers import frames, health, metrics, models, state, streams, viewer
+from service.schemas import FrameMeta
 from service.settings import Settings
 
 #: Error codes of plain HTTP errors (unknown route, wrong method, ...).
@@ -180,4 +181,19 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
 
     for module in (health, metrics, models, streams, frames, state, viewer):
         app.include_router(module.router)
+
+    base_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        """FastAPI's schema plus ``FrameMeta``, which the multipart frame body refers to."""
+        if app.openapi_schema is None:
+            schema = base_openapi()
+            comps = schema.setdefault("components", {}).setdefault("schemas", {})
+            meta = FrameMeta.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, definition in meta.pop("$defs", {}).items():
+                comps.setdefault(name, definition)
+            comps["FrameMeta"] = meta
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app

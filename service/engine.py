@@ -23,6 +23,7 @@ the HTTP routes await and the zenoh callbacks chain replies onto.
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -369,9 +370,7 @@ class Engine:
                 c: decode_image_bytes(c, images[c], self.settings.max_image_pixels) for c in CAMERAS
             }
             decode_ms = (time.perf_counter() - t0) * 1000.0
-            calibration = (
-                {n: meta.cameras[n].model_dump() for n in CAMERAS} if meta.cameras else None
-            )
+            calibration = meta.cameras.to_calibration() if meta.cameras else None
             frame = Frame(
                 images=decoded,
                 timestamp_us=meta.timestamp,
@@ -391,6 +390,15 @@ class Engine:
                 )
             except Exception as e:
                 raise self._frame_error(e) from None
+            try:  # a result must be valid JSON: no NaN / inf from absurd inputs
+                json.dumps(result, allow_nan=False)
+            except ValueError:
+                raise ServiceError(
+                    422,
+                    "non_finite_result",
+                    "the model produced non-finite numbers for this frame; check that the "
+                    "calibration and the ego pose are in metres and of plausible magnitude",
+                ) from None
             timing = dict(result.get("timing_ms") or {})
             timing["decode"] = decode_ms
             timing["total"] = float(timing.get("total", 0.0)) + decode_ms

@@ -56,16 +56,24 @@ class CameraCalibration(BaseModel):
         return v
 
 
-def _check_cameras(cams: dict[str, CameraCalibration]) -> dict[str, CameraCalibration]:
-    missing = [c for c in CAMERAS if c not in cams]
-    extra = [c for c in cams if c not in CAMERAS]
-    if missing or extra:
-        raise ValueError(
-            f"cameras must be exactly {', '.join(CAMERAS)}"
-            + (f"; missing {', '.join(missing)}" if missing else "")
-            + (f"; unknown {', '.join(extra)}" if extra else "")
-        )
-    return cams
+class Rig(BaseModel):
+    """The six cameras' calibrations, exactly the cameras of ``uniad.conventions.CAMERAS``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    CAM_FRONT: CameraCalibration
+    CAM_FRONT_RIGHT: CameraCalibration
+    CAM_FRONT_LEFT: CameraCalibration
+    CAM_BACK: CameraCalibration
+    CAM_BACK_LEFT: CameraCalibration
+    CAM_BACK_RIGHT: CameraCalibration
+
+    def to_calibration(self) -> dict[str, dict[str, Any]]:
+        """The runtime's calibration dict: camera -> {intrinsic, translation, rotation} lists."""
+        return {name: getattr(self, name).model_dump() for name in CAMERAS}
+
+
+assert tuple(Rig.model_fields) == CAMERAS  # one camera list, in uniad.conventions
 
 
 class StreamCreate(BaseModel):
@@ -73,16 +81,11 @@ class StreamCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    cameras: dict[str, CameraCalibration]
-
-    @field_validator("cameras")
-    @classmethod
-    def _cameras(cls, v: dict[str, CameraCalibration]) -> dict[str, CameraCalibration]:
-        return _check_cameras(v)
+    cameras: Rig
 
     def to_calibration(self) -> dict[str, dict[str, Any]]:
         """The runtime's calibration dict: camera -> {intrinsic, translation, rotation} lists."""
-        return {name: self.cameras[name].model_dump() for name in CAMERAS}
+        return self.cameras.to_calibration()
 
 
 class EgoPose(BaseModel):
@@ -111,18 +114,11 @@ class FrameMeta(BaseModel):
     scene: str | None = Field(
         default=None, max_length=256, description="scene name (a change resets)"
     )
-    cameras: dict[str, CameraCalibration] | None = Field(
+    cameras: Rig | None = Field(
         default=None, description="inline calibration: replaces the stream's calibration"
     )
     include_map: bool = Field(default=False, description="add the online map to the result")
     include_occupancy: bool = Field(default=True, description="run OccFormer and add occupancy")
-
-    @field_validator("cameras")
-    @classmethod
-    def _cameras(
-        cls, v: dict[str, CameraCalibration] | None
-    ) -> dict[str, CameraCalibration] | None:
-        return None if v is None else _check_cameras(v)
 
 
 class ErrorDetail(BaseModel):

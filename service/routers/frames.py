@@ -32,15 +32,13 @@ _REQUEST_BODY = {
                 "required": [*CAMERAS, "meta"],
                 "properties": {
                     **{c: {**_BINARY, "description": f"{c} image, JPEG or PNG"} for c in CAMERAS},
-                    "meta": {
-                        "type": "string",
-                        "description": "JSON FrameMeta: timestamp (us), command, ego_pose, "
-                        "optional reset, scene, cameras, include_map, include_occupancy",
-                        "contentMediaType": "application/json",
-                    },
+                    "meta": {"$ref": "#/components/schemas/FrameMeta"},
                 },
             },
-            "encoding": {c: {"contentType": "image/jpeg, image/png"} for c in CAMERAS},
+            "encoding": {
+                **{c: {"contentType": "image/jpeg, image/png"} for c in CAMERAS},
+                "meta": {"contentType": "application/json"},
+            },
         }
     },
 }

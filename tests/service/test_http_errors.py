@@ -23,8 +23,8 @@ def _files(images: dict[str, bytes], meta: Any, extra: list | None = None) -> li
     return files + (extra or [])
 
 
-def _bad_frames(frames: list) -> list[tuple[str, int, str, Any]]:
-    """(name, status, code, multipart files) of every bad frame of the contract."""
+def _bad_frames(frames: list) -> list[tuple[str, Any, str | None, Any]]:
+    """(name, status(es), code (None: any), multipart files) of every bad frame of the contract."""
     fr = frames[2]
     imgs, meta = fr.images, fr.meta
     no_back = {c: b for c, b in imgs.items() if c != "CAM_BACK"}
@@ -50,6 +50,7 @@ def _bad_frames(frames: list) -> list[tuple[str, int, str, Any]]:
         ("negative timestamp", 422, "invalid_meta", _files(imgs, {**meta, "timestamp": -5})),
         ("unknown meta key", 422, "invalid_meta", _files(imgs, {**meta, "speed": 3})),
         ("inline calibration lacks a camera", 422, "invalid_meta", _files(imgs, {**meta, "cameras": {"CAM_FRONT": {"intrinsic": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "translation": [0, 0, 0], "rotation": [1, 0, 0, 0]}}})),
+        ("absurd ego position", (400, 422), None, _files(imgs, {**meta, "ego_pose": {"translation": [1e300, 0, 0], "rotation": [1, 0, 0, 0]}})),
         ("timestamp not after the last", 409, "non_monotonic_timestamp", _files(imgs, frames[1].meta)),
         ("equal timestamp", 409, "non_monotonic_timestamp", _files(imgs, {**meta, "timestamp": frames[1].meta["timestamp"]})),
     ]  # fmt: skip
@@ -67,9 +68,12 @@ def test_every_bad_frame_gets_its_code_and_leaves_the_stream_untouched(
         before = c.get_state()
         for name, status, code, files in _bad_frames(frames):
             r = httpx.post(f"{url}/v1/streams/errors/frames", files=files)
-            assert r.status_code == status, (name, r.text)
+            assert r.status_code in (status if isinstance(status, tuple) else (status,)), (
+                name,
+                r.text,
+            )
             body = r.json()
-            assert body["error"]["code"] == code, (name, body)
+            assert code is None or body["error"]["code"] == code, (name, body)
             assert len(body["error"]["message"]) > 10
             assert c.get_state() == before, f"{name} changed the state"
         assert c.status()["frames_processed"] == 2
