@@ -53,6 +53,7 @@ class TrainSettings:
     minutes: float = 0.0  # wall-clock cap for this invocation (0 = none); checkpoints and stops
     ckpt_minutes: float = 5.0
     log_every: int = 1
+    stop_after: int = 0  # stop (with a resumable checkpoint) after this many steps of this run
 
 
 class _Stop(Exception):
@@ -168,7 +169,8 @@ def _plot_curves(log_path: Path, png_path: Path) -> None:
             w = max(1, len(y) // 50)  # moving average so trends are visible
             ys = np.convolve(y, np.ones(w) / w, mode="valid")
             ax.plot(x[w - 1 :], ys, label=k, lw=1.5 if k == "loss" else 0.8)
-        ax.legend(fontsize=6, ncol=2)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
     fig.savefig(png_path, dpi=90)
     plt.close(fig)
@@ -199,7 +201,9 @@ def run_training(args: argparse.Namespace) -> int:
     torch.manual_seed(s.seed)
 
     base = NuScenesDataset(s.data, split="train")
-    clips = ClipDataset(base, cfg, split="train", clip_len=s.queue_len)
+    cache = Path(getattr(args, "cache_dir", None) or out / "frame_cache")
+    clips = ClipDataset(base, cfg, split="train", clip_len=s.queue_len, cache_dir=cache)
+    clips.precache(show_progress=True)
     model = build_uniad(cfg)
 
     stages = _stages(s)
@@ -245,6 +249,7 @@ def run_training(args: argparse.Namespace) -> int:
     t_start = time.time()
     elapsed0 = float(progress.get("elapsed_s", 0.0))
     last_ckpt = time.time()
+    steps_done = [0]
 
     def _save(path: Path, optimizer, scheduler) -> None:
         progress["elapsed_s"] = elapsed0 + time.time() - t_start
@@ -320,7 +325,12 @@ def run_training(args: argparse.Namespace) -> int:
                     _save(latest, optimizer, scheduler)
                     _plot_curves(out / "log.jsonl", out / "loss_curves.png")
                     last_ckpt = now
-                if stop["flag"] or (s.minutes and now - t_start > s.minutes * 60):
+                steps_this_run = steps_done[0] = steps_done[0] + 1
+                if (
+                    stop["flag"]
+                    or (s.minutes and now - t_start > s.minutes * 60)
+                    or (s.stop_after and steps_this_run >= s.stop_after)
+                ):
                     raise _Stop
             bar.close()
             progress["stage_idx"] += 1

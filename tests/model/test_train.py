@@ -1,0 +1,57 @@
+"""The trainer: runs both stages, logs, and resumes exactly (model, optimizer, RNG, data position)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+from model.train import run_training
+
+
+def _args(data, out, **kw) -> argparse.Namespace:
+    base = dict(
+        config="nano",
+        data=str(data),
+        out=str(out),
+        stage="both",
+        steps1=2,
+        steps2=2,
+        threads=1,
+        seed=3,
+        warmup_steps=1,
+        ckpt_minutes=60.0,
+        resume=False,
+        stop_after=0,
+        cache_dir=None,
+    )
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
+def _weights(path):
+    return torch.load(path, map_location="cpu", weights_only=False)["model"]
+
+
+def test_resume_is_exact(small_world, tmp_path):
+    straight = tmp_path / "straight"
+    assert run_training(_args(small_world, straight)) == 0
+    rows = [json.loads(x) for x in (straight / "log.jsonl").read_text().splitlines()]
+    assert [(r["stage"], r["step"]) for r in rows] == [(1, 1), (1, 2), (2, 1), (2, 2)]
+    assert all(torch.isfinite(torch.tensor(r["loss"])) for r in rows)
+    assert (straight / "loss_curves.png").stat().st_size > 1000
+
+    # stop in the middle of stage 2, then continue from latest.pt in a new invocation
+    split = tmp_path / "split"
+    assert run_training(_args(small_world, split, stop_after=3)) == 0
+    assert not (split / "final.pt").exists()
+    assert run_training(_args(small_world, split, resume=True)) == 0
+
+    a, b = _weights(straight / "final.pt"), _weights(split / "final.pt")
+    assert a.keys() == b.keys()
+    diff = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not diff, f"resumed run differs in {diff[:5]}"
+    # and training changed the weights at all (the comparison above is not vacuous)
+    init = _weights(split / "stage1.pt")
+    assert any(not torch.equal(init[k], a[k]) for k in a if a[k].is_floating_point())
