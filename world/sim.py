@@ -109,19 +109,19 @@ def _interp(pts: list[list[float]], cum: list[float], s: float) -> tuple[float, 
     return x0 + t * (x1 - x0), y0 + t * (y1 - y0), math.atan2(y1 - y0, x1 - x0)
 
 
-def _connector_conflicts(town: Town, clearance: float = 2.6) -> dict[str, set[str]]:
-    """Per connector lane: the connectors of the same intersection whose paths cross or merge.
+def _connector_conflicts(town: Town, max_clearance: float = 6.0) -> dict[str, dict[str, float]]:
+    """Per connector lane: {other connector of the same intersection: closest distance (m)}.
 
-    Two connectors conflict when their centrelines come closer than ``clearance`` metres anywhere,
-    unless they start from the same lane (then the vehicles follow each other, which the IDM
-    handles).
+    Only pairs closer than ``max_clearance`` are listed, and never two connectors from the same
+    lane (their vehicles follow each other, which the IDM handles). Two vehicles conflict on a pair
+    when the distance is below half their widths summed plus ``CONFLICT_MARGIN``.
     """
     by_node: dict[str, list[str]] = {}
     for lid, ln in town.lanes.items():
         if ln.kind == "connector":
             node = lid[1:].split(">")[0].split("-")[1]  # c<u>-<v>-<k>>...: the node is v
             by_node.setdefault(node, []).append(lid)
-    out: dict[str, set[str]] = {lid: set() for ids in by_node.values() for lid in ids}
+    out: dict[str, dict[str, float]] = {lid: {} for ids in by_node.values() for lid in ids}
     for ids in by_node.values():
         dense = {}
         for lid in ids:
@@ -134,11 +134,17 @@ def _connector_conflicts(town: Town, clearance: float = 2.6) -> dict[str, set[st
             for b in ids[i + 1 :]:
                 if a.split(">")[0] == b.split(">")[0]:
                     continue
-                d = np.hypot(*(dense[a][:, None, :] - dense[b][None]).transpose(2, 0, 1))
-                if d.min() < clearance:
-                    out[a].add(b)
-                    out[b].add(a)
+                d = float(
+                    np.hypot(*(dense[a][:, None, :] - dense[b][None]).transpose(2, 0, 1)).min()
+                )
+                if d < max_clearance:
+                    out[a][b] = d
+                    out[b][a] = d
     return out
+
+
+#: Extra clearance (m) beyond the two half widths for two vehicles on connector lanes.
+CONFLICT_MARGIN = 1.3
 
 
 class Simulator:
@@ -157,6 +163,7 @@ class Simulator:
         #: connector id -> {vehicle id: step of its request} of the vehicles waiting for it
         self.requests: dict[str, dict[int, int]] = {}
         self._spawn()
+        self._width = {a.id: a.size[0] for a in [self.ego, *self.agents]}
 
     # --- routes ------------------------------------------------------------------------------
     def _choose_next(self, a: Agent, is_ego: bool) -> None:
@@ -218,13 +225,16 @@ class Simulator:
             return 1e9
         req = self.requests.setdefault(nxt, {})
         mine = req.setdefault(a.id, self._n_steps)
-        conflicting = self.conflicts.get(nxt, ())
-        if any(self.holders.get(c) for c in conflicting):
-            return gap
-        # first come, first served: an older request for a conflicting connector goes first
-        for c in conflicting:
+        w_me = a.size[0]
+        for c, dist in self.conflicts.get(nxt, {}).items():
+            for other in self.holders.get(c, ()):
+                if dist < (w_me + self._width[other]) / 2 + CONFLICT_MARGIN:
+                    return gap
+            # first come, first served: an older request for a conflicting connector goes first
             for other, t in self.requests.get(c, {}).items():
-                if (t, other) < (mine, a.id):
+                if (t, other) < (mine, a.id) and dist < (
+                    w_me + self._width[other]
+                ) / 2 + CONFLICT_MARGIN:
                     return gap
         if a.hold:  # still holding the previous connector (long vehicle): wait for it to clear
             return gap
