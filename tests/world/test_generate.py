@@ -184,7 +184,7 @@ def test_all_three_commands_occur_in_a_small_set(tmp_path: Path) -> None:
     seen = set()
     for i in range(6):
         rng = np.random.default_rng([5, i])
-        rec = simulate(build_town(rng, "t"), rng, 20)
+        rec = simulate(build_town(rng, "t"), rng, 40)
         e = rec.ego
         for f in range(len(e) - 6):
             d = e[f + 6, :2] - e[f, :2]
