@@ -358,11 +358,11 @@ class UniAD(nn.Module):
         th = self.track_head
         g = gt_boxes.shape[0]
         c = gt_boxes[:, None, :2]
-        fut = fr["gt_future_traj"].float().reshape(g, -1, 2)[:, : th.fut_steps] - c
-        fut_v = fr["gt_future_valid"].float().reshape(g, -1)[:, : th.fut_steps]
+        fut = _rows(fr["gt_future_traj"].float(), g)[:, : th.fut_steps] - c
+        fut_v = _rows(fr["gt_future_valid"].float(), g)[:, : th.fut_steps]
         if "gt_past_traj" in fr and "gt_past_valid" in fr:
-            past = fr["gt_past_traj"].float().reshape(g, -1, 2)[:, -th.past_steps :] - c
-            past_v = fr["gt_past_valid"].float().reshape(g, -1)[:, -th.past_steps :]
+            past = _rows(fr["gt_past_traj"].float(), g)[:, -th.past_steps :] - c
+            past_v = _rows(fr["gt_past_valid"].float(), g)[:, -th.past_steps :]
         else:
             past = gt_boxes.new_zeros(g, th.past_steps, 2)
             past_v = gt_boxes.new_zeros(g, th.past_steps)
@@ -441,8 +441,8 @@ class UniAD(nn.Module):
             else torch.zeros(nt, dtype=torch.long, device=dev)
         )
         g = gt_ids.numel()
-        fut = fr["gt_future_traj"].float().reshape(g, -1, 2)
-        fut_v = fr["gt_future_valid"].bool().reshape(g, -1)
+        fut = _rows(fr["gt_future_traj"].float(), g)  # (G, T, 2)
+        fut_v = _rows(fr["gt_future_valid"].bool(), g)  # (G, T)
         if g:
             slot_traj, slot_valid = fut[gidx], fut_v[gidx] & matched[:, None]
         else:
@@ -486,6 +486,16 @@ class UniAD(nn.Module):
             )
         )
         return losses
+
+
+def _rows(x: Tensor, g: int) -> Tensor:
+    """A per-GT array with its G rows checked: (G, ...) as given, also for G = 0."""
+    if x.shape[0] != g:
+        raise ValueError(
+            f"a per-box target has {x.shape[0]} rows but the frame has {g} gt_boxes; the "
+            "dataset must give every per-box array in gt_boxes order"
+        )
+    return x
 
 
 def _scalar(v: Any) -> Any:
@@ -532,6 +542,12 @@ def build_uniad(cfg: UniADConfig) -> UniAD:
     from model.planner import build_planning_head
 
     d, t = cfg.embed_dims, cfg.track
+    if cfg.max_agents != t.track_capacity:
+        raise ValueError(
+            f"motion.max_agents ({cfg.max_agents}) must equal track.track_capacity "
+            f"({t.track_capacity}): the agents of MotionFormer are the track slots; set "
+            "max_agents = 0 (same as the capacity)"
+        )
     # the official memory bank and QIM use 8 heads and D-wide FFNs at D = 256
     return UniAD(
         config=cfg,

@@ -211,12 +211,37 @@ def test_scene_start_resets_tracks(cfg):
     assert int((target[:nd] >= 0).sum()) == 3 and int((target[nd:] >= 0).sum()) == 0
 
 
+def test_frames_without_objects_or_map(cfg):
+    clip = synthetic_clip(cfg, n_frames=2)
+    empty = clip[1]
+    g = 0
+    empty["gt_boxes"] = torch.zeros(g, 9)
+    empty["gt_labels"] = empty["gt_instance_ids"] = torch.zeros(g, dtype=torch.int64)
+    empty["gt_future_traj"] = torch.zeros(g, 12, 2)
+    empty["gt_future_valid"] = torch.zeros(g, 12, dtype=torch.bool)
+    empty["gt_past_traj"] = torch.zeros(g, 4, 2)
+    empty["gt_past_valid"] = torch.zeros(g, 4, dtype=torch.bool)
+    empty["occupancy"] = torch.zeros_like(empty["occupancy"])
+    empty["map_thing_labels"] = torch.zeros(0, dtype=torch.int64)
+    empty["map_thing_masks"] = torch.zeros(0, *empty["map_masks"].shape[1:], dtype=torch.bool)
+    empty["has_map"] = False
+    clip[0]["occupancy_valid"][-1] = False  # the scene ends inside the occupancy horizon
+    _, losses, trace = _run(cfg, clip, stage=2, deterministic_slots=True)
+    assert torch.isfinite(losses["loss"])
+    # nothing to follow in the empty frame: every slot ends
+    assert float(trace[1]["slot_mask"].sum()) == 0
+
+
 def test_bad_stage_is_rejected(cfg):
     model = build_uniad(cfg)
     with pytest.raises(ValueError, match="stage must be 1 or 2"):
         model.forward_train(synthetic_clip(cfg, n_frames=1), stage=3)
     with pytest.raises(ValueError, match="stage must be 1 or 2"):
         model.freeze_for_stage(0)
+    bad = nano()
+    bad.motion.max_agents = bad.track.track_capacity + 1
+    with pytest.raises(ValueError, match="max_agents"):
+        build_uniad(bad)
 
 
 @pytest.mark.slow  # generates the small_world dataroot (shared, session-scoped)
