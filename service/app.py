@@ -186,14 +186,16 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
 
     def openapi() -> dict[str, Any]:
         """FastAPI's schema plus ``FrameMeta``, which the multipart frame body refers to."""
-        if app.openapi_schema is None:
-            schema = base_openapi()
-            comps = schema.setdefault("components", {}).setdefault("schemas", {})
-            meta = FrameMeta.model_json_schema(ref_template="#/components/schemas/{model}")
-            for name, definition in meta.pop("$defs", {}).items():
-                comps.setdefault(name, definition)
-            comps["FrameMeta"] = meta
-        return app.openapi_schema
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = base_openapi()
+        comps = schema.setdefault("components", {}).setdefault("schemas", {})
+        meta = FrameMeta.model_json_schema(ref_template="#/components/schemas/{model}")
+        for name, definition in meta.pop("$defs", {}).items():
+            comps.setdefault(name, definition)
+        comps["FrameMeta"] = meta
+        app.openapi_schema = schema
+        return schema
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app
