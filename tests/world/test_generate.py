@@ -306,3 +306,37 @@ def test_written_annotations_project_onto_the_rendered_agents(small_world: Path)
             )
             checked += 1
     assert checked >= 5
+
+
+def test_devkit_velocities_match_the_simulated_speeds(small_world: Path) -> None:
+    """The velocity the devkit derives from prev/next agrees with the simulator's own speed."""
+    from nuscenes.nuscenes import NuScenes
+
+    from tests.fixtures.world import SMALL_WORLD
+    from world.generate import SceneWorld, token
+
+    nus = NuScenes(version=VERSION, dataroot=str(small_world), verbose=False)
+    sc = SceneWorld.build(
+        SMALL_WORLD["seed"], 0, SMALL_WORLD["image_size_wh"], SMALL_WORLD["frames"]
+    )
+    samples = [nus.scene[0]["first_sample_token"]]
+    while nus.get("sample", samples[-1])["next"]:
+        samples.append(nus.get("sample", samples[-1])["next"])
+    index = {
+        token(SMALL_WORLD["seed"], "scene-0000", "instance", k): k
+        for k in range(len(sc.rec.agents))
+    }
+    errors = []
+    for f in range(2, len(samples) - 2):
+        for ann_tok in nus.get("sample", samples[f])["anns"]:
+            ann = nus.get("sample_annotation", ann_tok)
+            if not (ann["prev"] and ann["next"]):
+                continue
+            k = index[ann["instance_token"]]
+            if sc.rec.agents[k].cls not in ("car", "truck", "bus", "bicycle"):
+                continue
+            v_dev = float(np.hypot(*nus.box_velocity(ann_tok)[:2]))
+            v_sim = float(sc.rec.states[f - 1 : f + 2, k, 3].mean())
+            errors.append(abs(v_dev - v_sim))
+    assert len(errors) > 20
+    assert np.median(errors) < 0.3 and np.max(errors) < 2.0
