@@ -171,6 +171,8 @@ class Engine:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._closed = False
+        #: Called with the message when loading the models fails (``uniad serve`` exits then).
+        self.on_load_error: Callable[[str], None] | None = None
         self.metrics.bind_gauges(lambda: float(len(self._streams)), lambda: float(self._queued))
 
     # --- life cycle ---------------------------------------------------------------------------
@@ -195,6 +197,8 @@ class Engine:
         except Exception as e:  # surfaced by /readyz and every request
             self._load_error = f"{type(e).__name__}: {e}"
             log.error("could not load the models: %s", self._load_error)
+            if self.on_load_error is not None:
+                self.on_load_error(self._load_error)
 
     def wait_ready(self, timeout: float) -> bool:
         deadline = time.monotonic() + timeout

@@ -92,9 +92,19 @@ class Service:
         return self._server
 
     def run(self) -> None:
-        """Serve until interrupted (uvicorn handles SIGINT / SIGTERM), then close everything."""
+        """Serve until SIGINT / SIGTERM, then close everything. Raises ``RuntimeError`` when the
+        models cannot be loaded (after closing what was opened)."""
         server = self._open()
         assert self._sock is not None
+        fatal: list[str] = []
+
+        def load_failed(message: str) -> None:
+            fatal.append(message)
+            server.should_exit = True
+
+        self.engine.on_load_error = load_failed
+        if self.engine.load_error:  # failed before the callback was attached
+            load_failed(self.engine.load_error)
         log.info(
             "HTTP on %s, zenoh %s", self.url, self.settings.zenoh_listen if self.zenoh else "off"
         )
@@ -110,6 +120,8 @@ class Service:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
             self._close()
+        if fatal:
+            raise RuntimeError(f"could not load the models: {fatal[0]}")
 
     def start(self, timeout: float = 30.0) -> Service:
         """Serve in a background thread; returns when HTTP accepts requests."""

@@ -66,6 +66,17 @@ def test_uniad_serve_subprocess(nano_export, service_scene) -> None:
     assert imported and json.loads(imported[-1].split(" ", 1)[1]) == [], imported
 
 
+def test_serve_exits_when_the_models_cannot_be_loaded(tmp_path) -> None:
+    missing = tmp_path / "no-such-export"
+    res = subprocess.run(
+        [sys.executable, "-m", "uniad.cli", "serve", "--models", str(missing), "--port", "0",
+         "--no-zenoh", "--log-level", "warning"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert "could not load the models" in res.stderr and str(missing) in res.stderr
+
+
 def test_serve_refuses_invalid_settings() -> None:
     res = subprocess.run(
         [sys.executable, "-m", "uniad.cli", "serve", "--zenoh-listen", "127.0.0.1:7447"],
