@@ -228,12 +228,11 @@ def show(
     vpath = data / "maps" / "vector" / f"{loc}.json"
     if vpath.exists():
         vm = json.loads(vpath.read_text())
-        cv2.fillPoly(
-            bev, [px(to_ego(p)) for p in vm["drivable_area"]], (85, 85, 85), cv2.LINE_AA, 4
-        )
-        cv2.fillPoly(
-            bev, [px(to_ego(p)) for p in vm["ped_crossings"]], (140, 140, 170), cv2.LINE_AA, 4
-        )
+        # one fillPoly per polygon: the drivable pieces overlap, and one call would XOR them
+        for p in vm["drivable_area"]:
+            cv2.fillPoly(bev, [px(to_ego(p))], (85, 85, 85), cv2.LINE_AA, 4)
+        for p in vm["ped_crossings"]:
+            cv2.fillPoly(bev, [px(to_ego(p))], (140, 140, 170), cv2.LINE_AA, 4)
         cv2.polylines(
             bev,
             [px(to_ego(p)) for p in vm["lane_dividers"]],
