@@ -41,17 +41,22 @@ def test_town_variety_and_lane_graph() -> None:
 def test_vehicles_do_not_overlap(scenes: list[tuple[Town, Recording]]) -> None:
     for _town, rec in scenes:
         veh = [k for k, a in enumerate(rec.agents) if a.cls in VEHICLES]
+        reach = np.array([rec.agents[k].size[1] for k in veh] + [EGO_SIZE[1]]) / 2 + 0.5
         for f in range(len(rec.ego)):
-            polys = []
-            for k in veh:
-                x, y, yaw, _v = rec.states[f, k]
-                w, ln, h = rec.agents[k].size
-                polys.append(Polygon(box_footprint(np.array([x, y, 0, w, ln, h, yaw]))))
+            boxes = [
+                np.array([*rec.states[f, k, :2], 0, *rec.agents[k].size, rec.states[f, k, 2]])
+                for k in veh
+            ]
             e = rec.ego[f]
-            polys.append(Polygon(box_footprint(np.array([e[0], e[1], 0, *EGO_SIZE, e[2]]))))
-            for i in range(len(polys)):
-                for j in range(i + 1, len(polys)):
-                    assert polys[i].intersection(polys[j]).area < 0.2, f"collision at keyframe {f}"
+            boxes.append(np.array([e[0], e[1], 0, *EGO_SIZE, e[2]]))
+            xy = np.array([b[:2] for b in boxes])
+            close = (
+                np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1))
+                < reach[:, None] + reach[None]
+            )
+            for i, j in zip(*np.nonzero(np.triu(close, 1)), strict=True):
+                pi, pj = Polygon(box_footprint(boxes[i])), Polygon(box_footprint(boxes[j]))
+                assert pi.intersection(pj).area < 0.2, f"collision at keyframe {f}"
 
 
 def test_moving_vehicles_follow_lane_centrelines(scenes: list[tuple[Town, Recording]]) -> None:
