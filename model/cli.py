@@ -72,5 +72,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--queue-len", dest="queue_len", type=int, default=None, help="clip length")
     t.add_argument("--ckpt-minutes", dest="ckpt_minutes", type=float, default=None)
     t.add_argument("--log-every", dest="log_every", type=int, default=None)
+    t.add_argument("--warmup-steps", dest="warmup_steps", type=int, default=None)
+    t.add_argument("--backbone-lr-mult", dest="backbone_lr_mult", type=float, default=None)
+    t.add_argument("--weight-decay", dest="weight_decay", type=float, default=None)
+    t.add_argument("--grad-clip", dest="grad_clip", type=float, default=None)
+    t.add_argument(
+        "--stop-after",
+        dest="stop_after",
+        type=int,
+        default=None,
+        help="stop with a resumable checkpoint after this many steps of this run",
+    )
     t.add_argument("--cache-dir", dest="cache_dir", default=None, help="decoded-frame cache")
     t.set_defaults(func=_train)

@@ -58,6 +58,13 @@ def test_info_text_and_unknown_config(capsys):
     assert "unknown config 'huge'" in capsys.readouterr().err
 
 
+def _train_parser():
+    from uniad.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    return sub.choices["train"]
+
+
 def test_train_flags_reach_the_trainer(monkeypatch, tmp_path):
     import model.train as train
 
@@ -74,8 +81,12 @@ def test_train_flags_reach_the_trainer(monkeypatch, tmp_path):
     s = seen["settings"]
     assert (s.steps1, s.steps2, s.stage, s.minutes, s.config) == (5, 3, "2", 1.5, "nano")
     assert seen["resume"] is False
-    assert main([*argv, "--resume", "--seed", "4", "--threads", "1"]) == 0
+    assert main([*argv, "--resume", "--seed", "4", "--threads", "1", "--stop-after", "2"]) == 0
     s = seen["settings"]
     assert seen["resume"] is True and (s.seed, s.threads, s.stage) == (4, 1, "both")
+    assert s.stop_after == 2
+    # every trainer setting has a flag
+    parsed = {a.dest for a in _train_parser()._actions}
+    assert set(vars(s)) <= parsed
     with pytest.raises(SystemExit):
         main([*argv, "--stage", "3"])
