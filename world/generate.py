@@ -30,7 +30,7 @@ from uniad.conventions import (
 )
 from uniad.geometry import transform, yaw_to_quat
 from world.render import Appearance, Part, Renderer, RenderObject, object_parts, paint_ground
-from world.sim import simulate
+from world.sim import EGO_SIZE, simulate
 from world.town import build_town
 
 #: Agents within this distance (m) of the ego are annotated (contiguously over the scene).
@@ -526,6 +526,9 @@ def generate_world(
         "image_size_wh": [w, h],
         "version": version,
         "classes": list(WORLD_CLASSES),
+        # the ego vehicle (w, l, h) m; the ego pose is its box centre on the ground (z = 0)
+        "ego_size_wlh": [float(v) for v in EGO_SIZE],
+        "ego_origin": "box centre on the ground",
     }
     (root / "world_info.json").write_text(json.dumps(info, indent=1))
     return root
