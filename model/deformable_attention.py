@@ -56,22 +56,22 @@ def ms_deform_attn(
         raise ValueError(f"value has {value.shape[1]} tokens, spatial_shapes sum to {sum(sizes)}")
     value_list = value.split(sizes, dim=1)
     grids = 2.0 * sampling_locations - 1.0  # grid_sample coordinates in [-1, 1]
-    sampled = []
+    # (B, Q, nH, L, P) -> (B*nH, 1, Q, L, P)
+    w_ = attention_weights.permute(0, 2, 1, 3, 4).reshape(b * nh, 1, q, nl, npnt)
+    out = None
     for lvl, (h, w) in enumerate(spatial_shapes):
         # (B, h*w, nH, Dh) -> (B*nH, Dh, h, w)
         v = value_list[lvl].permute(0, 2, 3, 1).reshape(b * nh, dh, h, w)
         # (B, Q, nH, P, 2) -> (B*nH, Q, P, 2)
         g = grids[:, :, :, lvl].permute(0, 2, 1, 3, 4).reshape(b * nh, q, npnt, 2)
-        sampled.append(
-            F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled = F.grid_sample(
+            v, g, mode="bilinear", padding_mode="zeros", align_corners=False
         )  # (B*nH, Dh, Q, P)
-    # one level: no stacking copy
-    stacked = (
-        sampled[0] if nl == 1 else torch.stack(sampled, dim=-2).flatten(-2)
-    )  # (B*nH, Dh, Q, L*P)
-    # (B, Q, nH, L, P) -> (B*nH, 1, Q, L*P)
-    w_ = attention_weights.permute(0, 2, 1, 3, 4).reshape(b * nh, 1, q, nl * npnt)
-    out = (stacked * w_).sum(-1)  # (B*nH, Dh, Q)
+        # weight and reduce one level at a time: peak memory of one level, not of all levels
+        # stacked (the base BEV encoder would need ~8 GB more for the stack alone)
+        part = (sampled * w_[:, :, :, lvl]).sum(-1)  # (B*nH, Dh, Q)
+        out = part if out is None else out + part
+    assert out is not None
     return out.view(b, nh * dh, q).transpose(1, 2).contiguous()
 
 
