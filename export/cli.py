@@ -57,15 +57,20 @@ def load_model(
 
     if checkpoint is not None:
         from model.checkpoint import load_checkpoint
+        from model.config import UniADConfig
+        from model.uniad import build_uniad
 
-        if not Path(checkpoint).is_file():
-            raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
-        model, cfg, info = _unpack_checkpoint(load_checkpoint(Path(checkpoint)))
+        ckpt = load_checkpoint(Path(checkpoint))  # FileNotFoundError / ValueError, with the fix
+        cfg = UniADConfig.from_dict(ckpt["config"])
         if config_name is not None and cfg.name != config_name:
             raise ValueError(
                 f"--config {config_name} but {checkpoint} holds a {cfg.name!r} model; pass "
                 f"--config {cfg.name}"
             )
+        model = build_uniad(cfg)
+        model.load_state_dict(ckpt["model"])
+        info = {k: ckpt[k] for k in ("train_info", "progress", "train_settings") if k in ckpt}
+        info = _json_safe(info) or None
     else:
         from model.uniad import build_uniad
 
@@ -74,20 +79,6 @@ def load_model(
         model = build_uniad(cfg)
         info = None
     model.eval()
-    return model, cfg, info
-
-
-def _unpack_checkpoint(loaded: Any) -> tuple[Any, Any, dict[str, Any] | None]:
-    """Normalise what ``model.checkpoint.load_checkpoint`` returns to (model, cfg, info)."""
-    if isinstance(loaded, tuple):
-        model, cfg = loaded[0], loaded[1]
-        extra = loaded[2] if len(loaded) > 2 else None
-    else:
-        model, cfg, extra = loaded.model, loaded.config, getattr(loaded, "extra", None)
-    info = None
-    if isinstance(extra, dict):
-        info = {k: extra[k] for k in ("train_info", "progress", "train_settings") if k in extra}
-        info = _json_safe(info) or None
     return model, cfg, info
 
 
