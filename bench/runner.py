@@ -122,7 +122,6 @@ def time_runtime(
 
 def graph_gflops(backend: Any, cfg: Any) -> dict[str, float]:
     """FLOPs of every task graph (torch's FlopCounterMode on the graph modules), GFLOPs."""
-    import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     from model.graphs import example_inputs
@@ -130,7 +129,11 @@ def graph_gflops(backend: Any, cfg: Any) -> dict[str, float]:
     out = {}
     for name, module in backend.graphs.items():
         inputs = example_inputs(cfg, name)
-        with torch.no_grad(), FlopCounterMode(display=False) as fc:
+        # requires_grad off instead of torch.no_grad(): the counter's module tracker trips
+        # over parameter views made under no_grad
+        for p in module.parameters():
+            p.requires_grad_(False)
+        with FlopCounterMode(display=False) as fc:
             module(*inputs)
         out[name] = round(fc.get_total_flops() / 1e9, 3)
     return out

@@ -1,0 +1,67 @@
+"""CI smoke run of ``uniad bench``: it runs end to end and writes its report (no timing assert)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from uniad.cli import main
+
+
+@pytest.mark.slow
+def test_bench_writes_report(nano_export, small_world, tmp_path):
+    models_dir, ckpt = nano_export
+    out = tmp_path / "bench"
+    rc = main(
+        [
+            "bench",
+            "--out",
+            str(out),
+            "--models",
+            str(models_dir),
+            "--checkpoint",
+            str(ckpt),
+            "--data",
+            str(small_world),
+            "--frames",
+            "2",
+            "--warmup",
+            "1",
+            "--threads",
+            "1",
+            "--no-full-size",
+            "--streams",
+            "1,2",
+            "--service-frames",
+            "2",
+        ]
+    )
+    assert rc == 0
+    report = json.loads((out / "bench.json").read_text())
+    for key in (
+        "machine",
+        "config",
+        "onnxruntime",
+        "torch",
+        "speedup_onnxruntime_over_torch",
+        "service",
+    ):
+        assert key in report
+    assert report["config"] == "nano"
+    for backend in ("onnxruntime", "torch"):
+        e2e = report[backend]["end_to_end_ms"]
+        assert set(e2e) >= {"p50", "p90", "p99"} and e2e["n"] == 2
+        assert {"bev_encoder", "track", "planner"} <= set(report[backend]["modules_ms"])
+    assert report["speedup_onnxruntime_over_torch"] > 0
+    assert set(report["gflops"]) >= {"bev_encoder", "track", "map", "motion", "occ", "planner"}
+    runs = report["service"]["runs"]
+    assert {(r["transport"], r["streams"]) for r in runs} == {
+        ("http", 1),
+        ("http", 2),
+        ("zenoh", 1),
+        ("zenoh", 2),
+    }
+    assert all(r["lost"] == 0 and r["frames"] == 2 * r["streams"] for r in runs)
+    assert (out / "bench.md").read_text().startswith("# uniad bench")
+    assert (out / "latency_breakdown.png").stat().st_size > 1000
