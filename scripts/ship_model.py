@@ -1,0 +1,47 @@
+"""Ship a trained checkpoint as the bundled model: ONNX graphs + manifest + a stripped checkpoint.
+
+    .venv/bin/python scripts/ship_model.py --checkpoint runs/nano/final.pt --out models/uniad-nano
+
+The shipped ``checkpoint.pt`` keeps the config, the weights and the training record (settings,
+progress, data info) but not the optimizer state, so the bundled model stays small; it is what
+``uniad bench`` uses for the PyTorch eager side of its comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True, type=Path)
+    ap.add_argument("--out", default=Path("models/uniad-nano"), type=Path)
+    args = ap.parse_args()
+
+    from export.cli import load_model
+    from export.exporter import export_model
+    from model.checkpoint import load_checkpoint, save_checkpoint
+
+    model, cfg, info = load_model(args.checkpoint)
+    ckpt = load_checkpoint(args.checkpoint)
+    export_model(
+        model,
+        cfg,
+        args.out,
+        training=info,
+        source={"checkpoint": args.checkpoint.name},
+    )
+    keep = {k: ckpt[k] for k in ("train_info", "progress", "train_settings") if k in ckpt}
+    save_checkpoint(args.out / "checkpoint.pt", model, cfg, extra=keep)
+    (args.out / "checkpoint.pt").chmod(0o644)  # readable by the container's non-root user
+    size = sum(p.stat().st_size for p in args.out.iterdir() if p.is_file())
+    print(f"shipped {args.checkpoint} -> {args.out} ({size / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
