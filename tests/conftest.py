@@ -15,5 +15,8 @@ for _path in sorted(_FIXTURES.glob("*.py")):
     _spec.loader.exec_module(_mod)
     for _name in dir(_mod):
         _obj = getattr(_mod, _name)
-        if hasattr(_obj, "_pytestfixturefunction") or type(_obj).__name__ == "FixtureFunctionDefinition":
+        if (
+            hasattr(_obj, "_pytestfixturefunction")
+            or type(_obj).__name__ == "FixtureFunctionDefinition"
+        ):
             globals()[_name] = _obj
