@@ -212,7 +212,13 @@ def run_training(args: argparse.Namespace) -> int:
     if resume:
         ckpt = torch.load(latest, map_location="cpu", weights_only=False)
         saved = ckpt.get("train_settings", {})
+        explicit = {k for k in ("steps1", "steps2") if getattr(args, k, None) is not None}
+        for k in explicit:  # a longer (or shorter) schedule may be asked for on resume
+            if k in saved and saved[k] != getattr(s, k):
+                print(f"--resume: {k} {saved[k]} -> {getattr(s, k)} (schedule re-planned)")
         for k in ("steps1", "steps2", "stage", "seed", "queue_len"):
+            if k in explicit:
+                continue
             if k in saved and saved[k] != getattr(s, k):
                 print(
                     f"--resume: keeping the checkpoint's {k}={saved[k]!r} (flag said {getattr(s, k)!r})"
