@@ -27,7 +27,7 @@ def resize_image(img: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     if (h, w) == (hi, wi):
         return img
     interp = cv2.INTER_AREA if (h > hi and w > wi) else cv2.INTER_LINEAR
-    return cv2.resize(img, (wi, hi), interpolation=interp)
+    return cv2.resize(np.ascontiguousarray(img), (wi, hi), interpolation=interp)
 
 
 def normalize_image(img: np.ndarray) -> np.ndarray:

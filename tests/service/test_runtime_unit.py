@@ -192,3 +192,28 @@ def test_parse_calibration_errors_name_the_camera() -> None:
     bad["CAM_FRONT"] = {**rig["CAM_FRONT"], "intrinsic": [[1.0, 0.0], [0.0, 1.0]]}
     with pytest.raises(FrameError, match="shape"):
         parse_calibration(bad)
+
+
+def test_preprocess_scales_intrinsics_and_normalises() -> None:
+    from service.preprocess import preprocess_cameras
+    from uniad.conventions import IMAGE_MEAN_RGB, IMAGE_STD_RGB
+    from uniad.geometry import project
+
+    rig = parse_calibration(default_rig((64, 36)))
+    # a non-contiguous view (every other column of a wider image) of constant colour
+    wide = np.zeros((36, 128, 3), np.uint8)
+    wide[...] = (10, 120, 250)
+    images = {c: wide[:, ::2] for c in CAMERAS}
+    imgs, e2i = preprocess_cameras(images, rig, (72, 128))
+    assert imgs.shape == (1, 6, 3, 72, 128) and e2i.shape == (1, 6, 4, 4)
+    for ch in range(3):
+        want = (((10, 120, 250)[ch]) - IMAGE_MEAN_RGB[ch]) / IMAGE_STD_RGB[ch]
+        np.testing.assert_allclose(imgs[0, :, ch], want, rtol=1e-5)
+    # a point 10 m ahead projects to twice the pixel coordinates of the 64x36 projection
+    from uniad.geometry import ego2img
+
+    cam = default_rig((64, 36))["CAM_FRONT"]
+    small = ego2img(cam.intrinsic, transform(cam.translation, cam.rotation))
+    uv_small, _ = project(small, np.array([[10.0, 0.5, 1.0]]))
+    uv_big, _ = project(e2i[0, 0].astype(np.float64), np.array([[10.0, 0.5, 1.0]]))
+    np.testing.assert_allclose(uv_big, uv_small * 2.0, rtol=1e-5)
