@@ -29,6 +29,10 @@ from torch import Tensor, nn
 
 SpatialShapes = list[tuple[int, int]]
 
+#: Queries per ``grid_sample`` call. Bounds the memory of one call, (B*nH, Dh, chunk, P) floats,
+#: when Q is large (base: 40000 BEV queries x 6 cameras); nano and tiny fit in one chunk.
+QUERY_CHUNK = 10000
+
 
 def ms_deform_attn(
     value: Tensor,
@@ -58,20 +62,29 @@ def ms_deform_attn(
     grids = 2.0 * sampling_locations - 1.0  # grid_sample coordinates in [-1, 1]
     # (B, Q, nH, L, P) -> (B*nH, 1, Q, L, P)
     w_ = attention_weights.permute(0, 2, 1, 3, 4).reshape(b * nh, 1, q, nl, npnt)
-    out = None
-    for lvl, (h, w) in enumerate(spatial_shapes):
-        # (B, h*w, nH, Dh) -> (B*nH, Dh, h, w)
-        v = value_list[lvl].permute(0, 2, 3, 1).reshape(b * nh, dh, h, w)
-        # (B, Q, nH, P, 2) -> (B*nH, Q, P, 2)
-        g = grids[:, :, :, lvl].permute(0, 2, 1, 3, 4).reshape(b * nh, q, npnt, 2)
-        sampled = F.grid_sample(
-            v, g, mode="bilinear", padding_mode="zeros", align_corners=False
-        )  # (B*nH, Dh, Q, P)
-        # weight and reduce one level at a time: peak memory of one level, not of all levels
-        # stacked (the base BEV encoder would need ~8 GB more for the stack alone)
-        part = (sampled * w_[:, :, :, lvl]).sum(-1)  # (B*nH, Dh, Q)
-        out = part if out is None else out + part
-    assert out is not None
+    # (B, h*w, nH, Dh) -> (B*nH, Dh, h, w) per level
+    values = [
+        value_list[lvl].permute(0, 2, 3, 1).reshape(b * nh, dh, h, w)
+        for lvl, (h, w) in enumerate(spatial_shapes)
+    ]
+    chunks = []
+    for q0 in range(0, q, QUERY_CHUNK):
+        q1 = min(q, q0 + QUERY_CHUNK)
+        acc = None
+        for lvl in range(nl):
+            # (B, Qc, nH, P, 2) -> (B*nH, Qc, P, 2)
+            g = grids[:, q0:q1, :, lvl].permute(0, 2, 1, 3, 4).reshape(b * nh, q1 - q0, npnt, 2)
+            sampled = F.grid_sample(
+                values[lvl], g, mode="bilinear", padding_mode="zeros", align_corners=False
+            )  # (B*nH, Dh, Qc, P)
+            # weight and reduce one level (and one query chunk) at a time: the peak memory is
+            # that of one (B*nH, Dh, Qc, P) sample, not of all levels stacked (the base BEV
+            # encoder's spatial cross-attention samples 6 cameras x 40000 queries)
+            part = (sampled * w_[:, :, q0:q1, lvl]).sum(-1)  # (B*nH, Dh, Qc)
+            acc = part if acc is None else acc + part
+        assert acc is not None
+        chunks.append(acc)
+    out = chunks[0] if len(chunks) == 1 else torch.cat(chunks, dim=2)  # (B*nH, Dh, Q)
     return out.view(b, nh * dh, q).transpose(1, 2).contiguous()
 
 
