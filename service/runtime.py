@@ -97,7 +97,10 @@ class OnnxBackend:
     """One onnxruntime ``InferenceSession`` per graph of an exported model directory.
 
     ``threads`` sets the intra-op thread count of every session (None: onnxruntime's default,
-    all cores); ``providers`` the execution providers (default CPU).
+    all cores); ``providers`` the execution providers (default CPU). ``memory_arena=False``
+    turns off onnxruntime's CPU arena and memory pattern: the peak memory is then the graph's
+    true peak (the arena can round a large request up to the next power of two), at about 5 %
+    more latency on nano; meant for the large configs.
     """
 
     name = "onnxruntime"
@@ -108,6 +111,7 @@ class OnnxBackend:
         manifest: dict[str, Any],
         threads: int | None = None,
         providers: list[str] | None = None,
+        memory_arena: bool = True,
     ) -> None:
         import onnxruntime as ort
 
@@ -120,6 +124,8 @@ class OnnxBackend:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.inter_op_num_threads = 1
         opts.log_severity_level = 3
+        opts.enable_cpu_mem_arena = memory_arena
+        opts.enable_mem_pattern = memory_arena
         if threads is not None:
             if threads < 1:
                 raise ValueError(f"threads must be >= 1, got {threads}")
@@ -200,6 +206,7 @@ class Runtime:
     bundled ``models/uniad-nano``). ``threads``: onnxruntime intra-op threads per session.
     ``backend``: run the graphs elsewhere (e.g. ``export.torch_backend.TorchBackend``); the
     manifest still defines the model. ``providers``: onnxruntime execution providers.
+    ``verify_files``: check every graph's sha256 on load. ``memory_arena``: see OnnxBackend.
     Raises :class:`ManifestError` for a directory that cannot be served.
     """
 
@@ -210,6 +217,7 @@ class Runtime:
         backend: Backend | None = None,
         providers: list[str] | None = None,
         verify_files: bool = True,
+        memory_arena: bool = True,
     ) -> None:
         self.models_dir = Path(models_dir) if models_dir is not None else bundled_models_dir()
         self.manifest = load_manifest(self.models_dir, verify_files=verify_files)
@@ -229,7 +237,7 @@ class Runtime:
         self.occ_logit_threshold = float(np.log(thr / (1.0 - thr)))
         self.optimizer_cfg: dict[str, Any] = dict(self.config.get("optimizer", {}))
         if backend is None:
-            backend = OnnxBackend(self.models_dir, self.manifest, threads, providers)
+            backend = OnnxBackend(self.models_dir, self.manifest, threads, providers, memory_arena)
         else:
             cfg = getattr(backend, "config", None)
             if cfg is not None and _canon(cfg) != _canon(self.config):
