@@ -12,6 +12,8 @@ centres, forecasts and plans within 1e-3 m, occupancy equal on >= 99.9 % of the 
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 import onnxruntime as ort
 import pytest
@@ -63,16 +65,21 @@ def test_graph_parity_on_example_inputs(
 
 def test_end_to_end_parity_on_a_small_world_scene(nano_export, torch_backend, small_world) -> None:
     models_dir, _ = nano_export
-    torch.set_num_threads(2)
     frames, calib = scene_frames(small_world, SCENE_FRAMES)
     assert len(frames) == SCENE_FRAMES
-    onnx_rt = Runtime(models_dir, threads=2)
+    onnx_rt = Runtime(models_dir, threads=1)  # one thread each: robust on a loaded machine
     torch_rt = Runtime(models_dir, backend=torch_backend)
-    report = compare_runs(onnx_rt, torch_rt, frames, calib)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        report = compare_runs(onnx_rt, torch_rt, frames, calib)
+    finally:
+        torch.set_num_threads(threads)
     s = report["summary"]
-    ids = {t["id"] for r in report["results_onnx"] for t in r["tracks"]}
-    # non-vacuous: tracks exist, are born on several frames and some live on across frames
-    assert sum(s["tracks_per_frame"]) > SCENE_FRAMES and len(ids) >= 5, s["tracks_per_frame"]
+    frames_of_id = Counter(t["id"] for r in report["results_onnx"] for t in r["tracks"])
+    # non-vacuous: tracks exist, several ids are born and some live on across frames
+    assert sum(s["tracks_per_frame"]) > SCENE_FRAMES, s["tracks_per_frame"]
+    assert len(frames_of_id) >= 5 and max(frames_of_id.values()) >= 3, frames_of_id
     for i, p in enumerate(report["per_frame"]):
         assert p["same_track_ids"], f"frame {i}: track ids differ"
         assert p["center_max_m"] <= METRES_TOL, (i, p)
