@@ -15,14 +15,7 @@ from model.fpn import FPN, build_neck
 TSV = pathlib.Path(__file__).resolve().parents[2] / "model/reference/uniad_base_e2e_state_dict.tsv"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine, OpenMP threads spinning against other
-    processes make these small ops tens of times slower. Restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def official_shapes(prefixes: tuple[str, ...]) -> dict[str, tuple[int, ...]]:

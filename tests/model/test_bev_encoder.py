@@ -19,14 +19,7 @@ H, W, D = CFG.bev.bev_h, CFG.bev.bev_w, CFG.embed_dims
 RES = 2 * CFG.bev.range_m / W  # metres per cell
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine, OpenMP threads spinning against other
-    processes make these small ops tens of times slower. Restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -19,14 +19,7 @@ from model.checkpoint import (
 from model.config import UniADConfig, base, nano
 from model.uniad import build_uniad
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine two threads spin against other jobs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 #: Official tensors mapped with equal shapes (of 2459); the other 61 are documented:

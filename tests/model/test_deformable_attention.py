@@ -10,15 +10,7 @@ from model.deformable_attention import (
     ms_deform_attn_naive,
 )
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine, OpenMP threads spinning against other
-    processes make these small ops tens of times slower. Restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _random_inputs(shapes, b=2, q=5, nh=2, dh=3, p=3, seed=0):

@@ -16,14 +16,7 @@ from model.graphs import build_graph, build_graphs, example_inputs, rig_ego2img
 from model.uniad import build_uniad
 from uniad.graph_spec import GRAPHS, graph_specs
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine two threads spin against other jobs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 DTYPES = {"float32": torch.float32, "int64": torch.int64}

@@ -28,14 +28,7 @@ HW = CFG.bev.bev_h * CFG.bev.bev_w
 EGO = (1.85, 4.084, 1.5)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine, OpenMP threads spinning against other
-    processes make these small ops tens of times slower. Restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _inputs(seed: int = 0, command: int = 2) -> dict[str, torch.Tensor]:

@@ -10,14 +10,7 @@ from model.memory_bank import MemoryBank
 from model.query_interaction import QueryInteractionModule
 from model.track_former import MultiheadAttention, TrackFormer, compensate_refs
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine two threads spin against other jobs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 D, ND, NT, C = 32, 16, 8, 10

@@ -11,14 +11,7 @@ from model.uniad import STAGE1_MODULES, STAGE2_FROZEN, STAGE2_ONLY, build_uniad
 from uniad.conventions import MAP_CLASSES
 from uniad.graph_spec import symbols
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine two threads spin against other jobs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 CAR, PEDESTRIAN = 0, 8
