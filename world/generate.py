@@ -106,6 +106,24 @@ def parse_image_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+#: The nuScenes tables written per scene (and merged over scenes), in writing order.
+SCENE_TABLES = (
+    "scene",
+    "sample",
+    "sample_data",
+    "ego_pose",
+    "calibrated_sensor",
+    "log",
+    "instance",
+    "sample_annotation",
+)
+
+
+def _empty_tables() -> dict[str, list[dict[str, Any]]]:
+    """``{table: []}`` for every name of ``SCENE_TABLES``, in that order."""
+    return {k: [] for k in SCENE_TABLES}
+
+
 _RENDERERS: dict[tuple[int, int], Renderer] = {}
 
 
@@ -215,19 +233,7 @@ def generate_scene(job: dict[str, Any]) -> dict[str, Any]:
     town, rec = sc.town, sc.rec
     l2g = town.local2global
     theta = math.atan2(l2g[1, 0], l2g[0, 0])
-    tabs: dict[str, list[dict[str, Any]]] = {
-        k: []
-        for k in (
-            "scene",
-            "sample",
-            "sample_data",
-            "ego_pose",
-            "calibrated_sensor",
-            "log",
-            "instance",
-            "sample_annotation",
-        )
-    }
+    tabs = _empty_tables()
     scene_tok = token(seed, name, "scene")
     log_tok = token(seed, name, "log")
     map_tok = token(seed, location, "map")
@@ -464,19 +470,7 @@ def generate_world(
                 bar.update(1)
     bar.close()
     results.sort(key=lambda r: r["name"])
-    tables: dict[str, list[dict[str, Any]]] = {
-        k: []
-        for k in (
-            "scene",
-            "sample",
-            "sample_data",
-            "ego_pose",
-            "calibrated_sensor",
-            "log",
-            "instance",
-            "sample_annotation",
-        )
-    }
+    tables = _empty_tables()
     maps = []
     for r in results:
         for k, rows in r["tables"].items():
