@@ -124,6 +124,36 @@ def ms_deform_attn_naive(
     return out.view(b, q, nh * dh)
 
 
+def init_deformable_projections(
+    sampling_offsets: nn.Linear,
+    attention_weights: nn.Linear,
+    value_proj: nn.Linear,
+    num_heads: int,
+    groups: tuple[int, ...],
+    num_points: int,
+) -> None:
+    """mmcv's initialisation of a deformable attention's three projections, in place.
+
+    ``sampling_offsets``: zero weight, bias = points fanned out on a circle per head, laid out
+    (num_heads, *groups, num_points, 2) (``groups``: e.g. (levels,), (queues, levels) or
+    (steps,)), point ``i`` at radius ``i + 1``; ``attention_weights``: zeros (uniform weights
+    after the softmax); ``value_proj``: Xavier-uniform weight, zero bias (the only random draw).
+    """
+    nn.init.zeros_(sampling_offsets.weight)
+    thetas = torch.arange(num_heads, dtype=torch.float32) * (2.0 * math.pi / num_heads)
+    grid = torch.stack([thetas.cos(), thetas.sin()], -1)
+    grid = grid / grid.abs().max(-1, keepdim=True)[0]  # (nH, 2)
+    grid = grid.view(num_heads, *(1 for _ in groups), 1, 2).repeat(1, *groups, num_points, 1)
+    for i in range(num_points):
+        grid[..., i, :] *= i + 1
+    with torch.no_grad():
+        sampling_offsets.bias.copy_(grid.reshape(-1))
+    nn.init.zeros_(attention_weights.weight)
+    nn.init.zeros_(attention_weights.bias)
+    nn.init.xavier_uniform_(value_proj.weight)
+    nn.init.zeros_(value_proj.bias)
+
+
 class MultiScaleDeformableAttention(nn.Module):
     """mmcv ``MultiScaleDeformableAttention`` (and BEVFormer ``TemporalSelfAttention`` layout).
 
@@ -160,24 +190,15 @@ class MultiScaleDeformableAttention(nn.Module):
 
     def reset_parameters(self) -> None:
         """mmcv's initialisation: points fanned out on a circle per head, uniform weights."""
-        nn.init.zeros_(self.sampling_offsets.weight)
-        thetas = torch.arange(self.num_heads, dtype=torch.float32) * (
-            2.0 * math.pi / self.num_heads
-        )
-        grid = torch.stack([thetas.cos(), thetas.sin()], -1)
-        grid = grid / grid.abs().max(-1, keepdim=True)[0]  # (nH, 2)
-        grid = grid.view(self.num_heads, 1, 1, 1, 2).repeat(
-            1, self.num_queues, self.num_levels, self.num_points, 1
-        )
-        for i in range(self.num_points):
-            grid[:, :, :, i, :] *= i + 1
         # bias layout (nH, queues, L, P, 2) as the official view (B, Q, nH, queues, L, P, 2)
-        with torch.no_grad():
-            self.sampling_offsets.bias.copy_(grid.reshape(-1))
-        nn.init.zeros_(self.attention_weights.weight)
-        nn.init.zeros_(self.attention_weights.bias)
-        nn.init.xavier_uniform_(self.value_proj.weight)
-        nn.init.zeros_(self.value_proj.bias)
+        init_deformable_projections(
+            self.sampling_offsets,
+            self.attention_weights,
+            self.value_proj,
+            self.num_heads,
+            (self.num_queues, self.num_levels),
+            self.num_points,
+        )
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)
 
@@ -283,21 +304,14 @@ class MSDeformableAttention3D(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        nn.init.zeros_(self.sampling_offsets.weight)
-        thetas = torch.arange(self.num_heads, dtype=torch.float32) * (
-            2.0 * math.pi / self.num_heads
+        init_deformable_projections(
+            self.sampling_offsets,
+            self.attention_weights,
+            self.value_proj,
+            self.num_heads,
+            (self.num_levels,),
+            self.num_points,
         )
-        grid = torch.stack([thetas.cos(), thetas.sin()], -1)
-        grid = grid / grid.abs().max(-1, keepdim=True)[0]
-        grid = grid.view(self.num_heads, 1, 1, 2).repeat(1, self.num_levels, self.num_points, 1)
-        for i in range(self.num_points):
-            grid[:, :, i, :] *= i + 1
-        with torch.no_grad():
-            self.sampling_offsets.bias.copy_(grid.reshape(-1))
-        nn.init.zeros_(self.attention_weights.weight)
-        nn.init.zeros_(self.attention_weights.bias)
-        nn.init.xavier_uniform_(self.value_proj.weight)
-        nn.init.zeros_(self.value_proj.bias)
 
     def forward(
         self, query: Tensor, value: Tensor, reference_points: Tensor, spatial_shapes: SpatialShapes

@@ -32,7 +32,7 @@ from torch import Tensor, nn
 
 from model.anchors import MOTION_CLASS_GROUPS, class_to_group, default_anchors
 from model.config import UniADConfig
-from model.deformable_attention import ms_deform_attn
+from model.deformable_attention import init_deformable_projections, ms_deform_attn
 from uniad.conventions import BEVGrid
 
 #: Added to the attention scores of masked keys (exp underflows to exactly 0 in float32).
@@ -295,21 +295,14 @@ class MotionDeformableAttention(nn.Module):
         self._reset_parameters()
 
     def _reset_parameters(self) -> None:
-        nn.init.zeros_(self.sampling_offsets.weight)
-        thetas = torch.arange(self.num_heads, dtype=torch.float32) * (
-            2.0 * math.pi / self.num_heads
+        init_deformable_projections(
+            self.sampling_offsets,
+            self.attention_weights,
+            self.value_proj,
+            self.num_heads,
+            (self.num_steps,),
+            self.num_points,
         )
-        grid = torch.stack([thetas.cos(), thetas.sin()], -1)
-        grid = grid / grid.abs().max(-1, keepdim=True)[0]
-        grid = grid.view(self.num_heads, 1, 1, 2).repeat(1, self.num_steps, self.num_points, 1)
-        for i in range(self.num_points):
-            grid[:, :, i, :] *= i + 1
-        with torch.no_grad():
-            self.sampling_offsets.bias.copy_(grid.reshape(-1))
-        nn.init.zeros_(self.attention_weights.weight)
-        nn.init.zeros_(self.attention_weights.bias)
-        nn.init.xavier_uniform_(self.value_proj.weight)
-        nn.init.zeros_(self.value_proj.bias)
 
     def forward(self, query: Tensor, value: Tensor, query_pos: Tensor, goal_uv: Tensor) -> Tensor:
         """query, query_pos (B, A, K, D); value (B, H*W, D) the BEV; goal_uv (B, A, K, 2) goal
