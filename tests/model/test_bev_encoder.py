@@ -4,13 +4,13 @@ import io
 import math
 
 import numpy as np
-import onnx
 import onnxruntime as ort
 import pytest
 import torch
 
 from model.bev_encoder import BEVEncoder, build_bev_encoder, build_image_encoder
 from model.config import base, nano
+from tests.fixtures.onnx_export import export_checked
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import ego2img, transform
 
@@ -195,15 +195,9 @@ def test_onnx_export_matches_torch(encoders, rig_ego2img):
     p2c[0, 0, 3] = -1.3  # a real warp inside the graph
     x["prev2curr"] = p2c
     args = tuple(x.values())
-    buf = io.BytesIO()
-    torch.onnx.export(
-        graph, args, buf, opset_version=17, dynamo=False, input_names=list(x), output_names=["bev"]
-    )
-    model = onnx.load_from_string(buf.getvalue())
-    onnx.checker.check_model(model)
-    assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}
+    model, data = export_checked(graph, args, list(x), ["bev"])
     assert "GridSample" in {n.op_type for n in model.graph.node}
-    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
     (got,) = sess.run(None, {k: v.numpy() for k, v in x.items()})
     with torch.no_grad():
         want = graph(*args).numpy()

@@ -1,10 +1,8 @@
 """MapFormer outputs, official seg_head names, ONNX parity, and the map loss / matching."""
 
-import io
 import pathlib
 
 import numpy as np
-import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -13,6 +11,7 @@ from model.config import base, nano
 from model.losses.common import dice_loss, generalized_box_iou, sigmoid_focal_loss
 from model.losses.map_loss import hungarian_match, map_loss, masks_to_boxes
 from model.map_former import MapFormer, build_map_former
+from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
 
 CFG = nano()
@@ -63,14 +62,8 @@ def test_onnx_export_matches_torch(model):
     model.eval()
     bev = torch.randn(1, HW, D)
     names = [n for n, _, _ in graph_specs(CFG.to_dict())["map"]["outputs"]]
-    buf = io.BytesIO()
-    torch.onnx.export(
-        model, (bev,), buf, opset_version=17, dynamo=False, input_names=["bev"], output_names=names
-    )
-    onnx_model = onnx.load_from_string(buf.getvalue())
-    onnx.checker.check_model(onnx_model)
-    assert {n.domain for n in onnx_model.graph.node} <= {"", "ai.onnx"}
-    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    _, data = export_checked(model, (bev,), ["bev"], names)
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
     got = dict(zip(names, sess.run(None, {"bev": bev.numpy()}), strict=True))
     with torch.no_grad():
         want = model(bev)

@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import io
-import warnings
-
 import numpy as np
-import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -21,6 +17,7 @@ from model.motion_former import (
     build_motion_head,
     official_name_map_prediction,
 )
+from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
 
 CFG = nano()
@@ -237,24 +234,10 @@ def test_onnx_export_and_onnxruntime_parity(head: torch.nn.Module) -> None:
     x = _inputs(1)
     args = tuple(x[n] for n in in_names)
     graph = _Graph(head, out_names).eval()
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            graph,
-            args,
-            buf,
-            input_names=in_names,
-            output_names=out_names,
-            opset_version=17,
-            dynamo=False,
-        )
-    model = onnx.load_from_string(buf.getvalue())
-    onnx.checker.check_model(model)
+    model, data = export_checked(graph, args, in_names, out_names)
     ops = {n.op_type for n in model.graph.node}
-    assert all(n.domain in ("", "ai.onnx") for n in model.graph.node)
     assert "GridSample" in ops  # agent-goal deformable attention
-    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
     feeds = {i.name: x[i.name].numpy() for i in sess.get_inputs()}
     res = sess.run(out_names, feeds)
     with torch.no_grad():

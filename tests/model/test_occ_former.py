@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import io
-import warnings
-
 import numpy as np
-import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -15,6 +11,7 @@ from model.config import OccConfig, base, nano
 from model.losses.occ_loss import occ_loss
 from model.motion_former import UNMAPPED_OFFICIAL_PREDICTION, official_name_map_prediction
 from model.occ_former import INVALID_LOGIT, OccHead, build_occ_head
+from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
 
 CFG = nano()
@@ -160,22 +157,8 @@ def test_onnx_export_and_onnxruntime_parity(head: OccHead) -> None:
     x = _inputs(2)
     args = tuple(x[n] for n in in_names)
     graph = _Graph(head).eval()
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            graph,
-            args,
-            buf,
-            input_names=in_names,
-            output_names=["occ_logits"],
-            opset_version=17,
-            dynamo=False,
-        )
-    model = onnx.load_from_string(buf.getvalue())
-    onnx.checker.check_model(model)
-    assert all(n.domain in ("", "ai.onnx") for n in model.graph.node)
-    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    _, data = export_checked(graph, args, in_names, ["occ_logits"])
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
     feeds = {i.name: x[i.name].numpy() for i in sess.get_inputs()}
     (res,) = sess.run(["occ_logits"], feeds)
     with torch.no_grad():

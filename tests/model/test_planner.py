@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import io
-import warnings
-
 import numpy as np
-import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -20,6 +16,7 @@ from model.losses.planning_loss import (
 )
 from model.motion_former import official_name_map_prediction
 from model.planner import PlanningHead, build_planning_head
+from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
 
 CFG = nano()
@@ -165,22 +162,8 @@ def test_onnx_export_and_onnxruntime_parity(head: PlanningHead) -> None:
     graph = _Graph(head).eval()
     x = _inputs(3, 1)
     args = tuple(x[n] for n in in_names)
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            graph,
-            args,
-            buf,
-            input_names=in_names,
-            output_names=["plan"],
-            opset_version=17,
-            dynamo=False,
-        )
-    model = onnx.load_from_string(buf.getvalue())
-    onnx.checker.check_model(model)
-    assert all(n.domain in ("", "ai.onnx") for n in model.graph.node)
-    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    _, data = export_checked(graph, args, in_names, ["plan"])
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
     for command in range(3):  # the command is a real graph input, not a constant
         x = _inputs(3, command)
         feeds = {i.name: x[i.name].numpy() for i in sess.get_inputs()}
