@@ -17,20 +17,25 @@ D, ND, NT, C = 32, 16, 8, 10
 PC = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 
 
-@pytest.fixture(scope="module")
-def track() -> TrackFormer:
-    torch.manual_seed(0)
+def _track_former(decoder_layers: int) -> TrackFormer:
+    """A small TrackFormer (D=32, 16 detection queries, 10 classes, a 20 x 20 BEV)."""
     return TrackFormer(
         embed_dims=D,
         num_det_queries=ND,
         num_classes=C,
-        decoder_layers=2,
+        decoder_layers=decoder_layers,
         num_heads=4,
         num_points=4,
         ffn_dim=64,
         bev_hw=(20, 20),
         pc_range=PC,
-    ).eval()
+    )
+
+
+@pytest.fixture(scope="module")
+def track() -> TrackFormer:
+    torch.manual_seed(0)
+    return _track_former(decoder_layers=2).eval()
 
 
 def _inputs(seed: int = 0):
@@ -125,17 +130,7 @@ def test_qim_next_queries_zero_for_empty_slots_and_update_live():
 
 
 def test_compensate_refs_moves_points_with_the_ego():
-    track = TrackFormer(
-        embed_dims=D,
-        num_det_queries=ND,
-        num_classes=C,
-        decoder_layers=1,
-        num_heads=4,
-        num_points=4,
-        ffn_dim=64,
-        bev_hw=(20, 20),
-        pc_range=PC,
-    )
+    track = _track_former(decoder_layers=1)
     xyz = torch.tensor([[[10.0, 3.0, 0.5]]])
     ref = track.normalize(xyz)
     p2c = torch.eye(4)[None]
