@@ -72,8 +72,10 @@ def markdown(report: dict[str, Any]) -> str:
             else (tor.get("modules_ms") or {}).get(name)
         )
         g = sum(v for v in gfl.values() if v) if name == "end_to_end" else gfl.get(name)
-        su = (t["p50"] / o["p50"]) if (o and t and o["p50"] > 0) else None
-        ach = (g / (o["p50"] / 1000.0)) if (g and o and o["p50"] > 0) else None
+        o_p50 = (o or {}).get("p50") or 0.0
+        t_p50 = (t or {}).get("p50") or 0.0
+        su = (t_p50 / o_p50) if (o_p50 > 0 and t_p50 > 0) else None
+        ach = (g / (o_p50 / 1000.0)) if (g and o_p50 > 0) else None
         lines.append(
             f"| {name} | {_fmt(g, 2)} | "
             + (f"{_fmt(o['p50'])} / {_fmt(o['p90'])} / {_fmt(o['p99'])}" if o else "-")
@@ -124,7 +126,7 @@ def chart(report: dict[str, Any], path: Path) -> None:
         for name in mods:
             series.setdefault(name, [])
         for name in series:
-            series[name].append(float(mods.get(name, {}).get("p50", 0.0)))
+            series[name].append(float(mods.get(name, {}).get("p50") or 0.0))
     if not labels:
         plt.close(fig)
         return

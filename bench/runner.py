@@ -269,7 +269,7 @@ def service_bench(
                     runs.append(_service_run(server, transport, k, frames, cal, label))
                     r = runs[-1]
                     print(
-                        f"  {transport:5s} {label:9s} streams={k}: p50 {r['latency_ms']['p50']:.1f} ms, "
+                        f"  {transport:5s} {label:9s} streams={k}: p50 {r['latency_ms']['p50']} ms, "
                         f"{r['throughput_fps']} fps, lost {r['lost']}"
                     )
     return {"runs": runs, "frames_per_stream": n}
@@ -361,7 +361,7 @@ def run_bench(args: argparse.Namespace) -> int:
         print(f"service path: streams {streams}, {args.service_frames} frames per stream ...")
         report["service"] = service_bench(models_dir, sizes, streams, args.service_frames, threads)
 
-    (out / "bench.json").write_text(json.dumps(report, indent=2))
+    (out / "bench.json").write_text(json.dumps(report, indent=2, allow_nan=False))
     md = markdown(report)
     (out / "bench.md").write_text(md)
     chart(report, out / "latency_breakdown.png")
