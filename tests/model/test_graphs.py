@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import io
-import warnings
-
 import numpy as np
-import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -14,6 +10,7 @@ import torch
 from model.config import nano
 from model.graphs import build_graph, build_graphs, example_inputs, rig_ego2img
 from model.uniad import build_uniad
+from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import GRAPHS, graph_specs
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -88,29 +85,16 @@ def test_graph_outputs_match_spec_and_onnxruntime(nano_graphs, graph):
         assert y.dtype == DTYPES[dtype], f"{graph}.{name}: {y.dtype}"
         assert torch.isfinite(y).all(), f"{graph}.{name} is not finite"
 
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            module,
-            inputs,
-            buf,
-            input_names=[n for n, _, _ in in_spec],
-            output_names=[n for n, _, _ in out_spec],
-            opset_version=17,
-            do_constant_folding=True,
-            dynamo=False,
-        )
-    proto = onnx.load_from_string(buf.getvalue())
-    onnx.checker.check_model(proto)
+    proto, data = export_checked(
+        module, inputs, [n for n, _, _ in in_spec], [n for n, _, _ in out_spec]
+    )
     assert {op.domain for op in proto.opset_import} <= {"", "ai.onnx"}
-    assert {n.domain for n in proto.graph.node} <= {"", "ai.onnx"}
     assert [o.name for o in proto.graph.output] == [n for n, _, _ in out_spec]
     assert not module.training  # the export restored the eval mode of the wrapper
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
-    sess = ort.InferenceSession(buf.getvalue(), opts, providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
     feed_names = {i.name for i in sess.get_inputs()}
     feed = {n: x.numpy() for (n, _, _), x in zip(in_spec, inputs, strict=True) if n in feed_names}
     got = sess.run([n for n, _, _ in out_spec], feed)
