@@ -8,16 +8,11 @@ from typing import Any
 import numpy as np
 
 
-def percentiles(samples_ms: list[float]) -> dict[str, float]:
+def percentiles(samples_ms: list[float]) -> dict[str, float | None]:
     """p50 / p90 / p99 (and mean, n) of latency samples in milliseconds."""
     if not samples_ms:
-        return {
-            "p50": float("nan"),
-            "p90": float("nan"),
-            "p99": float("nan"),
-            "mean": float("nan"),
-            "n": 0,
-        }
+        # None, not NaN: bench.json must stay valid JSON
+        return {"p50": None, "p90": None, "p99": None, "mean": None, "n": 0}
     a = np.asarray(samples_ms, dtype=np.float64)
     p50, p90, p99 = np.percentile(a, [50, 90, 99])
     return {
