@@ -154,7 +154,16 @@ def _plot_curves(log_path: Path, png_path: Path) -> None:
     rows = [json.loads(x) for x in log_path.read_text().splitlines() if x.strip()]
     if not rows:
         return
-    keys = sorted({k for r in rows for k in r if k.startswith("loss")})
+    # one curve per task: the sum of its loss terms (track_*, map_*, motion_*, occ_*, plan_*)
+    skip = {"stage", "step", "epoch", "lr", "grad_norm", "step_s", "time_s", "loss"}
+    for r in rows:
+        groups: dict[str, float] = {}
+        for k, v in r.items():
+            if k not in skip and isinstance(v, (int, float)):
+                g = k.split("_", 1)[0]
+                groups[g] = groups.get(g, 0.0) + float(v)
+        r.update({f"task:{g}": v for g, v in groups.items()})
+    keys = ["loss"] + sorted({k for r in rows for k in r if k.startswith("task:")})
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
     for ax, stage in zip(axes, (1, 2), strict=True):
         rs = [r for r in rows if r["stage"] == stage]
@@ -168,9 +177,9 @@ def _plot_curves(log_path: Path, png_path: Path) -> None:
             x, y = np.array(pts).T
             w = max(1, len(y) // 50)  # moving average so trends are visible
             ys = np.convolve(y, np.ones(w) / w, mode="valid")
-            ax.plot(x[w - 1 :], ys, label=k, lw=1.5 if k == "loss" else 0.8)
+            ax.plot(x[w - 1 :], ys, label=k.replace("task:", ""), lw=1.8 if k == "loss" else 1.0)
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6, ncol=2)
+            ax.legend(fontsize=7, ncol=3)
     fig.tight_layout()
     fig.savefig(png_path, dpi=90)
     plt.close(fig)
