@@ -126,6 +126,10 @@ class OnnxBackend:
         opts.log_severity_level = 3
         opts.enable_cpu_mem_arena = memory_arena
         opts.enable_mem_pattern = memory_arena
+        # Seven sessions run one after another; spinning worker threads of the session that
+        # just finished would steal the cores from the next one (measured: 2 threads were
+        # slower than 1 with spinning on), so idle workers sleep instead.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         if threads is not None:
             if threads < 1:
                 raise ValueError(f"threads must be >= 1, got {threads}")
