@@ -84,4 +84,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="stop with a resumable checkpoint after this many steps of this run",
     )
     t.add_argument("--cache-dir", dest="cache_dir", default=None, help="decoded-frame cache")
+    t.add_argument(
+        "--init",
+        default=None,
+        help="warm start from this checkpoint (tensors with the same name and shape; "
+        "ignored with --resume)",
+    )
     t.set_defaults(func=_train)

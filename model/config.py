@@ -59,6 +59,10 @@ class TrackConfig:
     ffn_dim: int = 512
     num_classes: int = len(CLASSES)
     memory_bank_len: int = 4  # frames kept by the memory bank
+    # "learned" (official) or "bev_heatmap" (queries selected from BEV heatmap peaks, see
+    # model/track_former.py); nano uses the latter
+    query_init: str = "learned"
+    heatmap_weight: float = 1.0  # weight of the BEV centre-heatmap loss (bev_heatmap only)
 
 
 @dataclass
@@ -218,7 +222,12 @@ def nano() -> UniADConfig:
             ffn_dim=128,
         ),
         track=TrackConfig(
-            num_det_queries=64, track_capacity=32, decoder_layers=2, num_heads=4, ffn_dim=128
+            num_det_queries=96,
+            track_capacity=48,
+            decoder_layers=2,
+            num_heads=4,
+            ffn_dim=128,
+            query_init="bev_heatmap",
         ),
         map=MapConfig(
             num_thing_queries=24,

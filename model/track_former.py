@@ -15,6 +15,16 @@ layer the per-layer ``reg_branches`` refine the reference points in inverse-sigm
 x, y, z in metres of the current ego frame (the normalised refined reference points scaled to
 the BEV range). The ego query goes through the same decoder and branches (the official model has
 no separate ego branches); its box is the ego vehicle's own box.
+
+Query initialisation (``query_init``): ``"learned"`` is the official model (the Nd detection
+queries and their reference points are learned constants). ``"bev_heatmap"`` (used by ``nano``,
+documented in docs/MODEL.md) selects the detection queries from the BEV each frame, as the
+two-stage Deformable DETR / CenterPoint do: a ``heatmap_branch`` scores every BEV cell per class
+(supervised with Gaussian centre heatmaps), the Nd highest 3 x 3 local maxima become the
+reference points (cell centres), their BEV features (``select_feat``) are added to the learned
+content queries and a positional MLP of the cell centre (``select_pos``) to the learned
+positional queries. It adds a dense, per-cell detection signal that a small model trained for
+a few thousand steps on two CPU cores needs; the graph's inputs and outputs are unchanged.
 """
 
 from __future__ import annotations
@@ -26,6 +36,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.deformable_attention import MultiScaleDeformableAttention
+
+#: Detection-query initialisations (see the module docstring).
+QUERY_INITS = ("learned", "bev_heatmap")
 
 #: Additive attention bias of a masked key (finite, so a fully masked row stays NaN-free).
 MASK_BIAS = -1e9
@@ -153,6 +166,7 @@ class TrackFormer(nn.Module):
         past_steps, fut_steps: the official auxiliary per-query trajectory head
             (``past_traj_reg_branches``) predicts (past_steps + fut_steps) (x, y) offsets of the
             agent from its current centre (training-only supervision).
+        query_init: ``"learned"`` (official) or ``"bev_heatmap"`` (see the module docstring).
     """
 
     def __init__(
@@ -169,6 +183,7 @@ class TrackFormer(nn.Module):
         pc_range: tuple[float, float, float, float, float, float],
         past_steps: int = 4,
         fut_steps: int = 4,
+        query_init: str = "learned",
     ) -> None:
         super().__init__()
         d = embed_dims
@@ -193,6 +208,28 @@ class TrackFormer(nn.Module):
         self.past_traj_reg_branches = nn.ModuleList(
             _reg_branch(d, (past_steps + fut_steps) * 2) for _ in range(decoder_layers)
         )
+        if query_init not in QUERY_INITS:
+            raise ValueError(
+                f"query_init must be one of {', '.join(QUERY_INITS)}, got {query_init!r}"
+            )
+        self.query_init = query_init
+        h, w = self.bev_hw
+        if query_init == "bev_heatmap":
+            if num_det_queries > h * w:
+                raise ValueError(
+                    f"num_det_queries ({num_det_queries}) exceeds the BEV cells ({h} x {w})"
+                )
+            self.heatmap_branch = nn.Sequential(
+                nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, num_classes)
+            )
+            self.select_feat = nn.Sequential(nn.Linear(d, d), nn.LayerNorm(d))
+            self.select_pos = nn.Sequential(nn.Linear(2, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+            ys = (torch.arange(h, dtype=torch.float32) + 0.5) / h
+            xs = (torch.arange(w, dtype=torch.float32) + 0.5) / w
+            gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+            self.register_buffer(
+                "cell_centres", torch.stack([gx, gy], -1).reshape(1, h * w, 2), persistent=False
+            )
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -202,6 +239,32 @@ class TrackFormer(nn.Module):
         bias = -math.log((1 - 0.01) / 0.01)
         for br in self.cls_branches:
             nn.init.constant_(br[-1].bias, bias)
+        if self.query_init == "bev_heatmap":
+            nn.init.constant_(self.heatmap_branch[-1].bias, -math.log((1 - 0.1) / 0.1))
+
+    def select_queries(self, bev: Tensor) -> dict[str, Tensor]:
+        """BEV query selection (``query_init="bev_heatmap"``).
+
+        Args:
+            bev: (B, H*W, D).
+
+        Returns:
+            heatmap (B, H*W, C) logits; index (B, Nd) selected cells (best first);
+            ref_xy (B, Nd, 2) their centres in [0, 1]; feat (B, Nd, D) their BEV features.
+        """
+        b, hw, d = bev.shape
+        h, w = self.bev_hw
+        heatmap = self.heatmap_branch(bev)  # (B, HW, C)
+        score = heatmap.sigmoid().amax(-1).reshape(b, 1, h, w)
+        pooled = F.max_pool2d(score, 3, stride=1, padding=1)
+        # local maxima first; the others keep their order behind them (no ties at zero)
+        score = score - (score < pooled).to(score.dtype) * 2.0
+        index = score.reshape(b, hw).topk(self.num_det_queries, dim=1).indices  # (B, Nd)
+        ref_xy = torch.gather(
+            self.cell_centres.expand(b, hw, 2), 1, index[..., None].expand(-1, -1, 2)
+        )
+        feat = torch.gather(bev, 1, index[..., None].expand(-1, -1, d))
+        return {"heatmap": heatmap, "index": index, "ref_xy": ref_xy, "feat": feat}
 
     # --- coordinates -----------------------------------------------------------------------
     def denormalize(self, ref: Tensor) -> Tensor:
@@ -230,7 +293,9 @@ class TrackFormer(nn.Module):
             track_query: (B, Nt, 2D) [query_pos | query] per track slot.
             track_ref: (B, Nt, 3) slot reference points in [0, 1] (ego-motion compensated).
             track_mask: (B, Nt) 1.0 for a live slot.
-            return_aux: also return every decoder layer's outputs under ``"aux"`` (training).
+            return_aux: also return every decoder layer's outputs under ``"aux"`` and, with
+                ``query_init="bev_heatmap"``, the cell heatmap logits (B, H*W, C) under
+                ``"heatmap"`` (training).
 
         Returns (Nq = Nd + Nt candidates, detection queries first, then the slots):
             cls_logits (B, Nq, C); box_code (B, Nq, 10) BOX_CODE_FIELDS, metres;
@@ -246,10 +311,19 @@ class TrackFormer(nn.Module):
         emb = self.query_embedding.weight  # (Nd + 1, 2D) = [pos | feat]
         learned_pos, learned_feat = emb[:, :d], emb[:, d:]
         learned_ref = self.reference_points(learned_pos)  # (Nd + 1, 3) logits
+        det_pos = learned_pos[:nd].expand(b, nd, d)
+        det_feat = learned_feat[:nd].expand(b, nd, d)
+        det_ref = learned_ref[:nd].expand(b, nd, 3)
+        sel: dict[str, Tensor] = {}
+        if self.query_init == "bev_heatmap":
+            sel = self.select_queries(bev)
+            det_pos = det_pos + self.select_pos(sel["ref_xy"])
+            det_feat = det_feat + self.select_feat(sel["feat"])
+            det_ref = torch.cat([inverse_sigmoid(sel["ref_xy"]), det_ref[..., 2:3]], dim=-1)
         # order: [detection (Nd), slots (Nt), ego (1)]
         query_pos = torch.cat(
             [
-                learned_pos[:nd].expand(b, nd, d),
+                det_pos,
                 track_query[..., :d],
                 learned_pos[nd:].expand(b, 1, d),
             ],
@@ -257,7 +331,7 @@ class TrackFormer(nn.Module):
         )  # (B, Nq + 1, D)
         query = torch.cat(
             [
-                learned_feat[:nd].expand(b, nd, d),
+                det_feat,
                 track_query[..., d:],
                 learned_feat[nd:].expand(b, 1, d),
             ],
@@ -265,7 +339,7 @@ class TrackFormer(nn.Module):
         )
         ref_logit = torch.cat(
             [
-                learned_ref[:nd].expand(b, nd, 3),
+                det_ref,
                 inverse_sigmoid(track_ref),
                 learned_ref[nd:].expand(b, 1, 3),
             ],
@@ -306,6 +380,8 @@ class TrackFormer(nn.Module):
         }
         if return_aux:
             out["aux"] = aux
+            if sel:
+                out["heatmap"] = sel["heatmap"]
         return out
 
 

@@ -54,6 +54,7 @@ class TrainSettings:
     ckpt_minutes: float = 5.0
     log_every: int = 1
     stop_after: int = 0  # stop (with a resumable checkpoint) after this many steps of this run
+    init: str = ""  # warm start: a checkpoint whose same-name, same-shape tensors are loaded
 
 
 class _Stop(Exception):
@@ -185,6 +186,27 @@ def _plot_curves(log_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
+def _warm_start(model: torch.nn.Module, path: Path) -> dict[str, list[str]]:
+    """Load the tensors of checkpoint ``path`` whose name and shape match ``model``.
+
+    Prints what was loaded and what was left at its initialisation (new or resized tensors);
+    returns ``{"loaded": [...], "skipped": [...]}``.
+    """
+    if not path.exists():
+        raise SystemExit(f"uniad train: --init {path} does not exist (give a checkpoint .pt)")
+    blob = torch.load(path, map_location="cpu", weights_only=False)
+    state = blob.get("model", blob) if isinstance(blob, dict) else blob
+    own = model.state_dict()
+    loaded = [k for k, v in state.items() if k in own and own[k].shape == v.shape]
+    skipped = sorted(set(own) - set(loaded))
+    model.load_state_dict({k: state[k] for k in loaded}, strict=False)
+    print(
+        f"--init {path}: loaded {len(loaded)}/{len(own)} tensors; kept the initialisation of "
+        f"{len(skipped)}: {', '.join(skipped[:12])}{' ...' if len(skipped) > 12 else ''}"
+    )
+    return {"loaded": loaded, "skipped": skipped}
+
+
 def run_training(args: argparse.Namespace) -> int:
     """Entry point of ``uniad train`` (flags: see model/cli.py)."""
     from tqdm import tqdm
@@ -237,6 +259,8 @@ def run_training(args: argparse.Namespace) -> int:
         model.load_state_dict(ckpt["model"])
         progress = ckpt["progress"]
     else:
+        if s.init:
+            _warm_start(model, Path(s.init))
         traj, labels = collect_agent_trajectories(base, base.scene_names())
         model.set_motion_anchors(traj, labels, seed=s.seed)
 

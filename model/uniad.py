@@ -295,6 +295,10 @@ class UniAD(nn.Module):
             traj_t,
             traj_v,
         )
+        if "heatmap" in out:
+            losses["track_heatmap"] = self.criterion.heatmap(
+                out["heatmap"][0], gt_boxes, gt_labels, th.pc_range, th.bev_hw
+            )
 
         # --- next slots (training twin of the runtime lifecycle) + memory bank + QIM -------
         scores = out["cls_logits"][0].detach().sigmoid().max(-1).values  # (Nq,)
@@ -531,6 +535,7 @@ def build_track_head(cfg: UniADConfig) -> TrackFormer:
         ffn_dim=t.ffn_dim,
         bev_hw=(cfg.bev.bev_h, cfg.bev.bev_w),
         pc_range=(g.x_min, g.y_min, float(z0), g.x_max, g.y_max, float(z1)),
+        query_init=t.query_init,
     )
 
 
@@ -560,7 +565,7 @@ def build_uniad(cfg: UniADConfig) -> UniAD:
         motion_head=build_motion_head(cfg),
         occ_head=build_occ_head(cfg),
         planning_head=build_planning_head(cfg),
-        criterion=TrackLoss(num_classes=t.num_classes),
+        criterion=TrackLoss(num_classes=t.num_classes, heatmap_weight=t.heatmap_weight),
         track_capacity=t.track_capacity,
         memory_len=t.memory_bank_len,
     )

@@ -8,6 +8,11 @@ between the assigned candidates' box codes and the encoded GT boxes; both normal
 number of GT boxes. The ego query is supervised with the ego vehicle's own box and the ``car``
 class (the sdc loss). The auxiliary trajectory branch (``past_traj_reg_branches``) regresses
 each assigned agent's past and near-future offsets from its centre (masked L1).
+
+With BEV query selection (``TrackConfig.query_init="bev_heatmap"``) the cell heatmap is
+supervised as CenterNet / CenterPoint do: a Gaussian per GT centre on its class channel (peak 1
+at the cell holding the centre, sigma from the box size, at least ``min_sigma`` cells) and the
+penalty-reduced focal loss (alpha 2, beta 4) normalised by the number of GT centres.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ class TrackLoss(nn.Module):
         sdc_weight: weight of the ego-query box / class loss.
         past_traj_weight: weight of the auxiliary trajectory loss.
         alpha, gamma: focal loss parameters.
+        heatmap_weight: weight of the BEV centre-heatmap loss (``heatmap``).
     """
 
     def __init__(
@@ -39,8 +45,10 @@ class TrackLoss(nn.Module):
         past_traj_weight: float = 0.5,
         alpha: float = 0.25,
         gamma: float = 2.0,
+        heatmap_weight: float = 1.0,
     ) -> None:
         super().__init__()
+        self.heatmap_weight = heatmap_weight
         self.num_classes = num_classes
         self.cls_weight, self.box_weight = cls_weight, box_weight
         self.sdc_weight, self.past_traj_weight = sdc_weight, past_traj_weight
@@ -119,3 +127,68 @@ class TrackLoss(nn.Module):
                     1.0, float(tv.sum())
                 )
         return out
+
+    def heatmap(
+        self,
+        logits: Tensor,
+        gt_boxes: Tensor,
+        gt_labels: Tensor,
+        pc_range: Tensor,
+        bev_hw: tuple[int, int],
+    ) -> Tensor:
+        """Weighted heatmap loss of one frame: logits (H*W, C), GT (G, 9) / (G,) -> scalar."""
+        target = bev_heatmap_target(gt_boxes, gt_labels, pc_range, bev_hw, logits.shape[-1])
+        return self.heatmap_weight * heatmap_focal_loss(logits, target)
+
+
+def bev_heatmap_target(
+    gt_boxes: Tensor,
+    gt_labels: Tensor,
+    pc_range: Tensor,
+    bev_hw: tuple[int, int],
+    num_classes: int,
+    min_sigma: float = 0.8,
+) -> Tensor:
+    """Gaussian centre heatmaps (H*W, C), row-major over (H rows = y, W cols = x).
+
+    Args:
+        gt_boxes: (G, 9) ``BOX_FIELDS`` (x, y, z, w, l, h, yaw, vx, vy) in the ego frame.
+        gt_labels: (G,) class indices.
+        pc_range: (6,) x_min, y_min, z_min, x_max, y_max, z_max of the BEV.
+        bev_hw: (H, W).
+        num_classes: C.
+        min_sigma: smallest Gaussian sigma, in cells.
+    """
+    h, w = int(bev_hw[0]), int(bev_hw[1])
+    dev = gt_boxes.device
+    target = torch.zeros(h * w, num_classes, device=dev)
+    if gt_boxes.shape[0] == 0:
+        return target
+    x0, y0, x1, y1 = (float(pc_range[i]) for i in (0, 1, 3, 4))
+    cw, ch = (x1 - x0) / w, (y1 - y0) / h
+    fx = (gt_boxes[:, 0] - x0) / cw  # continuous column
+    fy = (gt_boxes[:, 1] - y0) / ch
+    inside = (fx >= 0) & (fx < w) & (fy >= 0) & (fy < h)
+    ix, iy = fx.floor().long(), fy.floor().long()
+    size_cells = torch.maximum(gt_boxes[:, 3] / cw, gt_boxes[:, 4] / ch)
+    sigma = (size_cells / 6.0).clamp(min=min_sigma)
+    cols = torch.arange(w, device=dev, dtype=torch.float32)
+    rows = torch.arange(h, device=dev, dtype=torch.float32)
+    for g in torch.nonzero(inside).flatten().tolist():
+        d2 = (rows[:, None] - float(iy[g])) ** 2 + (cols[None, :] - float(ix[g])) ** 2
+        gauss = torch.exp(-d2 / (2.0 * float(sigma[g]) ** 2)).reshape(-1)
+        c = int(gt_labels[g])
+        target[:, c] = torch.maximum(target[:, c], gauss)
+    return target
+
+
+def heatmap_focal_loss(
+    logits: Tensor, target: Tensor, alpha: float = 2.0, beta: float = 4.0
+) -> Tensor:
+    """CenterNet's penalty-reduced focal loss over (N, C) logits; normalised by the peaks."""
+    p = logits.sigmoid().clamp(1e-4, 1.0 - 1e-4)
+    pos = target >= 1.0 - 1e-6
+    pos_loss = -torch.log(p) * (1.0 - p) ** alpha * pos
+    neg_loss = -torch.log(1.0 - p) * p**alpha * (1.0 - target) ** beta * (~pos)
+    npos = max(1.0, float(pos.sum()))
+    return (pos_loss.sum() + neg_loss.sum()) / npos

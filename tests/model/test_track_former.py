@@ -193,3 +193,89 @@ def test_next_slots_keeps_positions_and_fills_free_slots():
     centers[1] = torch.tensor([-30.0, 0.0])
     fp = next_slots(target, gt_ids, scores, centers, nd, nt, fp_ratio=1.0)
     assert fp.source.tolist() == [2, nd + 1, 3] and fp.gt_ids.tolist() == [9, 7, -1]
+
+
+def _heatmap_former() -> TrackFormer:
+    torch.manual_seed(0)
+    return TrackFormer(
+        embed_dims=D,
+        num_det_queries=ND,
+        num_classes=C,
+        decoder_layers=1,
+        num_heads=4,
+        num_points=4,
+        ffn_dim=64,
+        bev_hw=(20, 20),
+        pc_range=PC,
+        query_init="bev_heatmap",
+    ).eval()
+
+
+def test_bev_heatmap_queries_start_at_the_heatmap_peaks():
+    tf = _heatmap_former()
+    # a heatmap that reads feature channel 0 of each cell: plant 3 peaks on a low background
+    with torch.no_grad():
+        for m in tf.heatmap_branch:
+            if isinstance(m, torch.nn.Linear):
+                m.weight.zero_()
+                m.bias.zero_()
+        tf.heatmap_branch[0].weight[0, 0] = 1.0
+        tf.heatmap_branch[2].weight[:, 0] = 1.0
+        tf.heatmap_branch[2].bias.fill_(-5.0)
+    bev = torch.zeros(1, 400, D)
+    peaks = [(3, 4), (10, 15), (17, 2)]  # (row = y, col = x)
+    for i, (r, c) in enumerate(peaks):
+        bev[0, r * 20 + c, 0] = 10.0 - i
+        bev[0, r * 20 + c + 1, 0] = 9.5 - i  # a neighbour: not a local maximum, not picked early
+    sel = tf.select_queries(bev)
+    picked = sel["index"][0, :3].tolist()
+    assert picked == [r * 20 + c for r, c in peaks]
+    xy = tf.denormalize(torch.cat([sel["ref_xy"][0, :3], torch.full((3, 1), 0.5)], -1))[:, :2]
+    cell = 102.4 / 20
+    for (r, c), (x, y) in zip(peaks, xy.tolist(), strict=True):
+        assert x == pytest.approx(-51.2 + (c + 0.5) * cell, abs=1e-4)
+        assert y == pytest.approx(-51.2 + (r + 0.5) * cell, abs=1e-4)
+    assert torch.equal(sel["feat"][0, 0], bev[0, picked[0]])
+    assert len(set(sel["index"][0].tolist())) == ND  # no cell twice
+    # the detection queries' first reference points are those cells
+    tq, tr, tm = torch.zeros(1, NT, 2 * D), torch.full((1, NT, 3), 0.5), torch.zeros(1, NT)
+    out = tf(bev, tq, tr, tm, return_aux=True)
+    assert out["heatmap"].shape == (1, 400, C)
+    assert out["cls_logits"].shape == (1, ND + NT, C)
+
+
+def test_bev_heatmap_gets_gradient_and_rejects_too_many_queries():
+    tf = _heatmap_former().train()
+    bev = torch.randn(1, 400, D, requires_grad=True)
+    tq, tr, tm = torch.zeros(1, NT, 2 * D), torch.full((1, NT, 3), 0.5), torch.zeros(1, NT)
+    out = tf(bev, tq, tr, tm, return_aux=True)
+    (out["heatmap"].sum() + out["cls_logits"].sum()).backward()
+    assert tf.heatmap_branch[0].weight.grad.abs().sum() > 0
+    assert tf.select_feat[0].weight.grad.abs().sum() > 0
+    assert bev.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="exceeds the BEV cells"):
+        TrackFormer(
+            embed_dims=D,
+            num_det_queries=500,
+            num_classes=C,
+            decoder_layers=1,
+            num_heads=4,
+            num_points=4,
+            ffn_dim=64,
+            bev_hw=(20, 20),
+            pc_range=PC,
+            query_init="bev_heatmap",
+        )
+    with pytest.raises(ValueError, match="query_init"):
+        TrackFormer(
+            embed_dims=D,
+            num_det_queries=4,
+            num_classes=C,
+            decoder_layers=1,
+            num_heads=4,
+            num_points=4,
+            ffn_dim=64,
+            bev_hw=(20, 20),
+            pc_range=PC,
+            query_init="anchors",
+        )
