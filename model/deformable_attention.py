@@ -34,11 +34,23 @@ SpatialShapes = list[tuple[int, int]]
 QUERY_CHUNK = 10000
 
 
+def offset_scale(
+    spatial_shapes: SpatialShapes, num_heads: int, num_points: int, like: Tensor
+) -> Tensor:
+    """(nH * L * P * 2,) 1 / (w, h) of each offset channel's level, channels ordered
+    (head, level, point, xy) as the ``sampling_offsets`` projection."""
+    inv = torch.tensor(
+        [[1.0 / w, 1.0 / h] for h, w in spatial_shapes], dtype=like.dtype, device=like.device
+    )  # (L, 2)
+    return inv[None, :, None, :].expand(num_heads, -1, num_points, -1).reshape(-1)
+
+
 def ms_deform_attn(
     value: Tensor,
     spatial_shapes: SpatialShapes,
     sampling_locations: Tensor,
     attention_weights: Tensor,
+    logits: bool = False,
 ) -> Tensor:
     """Deformable attention core.
 
@@ -46,7 +58,10 @@ def ms_deform_attn(
         value: (B, S, nH, Dh) with S = sum(h * w) over ``spatial_shapes``, levels concatenated.
         spatial_shapes: [(h, w)] per level (python ints: shapes are static for export).
         sampling_locations: (B, Q, nH, L, P, 2) in [0, 1], (x, y) order.
-        attention_weights: (B, Q, nH, L, P), normalised over (L, P) by the caller.
+        attention_weights: (B, Q, nH, L, P), normalised over (L, P) by the caller, or, with
+            ``logits=True``, their logits: the softmax over (L, P) is then taken here in the
+            points-major layout (a reduction over middle axes, which onnxruntime vectorises;
+            its Softmax over a last axis of 4 to 16 is slow).
 
     Returns:
         (B, Q, nH * Dh).
@@ -60,8 +75,15 @@ def ms_deform_attn(
         raise ValueError(f"value has {value.shape[1]} tokens, spatial_shapes sum to {sum(sizes)}")
     value_list = value.split(sizes, dim=1)
     grids = 2.0 * sampling_locations - 1.0  # grid_sample coordinates in [-1, 1]
-    # (B, Q, nH, L, P) -> (B*nH, 1, Q, L, P)
-    w_ = attention_weights.permute(0, 2, 1, 3, 4).reshape(b * nh, 1, q, nl, npnt)
+    # points-major layouts: the weighted sum over the P points then reduces a middle axis
+    # with the Q queries contiguous (a vectorised add of rows), where a reduction over a last
+    # axis of 4 to 16 points is slow in onnxruntime (measured: the spatial cross-attention's
+    # ReduceSum was 5.6 of the nano BEV encoder's 52 ms)
+    # (B, Q, nH, L, P) -> (B*nH, 1, L, P, Q)
+    w_ = attention_weights.permute(0, 2, 3, 4, 1).reshape(b * nh, 1, nl, npnt, q)
+    if logits:
+        w_ = torch.exp(w_ - w_.amax(dim=(2, 3), keepdim=True))
+        w_ = w_ / w_.sum(dim=(2, 3), keepdim=True)
     # (B, h*w, nH, Dh) -> (B*nH, Dh, h, w) per level
     values = [
         value_list[lvl].permute(0, 2, 3, 1).reshape(b * nh, dh, h, w)
@@ -72,15 +94,15 @@ def ms_deform_attn(
         q1 = min(q, q0 + QUERY_CHUNK)
         acc = None
         for lvl in range(nl):
-            # (B, Qc, nH, P, 2) -> (B*nH, Qc, P, 2)
-            g = grids[:, q0:q1, :, lvl].permute(0, 2, 1, 3, 4).reshape(b * nh, q1 - q0, npnt, 2)
+            # (B, Qc, nH, P, 2) -> (B*nH, P, Qc, 2)
+            g = grids[:, q0:q1, :, lvl].permute(0, 2, 3, 1, 4).reshape(b * nh, npnt, q1 - q0, 2)
             sampled = F.grid_sample(
                 values[lvl], g, mode="bilinear", padding_mode="zeros", align_corners=False
-            )  # (B*nH, Dh, Qc, P)
+            )  # (B*nH, Dh, P, Qc)
             # weight and reduce one level (and one query chunk) at a time: the peak memory is
-            # that of one (B*nH, Dh, Qc, P) sample, not of all levels stacked (the base BEV
+            # that of one (B*nH, Dh, P, Qc) sample, not of all levels stacked (the base BEV
             # encoder's spatial cross-attention samples 6 cameras x 40000 queries)
-            part = (sampled * w_[:, :, q0:q1, lvl]).sum(-1)  # (B*nH, Dh, Qc)
+            part = (sampled * w_[:, :, lvl, :, q0:q1]).sum(2)  # (B*nH, Dh, Qc)
             acc = part if acc is None else acc + part
         assert acc is not None
         chunks.append(acc)
@@ -203,13 +225,19 @@ class MultiScaleDeformableAttention(nn.Module):
         nn.init.zeros_(self.output_proj.bias)
 
     def sampling(
-        self, query: Tensor, reference_points: Tensor, spatial_shapes: SpatialShapes
+        self,
+        query: Tensor,
+        reference_points: Tensor,
+        spatial_shapes: SpatialShapes,
+        normalise: bool = True,
     ) -> tuple[Tensor, Tensor]:
         """Sampling locations and weights for every queue.
 
         Args:
             query: (B, Q, num_queues * D) with position already added.
             reference_points: (B, Q, L, 2) or (B, Q, L, 4), normalised.
+            normalise: softmax the weights over (L, P); False returns the logits (for
+                ``ms_deform_attn(..., logits=True)``).
 
         Returns:
             locations (B * num_queues, Q, nH, L, P, 2) and weights (B * num_queues, Q, nH, L, P),
@@ -218,17 +246,18 @@ class MultiScaleDeformableAttention(nn.Module):
         b, nq, _ = query.shape
         nh, nl, npnt, nqu = self.num_heads, self.num_levels, self.num_points, self.num_queues
         off = self.sampling_offsets(query).view(b, nq, nh, nqu, nl, npnt, 2)
-        wts = self.attention_weights(query).view(b, nq, nh, nqu, nl * npnt).softmax(-1)
+        wts = self.attention_weights(query).view(b, nq, nh, nqu, nl * npnt)
+        if normalise:
+            wts = wts.softmax(-1)
         wts = wts.view(b, nq, nh, nqu, nl, npnt)
         # (B, Q, nH, queues, ...) -> (B * queues, Q, nH, ...)
         off = off.permute(0, 3, 1, 2, 4, 5, 6).reshape(b * nqu, nq, nh, nl, npnt, 2)
         wts = wts.permute(0, 3, 1, 2, 4, 5).reshape(b * nqu, nq, nh, nl, npnt)
         ref = reference_points.repeat_interleave(nqu, dim=0) if nqu > 1 else reference_points
         if ref.shape[-1] == 2:
-            norm = torch.tensor(
-                [[w, h] for h, w in spatial_shapes], dtype=query.dtype, device=query.device
-            )  # (L, 2)
-            loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
+            # off / (w, h) of its level, as a multiply by a flat per-channel scale
+            scale = offset_scale(spatial_shapes, nh, npnt, query).view(nh, nl, npnt, 2)
+            loc = ref[:, :, None, :, None, :] + off * scale
         elif ref.shape[-1] == 4:
             loc = ref[:, :, None, :, None, :2] + off / npnt * ref[:, :, None, :, None, 2:] * 0.5
         else:
@@ -270,14 +299,14 @@ class MultiScaleDeformableAttention(nn.Module):
             q_in = query
         shared = len(spatial_shapes) == 1 and self.num_levels > 1
         shapes = spatial_shapes * self.num_levels if shared else spatial_shapes
-        loc, wts = self.sampling(q_in, reference_points, shapes)
+        loc, wts = self.sampling(q_in, reference_points, shapes, normalise=False)
         if shared:
             # the official map head's attention has L = 4 levels on a single BEV level: every
             # level samples that one map, i.e. L * P points on one level
             loc = loc.flatten(3, 4).unsqueeze(3)  # (N, Q, nH, 1, L * P, 2)
             wts = wts.flatten(3, 4).unsqueeze(3)
         v = self.value_proj(value).view(b * self.num_queues, value.shape[1], self.num_heads, -1)
-        out = ms_deform_attn(v, spatial_shapes, loc, wts)  # (B * queues, Q, D)
+        out = ms_deform_attn(v, spatial_shapes, loc, wts, logits=True)  # (B * queues, Q, D)
         out = out.view(b, self.num_queues, nq, d).mean(1)
         return identity + self.output_proj(out)
 
@@ -323,15 +352,12 @@ class MSDeformableAttention3D(nn.Module):
         z = reference_points.shape[2]
         if npnt % z:
             raise ValueError(f"num_points {npnt} must be a multiple of the {z} pillar anchors")
-        off = self.sampling_offsets(query).view(n, nq, nh, nl, npnt, 2)
-        wts = self.attention_weights(query).view(n, nq, nh, nl * npnt).softmax(-1)
-        wts = wts.view(n, nq, nh, nl, npnt)
-        norm = torch.tensor(
-            [[w, h] for h, w in spatial_shapes], dtype=query.dtype, device=query.device
-        )
-        off = off / norm[None, None, None, :, None, :]
+        # offsets in pixels -> normalised image coordinates: one multiply by a flat per-channel
+        # scale (a broadcast over size-1 axes of a 7-D tensor is slow in onnxruntime)
+        off = self.sampling_offsets(query) * offset_scale(spatial_shapes, nh, npnt, query)
+        wts = self.attention_weights(query).view(n, nq, nh, nl, npnt)  # logits
         off = off.view(n, nq, nh, nl, npnt // z, z, 2)
         loc = reference_points[:, :, None, None, None, :, :] + off
         loc = loc.view(n, nq, nh, nl, npnt, 2)
         v = self.value_proj(value).view(n, value.shape[1], nh, -1)
-        return ms_deform_attn(v, spatial_shapes, loc, wts)
+        return ms_deform_attn(v, spatial_shapes, loc, wts, logits=True)

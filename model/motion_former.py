@@ -32,7 +32,7 @@ from torch import Tensor, nn
 
 from model.anchors import MOTION_CLASS_GROUPS, class_to_group, default_anchors
 from model.config import UniADConfig
-from model.deformable_attention import init_deformable_projections, ms_deform_attn
+from model.deformable_attention import init_deformable_projections, ms_deform_attn, offset_scale
 from uniad.conventions import BEVGrid
 
 #: Added to the attention scores of masked keys (exp underflows to exactly 0 in float32).
@@ -313,14 +313,15 @@ class MotionDeformableAttention(nn.Module):
         h, w = self.bev_hw
         q = (query + query_pos).reshape(b, nq, d)
         v = self.value_proj(value).view(b, h * w, nh, d // nh)
-        off = self.sampling_offsets(q).view(b, nq, nh, ns, npnt, 2)
-        wts = self.attention_weights(q).view(b, nq, nh, ns, npnt).softmax(-1)
-        norm = torch.tensor([float(w), float(h)], dtype=q.dtype, device=q.device)
-        loc = goal_uv.reshape(b, nq, 1, 1, 1, 2) + off / norm  # (B, Q, nh, ns, P, 2)
+        # offsets in BEV cells -> normalised: a multiply by a flat per-channel scale
+        scale = offset_scale([(h, w)], nh * ns, npnt, q)
+        off = (self.sampling_offsets(q) * scale).view(b, nq, nh, ns, npnt, 2)
+        wts = self.attention_weights(q).view(b, nq, nh, ns, npnt)  # logits (softmax over P)
+        loc = goal_uv.reshape(b, nq, 1, 1, 1, 2) + off  # (B, Q, nh, ns, P, 2)
         # (B, Q, nh, ns, P, 2) -> (B, Q*ns, nh, 1 level, P, 2)
         loc = loc.permute(0, 1, 3, 2, 4, 5).reshape(b, nq * ns, nh, 1, npnt, 2)
         wts = wts.permute(0, 1, 3, 2, 4).reshape(b, nq * ns, nh, 1, npnt)
-        out = ms_deform_attn(v, [(h, w)], loc, wts)  # (B, Q*ns, D)
+        out = ms_deform_attn(v, [(h, w)], loc, wts, logits=True)  # (B, Q*ns, D)
         out = self.output_proj(out.view(b, nq, ns * d))
         return query + self.dropout(out.view(b, a, k, d))
 

@@ -32,6 +32,18 @@ def test_grid_sample_matches_naive(shapes):
     torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("shapes", [[(4, 6)], [(5, 7), (3, 2), (1, 1)]])
+def test_logits_are_softmaxed_over_levels_and_points(shapes):
+    value, loc, wts = _random_inputs(shapes)
+    logits = 5.0 * torch.randn(wts.shape, generator=torch.Generator().manual_seed(1)) + 30.0
+    b, q, nh, nl, p = logits.shape
+    norm = logits.reshape(b, q, nh, nl * p).softmax(-1).view_as(logits)
+    got = ms_deform_attn(value, shapes, loc, logits, logits=True)
+    torch.testing.assert_close(
+        got, ms_deform_attn_naive(value, shapes, loc, norm), atol=1e-5, rtol=1e-5
+    )
+
+
 def test_sample_at_pixel_centre_reads_that_pixel():
     h, w = 3, 4
     value = torch.arange(h * w, dtype=torch.float32).view(1, h * w, 1, 1)
