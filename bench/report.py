@@ -78,9 +78,25 @@ def markdown(report: dict[str, Any]) -> str:
             + (f"{_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p99'])}" if t else "-")
             + f" | {_fmt(su, 2)}x | {_fmt(ach)} | {_fmt(100 * ach / peak if ach else None)} |"
         )
+    o2 = (report.get("onnxruntime_overlapped") or {}).get("end_to_end_ms")
+    t2 = (report.get("torch_overlapped") or {}).get("end_to_end_ms")
+    if o2 or t2:
+        su2 = report.get("speedup_onnxruntime_over_torch_overlapped")
+        lines.append(
+            "| end_to_end, graphs overlapped | - | "
+            + (f"{_fmt(o2['p50'])} / {_fmt(o2['p90'])} / {_fmt(o2['p99'])}" if o2 else "-")
+            + " | "
+            + (f"{_fmt(t2['p50'])} / {_fmt(t2['p90'])} / {_fmt(t2['p99'])}" if t2 else "-")
+            + f" | {_fmt(su2, 2)}x | - | - |"
+        )
     lines += [
         "",
-        f"onnxruntime over torch eager (end to end p50): {_fmt(report.get('speedup_onnxruntime_over_torch'), 2)}x; "
+        "Modules: the graphs run one after another (`Runtime(overlap=False)`); the last row runs "
+        "`map` beside `track` and `planner` beside `occ` on a second thread (the runtime's "
+        "default).",
+        "",
+        f"onnxruntime over torch eager (end to end p50): {_fmt(report.get('speedup_onnxruntime_over_torch'), 2)}x "
+        f"sequential, {_fmt(report.get('speedup_onnxruntime_over_torch_overlapped'), 2)}x overlapped; "
         f"peak RSS {_fmt(report.get('peak_rss_mib'))} MiB.",
     ]
     svc = report.get("service") or {}

@@ -314,7 +314,15 @@ def run_bench(args: argparse.Namespace) -> int:
         )
 
     print(f"onnxruntime ({threads} threads), {len(frames)} frames of {scene} ...")
+    # per-module figures with the graphs one after another; end to end also with the
+    # independent graphs overlapped (the runtime's default, Runtime(overlap=True))
+    rt.overlap = False
     report["onnxruntime"] = time_runtime(rt, cal, frames, args.warmup, "onnxruntime")
+    rt.overlap = True
+    report["onnxruntime_overlapped"] = time_runtime(
+        rt, cal, frames, args.warmup, "onnxruntime, overlapped"
+    )
+    rt.close()
     report["peak_rss_mib_onnxruntime"] = round(peak_rss_mib(), 1)
 
     report["gflops"] = {}
@@ -333,9 +341,14 @@ def run_bench(args: argparse.Namespace) -> int:
         else:
             backend = TorchBackend.from_model(model, cfg, threads=threads)
             cfg_obj = cfg
-        trt = Runtime(models_dir, threads=threads, backend=backend)
+        trt = Runtime(models_dir, threads=threads, backend=backend, overlap=False)
         print(f"torch eager ({threads} threads) ...")
         report["torch"] = time_runtime(trt, cal, frames, args.warmup, "torch")
+        trt.overlap = True
+        report["torch_overlapped"] = time_runtime(
+            trt, cal, frames, args.warmup, "torch, overlapped"
+        )
+        trt.close()
         from model.config import UniADConfig
 
         report["gflops"] = graph_gflops(backend, cfg_obj or UniADConfig.from_dict(rt.config))
@@ -344,9 +357,15 @@ def run_bench(args: argparse.Namespace) -> int:
             report["torch"]["end_to_end_ms"]["p50"],
         )
         report["speedup_onnxruntime_over_torch"] = round(t / o, 3) if o > 0 else None
+        o2, t2 = (
+            report["onnxruntime_overlapped"]["end_to_end_ms"]["p50"],
+            report["torch_overlapped"]["end_to_end_ms"]["p50"],
+        )
+        report["speedup_onnxruntime_over_torch_overlapped"] = round(t2 / o2, 3) if o2 > 0 else None
     else:
-        report["torch"] = None
+        report["torch"] = report["torch_overlapped"] = None
         report["speedup_onnxruntime_over_torch"] = None
+        report["speedup_onnxruntime_over_torch_overlapped"] = None
     report["peak_rss_mib"] = round(peak_rss_mib(), 1)
 
     print("matmul peaks ...")

@@ -57,13 +57,18 @@ def image_media_type(data: bytes) -> str | None:
     return None
 
 
-def decode_image_bytes(camera: str, data: bytes, max_pixels: int) -> np.ndarray:
-    """JPEG or PNG bytes -> (H, W, 3) uint8 RGB; raises 400 ``bad_image`` naming the camera.
+def decode_image_bytes(
+    camera: str, data: bytes, max_pixels: int, min_hw: tuple[int, int] | None = None
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """JPEG or PNG bytes -> ((H, W, 3) uint8 RGB, (h, w) sent); raises 400 ``bad_image``.
 
     The decoding itself is the runtime's ``decode_image`` (cv2), so a frame decoded here and a
-    frame decoded by a direct runtime user are the same pixels.
+    frame decoded by a direct runtime user with the same ``min_hw`` are the same pixels. With
+    ``min_hw`` (the model input size; ``UNIAD_FAST_DECODE``) a large JPEG is decoded at a
+    reduced scale and the returned image is smaller than the size sent. The pixel limit is
+    checked on the header's size before decoding when the header can be read.
     """
-    from service.runtime import decode_image
+    from service.runtime import decode_image, encoded_image_size
 
     if not data:
         raise ServiceError(400, "bad_image", f"image part {camera!r} is empty; send a JPEG or PNG")
@@ -74,8 +79,16 @@ def decode_image_bytes(camera: str, data: bytes, max_pixels: int) -> np.ndarray:
             f"image part {camera!r} is neither JPEG nor PNG (first bytes {data[:8]!r}); "
             "send the camera image encoded as JPEG or PNG",
         )
+    sent = encoded_image_size(data)
+    if sent is not None and sent[0] * sent[1] > max_pixels:
+        raise ServiceError(
+            400,
+            "bad_image",
+            f"image part {camera!r} is {sent[1]}x{sent[0]}, more than the "
+            f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS)",
+        )
     try:
-        rgb = decode_image(data)
+        rgb = decode_image(data, min_hw)
     except Exception as e:
         raise ServiceError(
             400,
@@ -90,7 +103,9 @@ def decode_image_bytes(camera: str, data: bytes, max_pixels: int) -> np.ndarray:
             f"image part {camera!r} is {rgb.shape[1]}x{rgb.shape[0]}, more than the "
             f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS)",
         )
-    return rgb
+    if sent is None or sent[0] < rgb.shape[0] or sent[1] < rgb.shape[1]:
+        sent = (int(rgb.shape[0]), int(rgb.shape[1]))
+    return rgb, sent
 
 
 def check_cameras(images: dict[str, Any]) -> None:
@@ -370,9 +385,12 @@ class Engine:
                 raise unknown_stream(stream_id)
             queue_ms = (time.perf_counter() - t_enq) * 1000.0
             t0 = time.perf_counter()
-            decoded = {
-                c: decode_image_bytes(c, images[c], self.settings.max_image_pixels) for c in CAMERAS
+            min_hw = (rt.sym["Hi"], rt.sym["Wi"]) if self.settings.fast_decode else None
+            pairs = {
+                c: decode_image_bytes(c, images[c], self.settings.max_image_pixels, min_hw)
+                for c in CAMERAS
             }
+            decoded = {c: p[0] for c, p in pairs.items()}
             decode_ms = (time.perf_counter() - t0) * 1000.0
             calibration = meta.cameras.to_calibration() if meta.cameras else None
             frame = Frame(
@@ -384,6 +402,7 @@ class Engine:
                 scene=meta.scene,
                 reset=meta.reset,
                 calibration=calibration,
+                image_sizes={c: p[1] for c, p in pairs.items()},
             )
             try:
                 new_state, result = rt.step(

@@ -48,8 +48,12 @@ def preprocess_cameras(
     images: Mapping[str, np.ndarray],
     calibration: Mapping[str, CameraCalibration],
     size_hw: tuple[int, int],
+    source_hw: Mapping[str, tuple[int, int]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Six validated RGB images + calibration -> the ``bev_encoder`` camera inputs.
+
+    ``source_hw``: per camera, the (h, w) the image was sent at when it was decoded smaller
+    (``decode_image(..., min_hw)``); the intrinsics are for that size. Default: the image's own.
 
     Returns ``images`` (1, 6, 3, Hi, Wi) float32 normalised RGB in CAMERAS order and
     ``ego2img`` (1, 6, 4, 4) float32 projections for the model input size.
@@ -61,7 +65,8 @@ def preprocess_cameras(
         img = images[name]
         cal = calibration[name]
         imgs[0, i] = normalize_image(resize_image(img, size_hw))
-        k = scaled_intrinsic(cal.intrinsic, (img.shape[0], img.shape[1]), size_hw)
+        sent_hw = source_hw[name] if source_hw is not None else (img.shape[0], img.shape[1])
+        k = scaled_intrinsic(cal.intrinsic, sent_hw, size_hw)
         sensor2ego = transform(cal.translation.tolist(), cal.rotation.tolist())
         proj[0, i] = ego2img(k, sensor2ego).astype(np.float32)
     return imgs, proj

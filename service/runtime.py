@@ -28,8 +28,10 @@ One step (docs/DESIGN.md "Task graphs"; docs/RUNTIME.md for the rules):
 
 from __future__ import annotations
 
+import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -57,10 +59,12 @@ from service.validation import (
     CameraCalibration,
     FrameError,
     check_command,
+    check_image_sizes,
     check_images,
     check_pose,
     check_timestamp,
     decode_image,
+    encoded_image_size,
     parse_calibration,
 )
 from uniad.conventions import COMMANDS, RESET_MAX_GAP_S, BEVGrid, decode_boxes
@@ -80,6 +84,7 @@ __all__ = [
     "StateError",
     "StreamState",
     "decode_image",
+    "encoded_image_size",
 ]
 
 
@@ -174,7 +179,9 @@ class Frame:
     ``timestamp_us``: int microseconds; ``command``: "right" | "left" | "straight";
     ``ego_translation`` (3,) and ``ego_rotation`` (4,) wxyz: ego-to-global pose;
     ``scene``: optional scene name (a change resets the stream); ``reset``: start over;
-    ``calibration``: optional inline rig (replaces the stream's from this frame on).
+    ``calibration``: optional inline rig (replaces the stream's from this frame on);
+    ``image_sizes``: optional camera -> (h, w) the images were sent at, when they were decoded
+    smaller than that (``decode_image(data, min_hw)``); the intrinsics are for those sizes.
     """
 
     images: Mapping[str, np.ndarray]
@@ -185,6 +192,7 @@ class Frame:
     scene: str | None = None
     reset: bool = False
     calibration: Mapping[str, Any] | None = None
+    image_sizes: Mapping[str, tuple[int, int]] | None = None
 
 
 def _select_agents(out: np.ndarray, scores: np.ndarray, na: int) -> np.ndarray:
@@ -211,6 +219,10 @@ class Runtime:
     ``backend``: run the graphs elsewhere (e.g. ``export.torch_backend.TorchBackend``); the
     manifest still defines the model. ``providers``: onnxruntime execution providers.
     ``verify_files``: check every graph's sha256 on load. ``memory_arena``: see OnnxBackend.
+    ``overlap``: run the graphs that do not depend on each other at the same time on a second
+    thread (``map`` beside ``track`` + ``track_update``, ``planner`` beside ``occ``); the
+    results are the same either way, only the wall time differs (timing_ms then holds each
+    graph's own wall time, and the graphs' sum exceeds ``total``).
     Raises :class:`ManifestError` for a directory that cannot be served.
     """
 
@@ -222,7 +234,11 @@ class Runtime:
         providers: list[str] | None = None,
         verify_files: bool = True,
         memory_arena: bool = True,
+        overlap: bool = True,
     ) -> None:
+        self.overlap = bool(overlap)
+        self._side: ThreadPoolExecutor | None = None
+        self._side_lock = threading.Lock()
         self.models_dir = Path(models_dir) if models_dir is not None else bundled_models_dir()
         self.manifest = load_manifest(self.models_dir, verify_files=verify_files)
         self.config: dict[str, Any] = self.manifest["config"]
@@ -244,11 +260,12 @@ class Runtime:
             backend = OnnxBackend(self.models_dir, self.manifest, threads, providers, memory_arena)
         else:
             cfg = getattr(backend, "config", None)
-            if cfg is not None and _canon(cfg) != _canon(self.config):
+            diff = [] if cfg is None else config_differences(cfg, self.config)
+            if diff:
                 raise ManifestError(
                     f"the backend's model config ({cfg.get('name')!r}) differs from the manifest's "
-                    f"({self.config.get('name')!r}) in {self.models_dir}; build both from the same "
-                    "checkpoint"
+                    f"({self.config.get('name')!r}) in {self.models_dir} at "
+                    f"{', '.join(diff[:6])}; build both from the same checkpoint"
                 )
         self.backend: Backend = backend
 
@@ -297,6 +314,7 @@ class Runtime:
 
         # --- validation (nothing is modified before this block has passed) -------------------
         check_images(frame.images)
+        sent_hw = check_image_sizes(frame.image_sizes, frame.images)
         ts = check_timestamp(frame.timestamp_us)
         cmd = check_command(frame.command)
         pos, quat = check_pose(frame.ego_translation, frame.ego_rotation)
@@ -323,7 +341,7 @@ class Runtime:
         p2c = np.eye(4) if prev_pose is None else prev2curr(prev_pose, ego2global)
         can = can_bus_vector(prev_pose, ego2global, dt)
         size_hw = (self.sym["Hi"], self.sym["Wi"])
-        imgs, e2i = preprocess_cameras(frame.images, calib, size_hw)
+        imgs, e2i = preprocess_cameras(frame.images, calib, size_hw, sent_hw)
         if not first and new.track_mask.any():
             m = new.track_mask
             new.track_ref[m] = compensate_refs(new.track_ref[m], p2c, self.grid, self.z_range)
@@ -343,6 +361,9 @@ class Runtime:
             timing,
             trace,
         )["bev"]
+
+        # --- map (beside tracking when overlapping) ----------------------------------------------
+        map_job = self._submit("map", {"bev": bev}, timing, trace)
 
         # --- tracking ---------------------------------------------------------------------------
         tr = self._run(
@@ -402,7 +423,7 @@ class Runtime:
         sdc_box = decode_boxes(tr["sdc_box_code"][0])  # (1, 9)
 
         # --- map ------------------------------------------------------------------------------
-        mp = self._run("map", {"bev": bev}, timing, trace)
+        mp = map_job()
         map_probs = sigmoid(mp["map_cls_logits"][0])  # (M, MC)
         map_scores = map_probs.max(axis=1)
         map_labels = map_probs.argmax(axis=1)
@@ -426,6 +447,17 @@ class Runtime:
             timing,
             trace,
         )
+        plan_job = self._submit(
+            "planner",
+            {
+                "bev": bev,
+                "sdc_query": tr["sdc_query"],
+                "sdc_motion_queries": np.ascontiguousarray(mo["motion_queries"][:, na]),
+                "command": np.array([cmd], np.int64),
+            },
+            timing,
+            trace,
+        )
         oc = self._run(
             "occ",
             {
@@ -443,17 +475,7 @@ class Runtime:
         occupancy = (occ_logits > self.occ_logit_threshold).any(axis=0)  # (To, H, W) bool
         timing["occ_merge"] = _ms(t0)
 
-        pl = self._run(
-            "planner",
-            {
-                "bev": bev,
-                "sdc_query": tr["sdc_query"],
-                "sdc_motion_queries": np.ascontiguousarray(mo["motion_queries"][:, na]),
-                "command": np.array([cmd], np.int64),
-            },
-            timing,
-            trace,
-        )
+        pl = plan_job()
         t0 = time.perf_counter()
         plan_raw = pl["plan"][0].astype(np.float64)  # (Tp, 2)
         plan = self._optimize(plan_raw, occupancy)
@@ -523,6 +545,33 @@ class Runtime:
             return "time_gap"
         return None
 
+    def _submit(
+        self,
+        graph: str,
+        inputs: dict[str, np.ndarray],
+        timing: dict[str, float],
+        trace: dict[str, dict[str, dict[str, np.ndarray]]] | None,
+    ) -> Callable[[], dict[str, np.ndarray]]:
+        """Start ``graph`` on the side thread (``overlap``) -> a call that returns its outputs.
+
+        Without overlap the graph runs when the returned call is made, so the order of the
+        work is the sequential one.
+        """
+        if not self.overlap:
+            return lambda: self._run(graph, inputs, timing, trace)
+        with self._side_lock:
+            if self._side is None:
+                self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="uniad-graph")
+            fut = self._side.submit(self._run, graph, inputs, timing, trace)
+        return fut.result
+
+    def close(self) -> None:
+        """Stop the side thread (``overlap``); the runtime starts a new one if used again."""
+        with self._side_lock:
+            if self._side is not None:
+                self._side.shutdown(wait=True)
+                self._side = None
+
     def _run(
         self,
         graph: str,
@@ -566,6 +615,22 @@ class Runtime:
 
 def _ms(t0: float) -> float:
     return round((time.perf_counter() - t0) * 1000.0, 3)
+
+
+def config_differences(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two config dicts.
+
+    A key only one side has is not a difference (a field added to the config after the other
+    side was written keeps its default, which the exporter of that side used as well).
+    """
+    out: list[str] = []
+    for k in sorted(set(a) & set(b)):
+        va, vb = a[k], b[k]
+        if isinstance(va, Mapping) and isinstance(vb, Mapping):
+            out += config_differences(va, vb, f"{prefix}{k}.")
+        elif _canon(va) != _canon(vb):
+            out.append(f"{prefix}{k} ({_canon(va)!r} vs {_canon(vb)!r})")
+    return out
 
 
 def _canon(d: Any) -> Any:

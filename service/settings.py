@@ -81,6 +81,11 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(
         default=4096 * 4096, ge=1, description="largest accepted decoded image (width x height)"
     )
+    fast_decode: bool = Field(
+        default=True,
+        description="decode large JPEGs at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling) when "
+        "that still covers the model input size; false: full decode, then resize",
+    )
     request_timeout_s: float = Field(
         default=120.0, gt=0, description="longest wait for a frame's result before 503"
     )

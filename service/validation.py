@@ -162,6 +162,34 @@ def check_images(images: Mapping[str, Any]) -> None:
             raise FrameError("bad_image", f"camera {name}: image must be uint8, got {img.dtype}")
 
 
+def check_image_sizes(
+    image_sizes: Mapping[str, Any] | None, images: Mapping[str, np.ndarray]
+) -> dict[str, tuple[int, int]] | None:
+    """``Frame.image_sizes``: per camera the (h, w) sent, at least the decoded image's size."""
+    if image_sizes is None:
+        return None
+    if not isinstance(image_sizes, Mapping):
+        raise FrameError("bad_image", "image_sizes must map camera names to (height, width)")
+    check_camera_names(image_sizes.keys(), "image_sizes")
+    out: dict[str, tuple[int, int]] = {}
+    for name in CAMERAS:
+        v = image_sizes[name]
+        ok = (
+            isinstance(v, tuple | list)
+            and len(v) == 2
+            and all(isinstance(x, int | np.integer) and not isinstance(x, bool) for x in v)
+        )
+        hw = images[name].shape[:2]
+        if not ok or v[0] < hw[0] or v[1] < hw[1]:
+            raise FrameError(
+                "bad_image",
+                f"camera {name}: image_sizes must be the (height, width) the image was sent at, "
+                f"at least its decoded size {tuple(hw)}, got {v!r}",
+            )
+        out[name] = (int(v[0]), int(v[1]))
+    return out
+
+
 def check_pose(translation: Any, rotation: Any) -> tuple[np.ndarray, np.ndarray]:
     """Ego-to-global translation (3,) and quaternion (4,) wxyz, finite; raises ``bad_pose``."""
     t = _finite_array(translation, (3,), "ego_pose translation", "bad_pose")
@@ -188,16 +216,79 @@ def check_timestamp(timestamp_us: Any) -> int:
     return int(timestamp_us)
 
 
-def decode_image(data: bytes) -> np.ndarray:
+_JPEG_SOI = b"\xff\xd8\xff"
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+# start-of-frame markers (baseline, progressive, ...): not DHT (C4), JPG (C8), DAC (CC)
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_REDUCED_FLAGS = {
+    2: cv2.IMREAD_REDUCED_COLOR_2,
+    4: cv2.IMREAD_REDUCED_COLOR_4,
+    8: cv2.IMREAD_REDUCED_COLOR_8,
+}
+
+
+def encoded_image_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a JPEG or PNG header without decoding; None if not found."""
+    b = bytes(data[:65536]) if not isinstance(data, bytes) else data
+    if b.startswith(_PNG_SIG) and len(b) >= 24:
+        w, h = int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
+        return (h, w) if h > 0 and w > 0 else None
+    if not b.startswith(_JPEG_SOI):
+        return None
+    i, n = 2, len(b)
+    while i + 3 < n:
+        if b[i] != 0xFF:
+            return None
+        marker = b[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        seg = int.from_bytes(b[i + 2 : i + 4], "big")
+        if marker in _JPEG_SOF:
+            if i + 9 > n:
+                return None
+            h, w = int.from_bytes(b[i + 5 : i + 7], "big"), int.from_bytes(b[i + 7 : i + 9], "big")
+            return (h, w) if h > 0 and w > 0 else None
+        if marker == 0xDA or seg < 2:  # scan data before any frame header: not a valid JPEG
+            return None
+        i += 2 + seg
+    return None
+
+
+def jpeg_reduction(source_hw: tuple[int, int], min_hw: tuple[int, int]) -> int:
+    """Largest JPEG DCT-domain reduction (8, 4, 2 or 1) keeping at least ``min_hw`` pixels."""
+    h, w = source_hw
+    for r in (8, 4, 2):
+        if -(-h // r) >= min_hw[0] and -(-w // r) >= min_hw[1]:
+            return r
+    return 1
+
+
+def decode_image(data: bytes, min_hw: tuple[int, int] | None = None) -> np.ndarray:
     """Decode JPEG / PNG (anything OpenCV reads) bytes -> (H, W, 3) uint8 RGB.
 
     Grey images are expanded to three channels and an alpha channel is dropped. Raises
     ``FrameError("bad_image")`` for empty or undecodable bytes.
+
+    ``min_hw`` (the model input size, ``(Hi, Wi)``) allows a JPEG to be decoded at 1/2, 1/4 or
+    1/8 of its size in the DCT domain (libjpeg scaled decoding, several times faster than a
+    full decode followed by a resize) as long as the result keeps at least ``min_hw`` pixels;
+    the image is then smaller than the one sent, so pass the sent size
+    (``encoded_image_size``) as ``Frame.image_sizes`` for the intrinsics. PNGs and small
+    JPEGs decode at full size.
     """
     if not isinstance(data, bytes | bytearray | memoryview) or len(data) == 0:
         raise FrameError("bad_image", "image is empty; send a JPEG or PNG file")
+    flag = cv2.IMREAD_COLOR
+    if min_hw is not None and bytes(data[:3]) == _JPEG_SOI:
+        size = encoded_image_size(data)
+        if size is not None:
+            flag = _REDUCED_FLAGS.get(jpeg_reduction(size, min_hw), cv2.IMREAD_COLOR)
     buf = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    img = cv2.imdecode(buf, flag)
     if img is None:
         raise FrameError(
             "bad_image", f"could not decode the image ({len(data)} bytes); send a JPEG or PNG file"

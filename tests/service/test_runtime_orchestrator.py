@@ -164,7 +164,8 @@ def fake_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture()
 def runtime(fake_models_dir: Path) -> Runtime:
-    return Runtime(fake_models_dir, backend=FakeBackend(_tiny_cfg()))
+    # sequential, so that the order of the graph calls is the one tested below
+    return Runtime(fake_models_dir, backend=FakeBackend(_tiny_cfg()), overlap=False)
 
 
 def _frame(i: int, scene: str = "scene-a", ts: int | None = None, **kw) -> Frame:
@@ -366,3 +367,23 @@ def test_state_of_another_model_is_rejected(runtime: Runtime) -> None:
     with pytest.raises(FrameError) as e:
         runtime.step(s, _frame(0))
     assert e.value.code == "bad_state"
+
+
+def test_overlapping_graphs_gives_the_sequential_results(fake_models_dir: Path) -> None:
+    seq = Runtime(fake_models_dir, backend=FakeBackend(_tiny_cfg()), overlap=False)
+    par = Runtime(fake_models_dir, backend=FakeBackend(_tiny_cfg()), overlap=True)
+    s_state, p_state = seq.new_state(_calib()), par.new_state(_calib())
+    try:
+        for i in range(8):
+            par.backend.calls.clear()
+            s_state, s_res = seq.step(s_state, _frame(i), include_map=True)
+            p_state, p_res = par.step(p_state, _frame(i), include_map=True)
+            assert sorted(par.backend.calls) == sorted(GRAPHS)  # each graph once
+            assert par.backend.calls[0] == "bev_encoder"
+            assert {k: v for k, v in p_res.items() if k != "timing_ms"} == {
+                k: v for k, v in s_res.items() if k != "timing_ms"
+            }
+            assert set(p_res["timing_ms"]) == set(s_res["timing_ms"])
+        assert p_state.to_bytes() == s_state.to_bytes()
+    finally:
+        par.close()

@@ -217,3 +217,99 @@ def test_preprocess_scales_intrinsics_and_normalises() -> None:
     uv_small, _ = project(small, np.array([[10.0, 0.5, 1.0]]))
     uv_big, _ = project(e2i[0, 0].astype(np.float64), np.array([[10.0, 0.5, 1.0]]))
     np.testing.assert_allclose(uv_big, uv_small * 2.0, rtol=1e-5)
+
+
+def _jpeg(img: np.ndarray, quality: int = 92, progressive: bool = False) -> bytes:
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality]
+    if progressive:
+        params += [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), params)
+    assert ok
+    return buf.tobytes()
+
+
+def _scene_image(h: int, w: int) -> np.ndarray:
+    """A smooth image with some structure (gradients and a few blocks)."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = np.stack([xx * 255 // w, yy * 255 // h, (xx + yy) * 127 // (w + h)], -1).astype(np.uint8)
+    img[h // 3 : h // 2, w // 4 : w // 3] = (250, 30, 30)
+    img[2 * h // 3 :, w // 2 : 3 * w // 4] = (20, 200, 90)
+    return img
+
+
+def test_encoded_image_size_reads_jpeg_and_png_headers() -> None:
+    from service.validation import encoded_image_size
+
+    img = _scene_image(90, 160)
+    assert encoded_image_size(_jpeg(img)) == (90, 160)
+    assert encoded_image_size(_jpeg(img, progressive=True)) == (90, 160)
+    ok, png = cv2.imencode(".png", img)
+    assert ok and encoded_image_size(png.tobytes()) == (90, 160)
+    for bad in (b"", b"\xff\xd8\xff\xe0", b"GIF89a....", b"\xff\xd8\xff\xda\x00\x02"):
+        assert encoded_image_size(bad) is None
+
+
+def test_jpeg_reduction_keeps_at_least_the_model_size() -> None:
+    from service.validation import jpeg_reduction
+
+    assert jpeg_reduction((900, 1600), (128, 224)) == 4  # 225 x 400; 1/8 would be 113 rows
+    assert jpeg_reduction((900, 1600), (900, 1600)) == 1
+    assert jpeg_reduction((928, 1600), (928, 1600)) == 1
+    assert jpeg_reduction((900, 1600), (450, 800)) == 2
+    assert jpeg_reduction((1080, 1920), (128, 224)) == 8  # 135 x 240
+    assert jpeg_reduction((128, 224), (128, 224)) == 1
+
+
+def test_reduced_jpeg_decode_matches_full_decode_after_the_resize() -> None:
+    """Decoding at 1/4 in the DCT domain, then the model resize, ~= full decode then resize."""
+    from service.preprocess import preprocess_cameras
+
+    img = _scene_image(900, 1600)
+    data = _jpeg(img)
+    small = decode_image(data, (128, 224))
+    full = decode_image(data)
+    assert small.shape == (225, 400, 3) and full.shape == (900, 1600, 3)
+    rig = parse_calibration(default_rig((1600, 900)))
+    sent = {c: (900, 1600) for c in CAMERAS}
+    a, e2i_a = preprocess_cameras({c: small for c in CAMERAS}, rig, (128, 224), sent)
+    b, e2i_b = preprocess_cameras({c: full for c in CAMERAS}, rig, (128, 224))
+    np.testing.assert_array_equal(e2i_a, e2i_b)  # the intrinsics follow the size sent
+    # the pixels agree to JPEG precision (normalised units: 1 grey level ~ 0.017)
+    diff = np.abs(a - b)
+    assert float(np.median(diff)) < 0.05 and float(diff.mean()) < 0.1
+    # without image_sizes the smaller image would be taken as the size sent
+    _, e2i_wrong = preprocess_cameras({c: small for c in CAMERAS}, rig, (128, 224))
+    assert not np.allclose(e2i_wrong, e2i_b)
+    # PNGs are never reduced
+    ok, png = cv2.imencode(".png", img)
+    assert ok and decode_image(png.tobytes(), (128, 224)).shape == (900, 1600, 3)
+
+
+def test_runtime_checks_image_sizes() -> None:
+    from service.validation import check_image_sizes
+
+    imgs = {c: np.zeros((225, 400, 3), np.uint8) for c in CAMERAS}
+    assert check_image_sizes(None, imgs) is None
+    ok = check_image_sizes({c: (900, 1600) for c in CAMERAS}, imgs)
+    assert ok == {c: (900, 1600) for c in CAMERAS}
+    for bad in (
+        {c: (100, 1600) for c in CAMERAS},  # smaller than the decoded image
+        {c: (900,) for c in CAMERAS},
+        {c: (900.0, 1600.0) for c in CAMERAS},
+    ):
+        with pytest.raises(FrameError) as e:
+            check_image_sizes(bad, imgs)
+        assert e.value.code == "bad_image"
+    with pytest.raises(FrameError, match="CAM_BACK_RIGHT") as e:
+        check_image_sizes({c: (900, 1600) for c in CAMERAS[:5]}, imgs)
+    assert e.value.code == "missing_camera"
+
+
+def test_config_differences_names_the_keys_and_ignores_fields_one_side_lacks() -> None:
+    from service.runtime import config_differences
+
+    a = {"name": "nano", "track": {"num_det_queries": 96, "query_init": "bev_heatmap"}, "x": [1, 2]}
+    b = {"name": "nano", "track": {"num_det_queries": 64}, "x": (1, 2)}
+    assert config_differences(a, b) == ["track.num_det_queries (96 vs 64)"]
+    assert config_differences(a, a) == []
+    assert config_differences({"track": {"query_init": "learned"}}, {"track": {}}) == []
