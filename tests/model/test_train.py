@@ -55,3 +55,35 @@ def test_resume_is_exact(small_world, tmp_path):
     # and training changed the weights at all (the comparison above is not vacuous)
     init = _weights(split / "stage1.pt")
     assert any(not torch.equal(init[k], a[k]) for k in a if a[k].is_floating_point())
+
+
+def test_warm_start_loads_same_shape_tensors_and_names_the_rest(tmp_path, capsys):
+    import pytest
+
+    from model.checkpoint import save_checkpoint
+    from model.config import nano
+    from model.train import _warm_start
+    from model.uniad import build_uniad
+
+    torch.manual_seed(0)
+    old_cfg = nano()
+    old_cfg.track.num_det_queries = 64  # resized: query_embedding cannot be loaded
+    old_cfg.track.query_init = "learned"  # no heatmap branch in the old model
+    old = build_uniad(old_cfg)
+    save_checkpoint(tmp_path / "old.pt", old, old_cfg)
+    torch.manual_seed(1)
+    new = build_uniad(nano())
+    before = {k: v.clone() for k, v in new.state_dict().items()}
+    rep = _warm_start(new, tmp_path / "old.pt")
+    state = new.state_dict()
+    old_state = old.state_dict()
+    assert "track_head.query_embedding.weight" in rep["skipped"]
+    assert any(k.startswith("track_head.heatmap_branch") for k in rep["skipped"])
+    for k in rep["loaded"]:
+        assert torch.equal(state[k], old_state[k])
+    for k in rep["skipped"]:
+        assert torch.equal(state[k], before[k])
+    assert len(rep["loaded"]) > 0.9 * len(state)
+    assert "kept the initialisation" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="does not exist"):
+        _warm_start(new, tmp_path / "missing.pt")
