@@ -82,9 +82,16 @@ class SpatialCrossAttention(nn.Module):
     """
 
     def __init__(
-        self, *, embed_dims: int, num_heads: int, num_levels: int, num_points: int
+        self,
+        *,
+        embed_dims: int,
+        num_heads: int,
+        num_levels: int,
+        num_points: int,
+        max_queries: int = 0,
     ) -> None:
         super().__init__()
+        self.max_queries = int(max_queries)
         self.deformable_attention = MSDeformableAttention3D(
             embed_dims=embed_dims, num_heads=num_heads, num_levels=num_levels, num_points=num_points
         )
@@ -110,16 +117,70 @@ class SpatialCrossAttention(nn.Module):
 
         Returns:
             (B, Q, D) = query + output_proj(mean over visible cameras).
+
+        With ``max_queries`` (K < Q) only K queries per camera are computed: the ones the
+        camera sees, first (BEVFormer's ``max_len`` rebatch, with a static K for export); the
+        results are scattered back. The same as computing all Q as long as no camera sees more
+        than K queries, which is checked here in eager mode (``ValueError``) and by the runtime
+        for every calibration (``bad_calibration``).
         """
         b, nq, d = query.shape
         ncam = reference_points_cam.shape[1]
+        visible = (bev_mask.sum(-1) > 0).to(query.dtype)  # (B, 6, Q)
+        count = visible.sum(1).clamp(min=1.0)[..., None]  # (B, Q, 1)
+        k = self.max_queries
+        if 0 < k < nq:
+            return query + self.output_proj(
+                self._rebatched(query + query_pos, value, reference_points_cam, visible,
+                                spatial_shapes, k) / count
+            )  # fmt: skip
         q = (query + query_pos)[:, None].expand(b, ncam, nq, d).reshape(b * ncam, nq, d)
         ref = reference_points_cam.reshape(b * ncam, nq, *reference_points_cam.shape[3:])
         out = self.deformable_attention(q, value, ref, spatial_shapes).view(b, ncam, nq, d)
-        visible = (bev_mask.sum(-1) > 0).to(query.dtype)  # (B, 6, Q)
         slots = (out * visible[..., None]).sum(1)  # (B, Q, D)
-        count = visible.sum(1).clamp(min=1.0)[..., None]  # (B, Q, 1)
         return query + self.output_proj(slots / count)
+
+    def _rebatched(
+        self,
+        qp: Tensor,
+        value: Tensor,
+        reference_points_cam: Tensor,
+        visible: Tensor,
+        spatial_shapes: SpatialShapes,
+        k: int,
+    ) -> Tensor:
+        """Sum over the cameras of the attention of the <= K queries each camera sees.
+
+        qp (B, Q, D) query + pos; reference_points_cam (B, 6, Q, Z, 2); visible (B, 6, Q) ->
+        (B, Q, D).
+        """
+        b, nq, d = qp.shape
+        ncam, z = reference_points_cam.shape[1], reference_points_cam.shape[3]
+        if not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()):
+            most = int(visible.sum(-1).max())
+            if most > k:
+                raise ValueError(
+                    f"a camera sees {most} BEV queries, more than bev.sca_max_queries = {k}; "
+                    "raise sca_max_queries in the config (0 computes every query)"
+                )
+        # visible queries first, in index order (distinct scores: no ties for TopK)
+        order = torch.arange(nq, 0, -1, dtype=qp.dtype, device=qp.device) / (2.0 * (nq + 1))
+        idx = (visible + order).topk(k, dim=-1).indices  # (B, 6, K)
+        # row gathers (ONNX Gather on axis 0, a copy per row) rather than GatherElements
+        b_off = (torch.arange(b, device=qp.device) * nq).view(b, 1, 1)
+        q = qp.reshape(b * nq, d)[(idx + b_off).reshape(-1)].view(b * ncam, k, d)
+        cam_off = (torch.arange(b * ncam, device=qp.device) * nq).view(b, ncam, 1)
+        rc = reference_points_cam.reshape(b * ncam * nq, z, 2)
+        ref = rc[(idx + cam_off).reshape(-1)].view(b * ncam, k, z, 2)
+        out = self.deformable_attention(q, value, ref, spatial_shapes).view(b, ncam, k, d)
+        # back to the queries without a scatter: query q is row rank(q) = (visible cumsum - 1)
+        # of its camera's list when the camera sees it, else a zero row (index K)
+        rank = visible.cumsum(-1) - 1.0
+        pos = torch.where(visible > 0, rank, torch.full_like(rank, float(k))).long()  # (B, 6, Q)
+        padded = torch.cat([out, out.new_zeros(b, ncam, 1, d)], dim=2)  # (B, 6, K + 1, D)
+        p_off = (torch.arange(b * ncam, device=qp.device) * (k + 1)).view(b, ncam, 1)
+        back = padded.reshape(b * ncam * (k + 1), d)[(pos + p_off).reshape(-1)]
+        return back.view(b, ncam, nq, d).sum(1)
 
 
 class BEVFormerLayer(nn.Module):
@@ -138,6 +199,7 @@ class BEVFormerLayer(nn.Module):
         tsa_points: int,
         sca_points: int,
         ffn_dim: int,
+        sca_max_queries: int = 0,
     ) -> None:
         super().__init__()
         self.attentions = nn.ModuleList(
@@ -154,6 +216,7 @@ class BEVFormerLayer(nn.Module):
                     num_heads=num_heads,
                     num_levels=num_levels,
                     num_points=sca_points,
+                    max_queries=sca_max_queries,
                 ),
             ]
         )
@@ -214,6 +277,7 @@ class BEVEncoder(nn.Module):
         ffn_dim: int,
         can_bus_dim: int = 18,
         num_cams: int = NUM_CAMS,
+        sca_max_queries: int = 0,
     ) -> None:
         super().__init__()
         if sca_points % num_points_in_pillar:
@@ -249,6 +313,7 @@ class BEVEncoder(nn.Module):
                 tsa_points=tsa_points,
                 sca_points=sca_points,
                 ffn_dim=ffn_dim,
+                sca_max_queries=sca_max_queries,
             )
             for _ in range(num_layers)
         )
@@ -294,13 +359,17 @@ class BEVEncoder(nn.Module):
         """
         hi, wi = self.image_size_hw
         z, hw, _ = self.ref_3d.shape
+        # pixels -> [0, 1] image coordinates folded into the projection (rows u / Wi, v / Hi)
+        scale = torch.tensor(
+            [1.0 / wi, 1.0 / hi, 1.0, 1.0], dtype=ego2img.dtype, device=ego2img.device
+        )
+        e2i = ego2img * scale[:, None]
         # (Z * HW, 4) @ (B, 6, 4, 4)^T -> (B, 6, Z, HW, 4): one matmul, not Z * HW tiny ones
-        cam = (self.ref_3d.reshape(1, 1, z * hw, 4) @ ego2img.transpose(-1, -2)).view(
+        cam = (self.ref_3d.reshape(1, 1, z * hw, 4) @ e2i.transpose(-1, -2)).view(
             *ego2img.shape[:2], z, hw, 4
         )
         depth = cam[..., 2:3]
         xy = cam[..., 0:2] / depth.clamp(min=EPS)
-        xy = xy / torch.tensor([wi, hi], dtype=cam.dtype, device=cam.device)
         mask = (
             (depth[..., 0] > EPS)
             & (xy[..., 0] > 0.0)
@@ -443,4 +512,5 @@ def build_bev_encoder(cfg: UniADConfig) -> BEVEncoder:
         tsa_points=c.tsa_points,
         ffn_dim=c.ffn_dim,
         can_bus_dim=c.can_bus_dim,
+        sca_max_queries=c.sca_max_queries,
     )

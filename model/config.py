@@ -43,6 +43,10 @@ class BEVConfig:
     tsa_points: int = 4  # sampling points per head (temporal self-attention)
     ffn_dim: int = 512
     can_bus_dim: int = 18  # ego-motion / can-bus vector length (see docs/DESIGN.md)
+    # spatial cross-attention computes at most this many BEV queries per camera, the ones the
+    # camera sees (BEVFormer's max_len rebatch with a static size; 0 = all H * W). The default
+    # nuScenes rig sees at most 623 of 50 x 50 and 9885 of 200 x 200 cells per camera.
+    sca_max_queries: int = 0
 
     def grid(self) -> BEVGrid:
         r = self.range_m
@@ -220,9 +224,10 @@ def nano() -> UniADConfig:
             sca_points=4,
             tsa_points=4,
             ffn_dim=128,
+            sca_max_queries=800,
         ),
         track=TrackConfig(
-            num_det_queries=96,
+            num_det_queries=300,
             track_capacity=48,
             decoder_layers=2,
             num_heads=4,

@@ -67,9 +67,9 @@ from service.validation import (
     encoded_image_size,
     parse_calibration,
 )
-from uniad.conventions import COMMANDS, RESET_MAX_GAP_S, BEVGrid, decode_boxes
+from uniad.conventions import CAMERAS, COMMANDS, RESET_MAX_GAP_S, BEVGrid, decode_boxes
 from uniad.ego_motion import can_bus_vector, prev2curr
-from uniad.geometry import transform
+from uniad.geometry import bev_cells_seen, transform
 from uniad.graph_spec import GRAPHS, graph_specs, symbols
 from uniad.planning import optimize_plan
 
@@ -237,6 +237,7 @@ class Runtime:
         overlap: bool = True,
     ) -> None:
         self.overlap = bool(overlap)
+        self._seen_ok: set[bytes] = set()
         self._side: ThreadPoolExecutor | None = None
         self._side_lock = threading.Lock()
         self.models_dir = Path(models_dir) if models_dir is not None else bundled_models_dir()
@@ -342,6 +343,7 @@ class Runtime:
         can = can_bus_vector(prev_pose, ego2global, dt)
         size_hw = (self.sym["Hi"], self.sym["Wi"])
         imgs, e2i = preprocess_cameras(frame.images, calib, size_hw, sent_hw)
+        self._check_cells_seen(e2i[0])
         if not first and new.track_mask.any():
             m = new.track_mask
             new.track_ref[m] = compensate_refs(new.track_ref[m], p2c, self.grid, self.z_range)
@@ -544,6 +546,40 @@ class Runtime:
         if (ts - state.last_timestamp_us) / 1e6 > RESET_MAX_GAP_S:
             return "time_gap"
         return None
+
+    def _check_cells_seen(self, e2i: np.ndarray) -> None:
+        """``bad_calibration`` if a camera sees more BEV cells than the exported graph computes.
+
+        The spatial cross-attention of a model with ``bev.sca_max_queries`` = K computes K BEV
+        queries per camera (the ones it sees); a rig whose camera sees more would lose some.
+        Checked once per distinct projection (cached).
+        """
+        k = int(self.config["bev"].get("sca_max_queries", 0) or 0)
+        if k <= 0:
+            return
+        key = e2i.tobytes()
+        if key in self._seen_ok:
+            return
+        bev = self.config["bev"]
+        counts = bev_cells_seen(
+            e2i,
+            self.grid,
+            (float(bev["z_range"][0]), float(bev["z_range"][1])),
+            int(bev["num_points_in_pillar"]),
+            (self.sym["Hi"], self.sym["Wi"]),
+        )
+        over = [(CAMERAS[i], int(c)) for i, c in enumerate(counts) if c > k]
+        if over:
+            raise FrameError(
+                "bad_calibration",
+                "with this calibration "
+                + ", ".join(f"{cam} sees {c} BEV cells" for cam, c in over)
+                + f", more than the {k} per camera the model computes (bev.sca_max_queries); "
+                "check the intrinsics and extrinsics, or re-export with a larger sca_max_queries",
+            )
+        if len(self._seen_ok) > 64:
+            self._seen_ok.clear()
+        self._seen_ok.add(key)
 
     def _submit(
         self,

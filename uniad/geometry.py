@@ -10,6 +10,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from uniad.conventions import BEVGrid
+
 
 def quat_to_matrix(q: Sequence[float] | np.ndarray) -> np.ndarray:
     """Unit quaternion [w, x, y, z] -> 3x3 rotation matrix (normalises the input)."""
@@ -131,3 +133,49 @@ def box_corners(box: np.ndarray) -> np.ndarray:
 def box_footprint(box: np.ndarray) -> np.ndarray:
     """Ground footprint polygon (4, 2) of a box [x, y, z, w, l, h, yaw, ...]."""
     return box_corners(box)[:4, :2]
+
+
+def bev_cells_seen(
+    ego2img_: np.ndarray,
+    grid: BEVGrid,
+    z_range: tuple[float, float],
+    z_anchors: int,
+    image_hw: tuple[int, int],
+    margin: float = 1e-3,
+) -> np.ndarray:
+    """BEV cells each camera sees, as the BEV encoder's spatial cross-attention counts them.
+
+    A cell is seen when one of its ``z_anchors`` pillar points (BEVFormer's anchors from
+    ``z_min + 0.5`` to ``z_max - 0.5`` m) projects in front of the camera and inside the image.
+    ``margin`` (in normalised image units) widens the image a little, so a cell on the border is
+    counted even if float32 rounding in the model decides the other way: the count is an upper
+    bound of the model's. ego2img_ (N, 4, 4) for ``image_hw`` pixels -> (N,) int counts.
+    """
+    hi, wi = image_hw
+    xs = grid.x_min + (np.arange(grid.nx) + 0.5) * grid.res_x
+    ys = grid.y_min + (np.arange(grid.ny) + 0.5) * grid.res_y
+    zr = z_range[1] - z_range[0]
+    zs = np.linspace(0.5, zr - 0.5, z_anchors) + z_range[0]
+    gy, gx = np.meshgrid(ys, xs, indexing="ij")
+    pts = np.stack(
+        [
+            np.broadcast_to(gx.reshape(1, -1), (z_anchors, gx.size)),
+            np.broadcast_to(gy.reshape(1, -1), (z_anchors, gy.size)),
+            np.broadcast_to(zs[:, None], (z_anchors, gx.size)),
+            np.ones((z_anchors, gx.size)),
+        ],
+        -1,
+    )  # (Z, HW, 4)
+    cam = np.einsum("nij,zqj->nzqi", np.asarray(ego2img_, dtype=np.float64), pts)
+    depth = cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = cam[..., 0] / np.maximum(depth, 1e-5) / wi
+        v = cam[..., 1] / np.maximum(depth, 1e-5) / hi
+    inside = (
+        (depth > 1e-5 - margin)
+        & (u > -margin)
+        & (u < 1 + margin)
+        & (v > -margin)
+        & (v < 1 + margin)
+    )
+    return inside.any(axis=1).sum(axis=1).astype(np.int64)

@@ -252,3 +252,54 @@ def test_onnx_export_with_three_levels_and_two_layers(rig_ego2img):
     with torch.no_grad():
         want = graph(*args).numpy()
     np.testing.assert_allclose(got, want, atol=1e-4, rtol=0)
+
+
+def _with_sca_max(be: BEVEncoder, k: int) -> BEVEncoder:
+    for layer in be.encoder.layers:
+        layer.attentions[1].max_queries = k
+    return be
+
+
+@torch.no_grad()
+def test_rebatched_spatial_cross_attention_equals_all_queries(rig_ego2img):
+    """K queries per camera (the visible ones) give the BEV of all Q, in torch and ONNX."""
+    torch.manual_seed(5)
+    ie, be = build_image_encoder(CFG).eval(), build_bev_encoder(CFG).eval()
+    assert CFG.bev.sca_max_queries > 0  # nano rebatches
+    x = _inputs(rig_ego2img, seed=6)
+    feats = ie(x["images"])
+    rebatched = _run((ie, be), x, feats)
+    full = _run((ie, _with_sca_max(be, 0)), x, feats)
+    torch.testing.assert_close(rebatched, full, atol=2e-5, rtol=1e-5)
+    _with_sca_max(be, CFG.bev.sca_max_queries)
+    # ONNX of the rebatched encoder
+    graph = _Graph(ie, be).eval()
+    args = tuple(x.values())
+    model, data = export_checked(graph, args, list(x), ["bev"])
+    assert {"TopK", "CumSum", "Gather"} <= {n.op_type for n in model.graph.node}
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    (got,) = sess.run(None, {k: v.numpy() for k, v in x.items()})
+    np.testing.assert_allclose(got, full.numpy(), atol=1e-4, rtol=0)
+    # too small a K is an error in eager mode, not a silent drop
+    _with_sca_max(be, 100)
+    with pytest.raises(ValueError, match="sca_max_queries"):
+        _run((ie, be), x, feats)
+    _with_sca_max(be, CFG.bev.sca_max_queries)
+
+
+def test_numpy_cells_seen_bounds_the_encoders_count(encoders, rig_ego2img):
+    """The runtime's torch-free count (uniad.geometry.bev_cells_seen) >= the encoder's mask."""
+    from uniad.geometry import bev_cells_seen
+
+    _, be = encoders
+    _, mask = be.project(rig_ego2img)
+    model_count = (mask.sum(-1) > 0)[0].sum(1).numpy()
+    count = bev_cells_seen(
+        rig_ego2img[0].numpy(),
+        CFG.grid(),
+        CFG.bev.z_range,
+        CFG.bev.num_points_in_pillar,
+        tuple(CFG.image_size_hw),
+    )
+    assert (count >= model_count).all() and (count <= model_count + 5).all()
+    assert count.max() <= CFG.bev.sca_max_queries  # the default rig fits nano's graph

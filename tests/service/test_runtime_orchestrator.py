@@ -387,3 +387,49 @@ def test_overlapping_graphs_gives_the_sequential_results(fake_models_dir: Path) 
         assert p_state.to_bytes() == s_state.to_bytes()
     finally:
         par.close()
+
+
+def test_a_rig_seeing_more_cells_than_the_graph_computes_is_rejected(
+    tmp_path: Path,
+) -> None:
+    from uniad.geometry import bev_cells_seen, ego2img
+
+    cfg = _tiny_cfg()
+    hi, wi = cfg["image_size_hw"]
+    rig = default_rig((wi, hi))
+    e2i = np.stack([ego2img(np.asarray(rig[c].intrinsic), _s2e(rig[c])) for c in CAMERAS])
+    rt0 = Runtime(_models_dir(tmp_path / "a", cfg), backend=FakeBackend(cfg), overlap=False)
+    seen = bev_cells_seen(
+        e2i, rt0.grid, tuple(cfg["bev"]["z_range"]), cfg["bev"]["num_points_in_pillar"], (hi, wi)
+    )
+    cfg["bev"]["sca_max_queries"] = int(seen.max())  # the default rig just fits
+    rt = Runtime(_models_dir(tmp_path / "b", cfg), backend=FakeBackend(cfg), overlap=False)
+    state = rt.new_state(_calib())
+    state, _ = rt.step(state, _frame(0))  # fits
+    wide = {k: dict(v) for k, v in _calib().items()}
+    for v in wide.values():  # a third of the focal length: three times the field of view
+        k = np.asarray(v["intrinsic"], dtype=np.float64)
+        k[0, 0] /= 3.0
+        k[1, 1] /= 3.0
+        v["intrinsic"] = k.tolist()
+    with pytest.raises(FrameError, match="sca_max_queries") as e:
+        rt.step(state, _frame(1, calibration=wide))
+    assert e.value.code == "bad_calibration"
+    state2, _ = rt.step(state, _frame(1))  # the stream goes on with its own rig
+    assert state2.frame_index == 2
+
+
+def _s2e(cam) -> np.ndarray:
+    from uniad.geometry import transform
+
+    return transform(list(cam.translation), list(cam.rotation))
+
+
+def _models_dir(d: Path, cfg: dict) -> Path:
+    d.mkdir(parents=True)
+    files = {}
+    for g in GRAPHS:
+        (d / f"{g}.onnx").write_bytes(f"placeholder for {g}".encode())
+        files[g] = f"{g}.onnx"
+    write_manifest(d, build_manifest(d, cfg, files, exporter="test double"))
+    return d
