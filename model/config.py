@@ -187,7 +187,8 @@ def _tuple(v: Any) -> Any:
 
 def base() -> UniADConfig:
     """The paper's model (supplementary notation table); shapes match ``uniad_base_e2e.pth``."""
-    return UniADConfig(name="base")
+    # 12000 of the 40000 BEV queries per camera: the default rig's cameras see at most 9885
+    return UniADConfig(name="base", bev=BEVConfig(sca_max_queries=12000))
 
 
 def tiny() -> UniADConfig:
@@ -198,7 +199,7 @@ def tiny() -> UniADConfig:
         image_size_hw=(256, 416),
         backbone=BackboneConfig(depth=50, out_stages=(4,)),
         neck=NeckConfig(out_channels=256, num_outs=1),
-        bev=BEVConfig(bev_h=50, bev_w=50, encoder_layers=3),
+        bev=BEVConfig(bev_h=50, bev_w=50, encoder_layers=3, sca_max_queries=800),
         track=TrackConfig(num_det_queries=900, track_capacity=128),
         map=MapConfig(),
         motion=MotionConfig(),

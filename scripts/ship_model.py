@@ -5,6 +5,11 @@
 The shipped ``checkpoint.pt`` keeps the config, the weights and the training record (settings,
 progress, data info) but not the optimizer state, so the bundled model stays small; it is what
 ``uniad bench`` uses for the PyTorch eager side of its comparison.
+
+``--sca-max-queries`` (default: the value in the current ``model/config.py`` for the
+checkpoint's config name) sets the inference-only ``bev.sca_max_queries`` of the shipped
+model: it changes which BEV queries the spatial cross-attention computes, not the weights, so a
+checkpoint trained before the field existed ships with the current deployment setting.
 """
 
 from __future__ import annotations
@@ -20,14 +25,23 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True, type=Path)
     ap.add_argument("--out", default=Path("models/uniad-nano"), type=Path)
+    ap.add_argument("--sca-max-queries", dest="sca_max_queries", type=int, default=None)
     args = ap.parse_args()
 
     from export.cli import load_model
     from export.exporter import export_model
     from model.checkpoint import load_checkpoint, save_checkpoint
 
+    from model.config import CONFIGS
+
     model, cfg, info = load_model(args.checkpoint)
     ckpt = load_checkpoint(args.checkpoint)
+    k = args.sca_max_queries
+    if k is None:
+        k = CONFIGS[cfg.name]().bev.sca_max_queries if cfg.name in CONFIGS else 0
+    cfg.bev.sca_max_queries = int(k)
+    for layer in model.bev_encoder.encoder.layers:
+        layer.attentions[1].max_queries = int(k)
     export_model(
         model,
         cfg,
