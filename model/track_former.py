@@ -23,8 +23,11 @@ two-stage Deformable DETR / CenterPoint do: a ``heatmap_branch`` scores every BE
 (supervised with Gaussian centre heatmaps), the Nd highest 3 x 3 local maxima become the
 reference points (cell centres), their BEV features (``select_feat``) are added to the learned
 content queries and a positional MLP of the cell centre (``select_pos``) to the learned
-positional queries. It adds a dense, per-cell detection signal that a small model trained for
-a few thousand steps on two CPU cores needs; the graph's inputs and outputs are unchanged.
+positional queries; every candidate's class logits are the ``cls_branches`` output plus the
+heatmap logits of its cell (detections: the selected cell, slots: the cell of their reference
+point, the ego query: none), as CenterPoint scores detections by the heatmap. It adds a dense,
+per-cell detection signal that a small model trained for a few thousand steps on two CPU cores
+needs; the graph's inputs and outputs are unchanged.
 """
 
 from __future__ import annotations
@@ -241,6 +244,8 @@ class TrackFormer(nn.Module):
             nn.init.constant_(br[-1].bias, bias)
         if self.query_init == "bev_heatmap":
             nn.init.constant_(self.heatmap_branch[-1].bias, -math.log((1 - 0.1) / 0.1))
+            for br in self.cls_branches:  # the heatmap logit carries the prior
+                nn.init.zeros_(br[-1].bias)
 
     def select_queries(self, bev: Tensor) -> dict[str, Tensor]:
         """BEV query selection (``query_init="bev_heatmap"``).
@@ -348,12 +353,27 @@ class TrackFormer(nn.Module):
         ones = track_mask.new_ones(b, nd)
         key_mask = torch.cat([ones, track_mask, ones[:, :1]], dim=1)  # (B, Nq + 1)
 
+        # with BEV query selection, every candidate's class logits start from the heatmap logits
+        # of its cell (detections: the selected cell; slots: the cell of their reference point;
+        # the ego query: none), as CenterPoint scores its detections by the heatmap
+        cls_prior = None
+        if sel:
+            h, w = self.bev_hw
+            hm = sel["heatmap"]  # (B, HW, C)
+            det_prior = torch.gather(hm, 1, sel["index"][..., None].expand(-1, -1, hm.shape[-1]))
+            ix = (track_ref[..., 0] * w).floor().clamp(0, w - 1)
+            iy = (track_ref[..., 1] * h).floor().clamp(0, h - 1)
+            cell = (iy * w + ix).long()  # (B, Nt)
+            slot_prior = torch.gather(hm, 1, cell[..., None].expand(-1, -1, hm.shape[-1]))
+            cls_prior = torch.cat([det_prior, slot_prior, hm.new_zeros(b, 1, hm.shape[-1])], 1)
         ref = ref_logit.sigmoid()
         aux: list[dict[str, Tensor]] = []
         cls = box = new_ref = past = query
         for lid, layer in enumerate(self.layers):
             query = layer(query, query_pos, key_mask, bev, self.bev_hw, ref[..., :2])
             cls = self.cls_branches[lid](query)  # (B, Nq + 1, C)
+            if cls_prior is not None:
+                cls = cls + cls_prior
             tmp = self.reg_branches[lid](query)  # (B, Nq + 1, 10)
             ref_in = inverse_sigmoid(ref)
             new_ref = torch.cat(

@@ -242,6 +242,18 @@ def test_bev_heatmap_queries_start_at_the_heatmap_peaks():
     out = tf(bev, tq, tr, tm, return_aux=True)
     assert out["heatmap"].shape == (1, 400, C)
     assert out["cls_logits"].shape == (1, ND + NT, C)
+    # class logits = cls branch + the heatmap logits of the candidate's cell
+    with torch.no_grad():
+        for br in tf.cls_branches:
+            br[-1].weight.zero_()
+            br[-1].bias.zero_()
+    tm[0, 0] = 1.0
+    tr[0, 0, :2] = torch.tensor([(4 + 0.5) / 20, (3 + 0.5) / 20])  # slot 0 on cell (3, 4)
+    out = tf(bev, tq, tr, tm, return_aux=True)
+    hm = out["heatmap"][0]
+    torch.testing.assert_close(out["cls_logits"][0, :3], hm[picked[:3]])
+    torch.testing.assert_close(out["cls_logits"][0, ND], hm[3 * 20 + 4])
+    assert out["aux"][0]["cls_logits"][0, -1].abs().max() == 0  # the ego query: no prior
 
 
 def test_bev_heatmap_gets_gradient_and_rejects_too_many_queries():
