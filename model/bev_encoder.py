@@ -156,7 +156,9 @@ class SpatialCrossAttention(nn.Module):
         """
         b, nq, d = qp.shape
         ncam, z = reference_points_cam.shape[1], reference_points_cam.shape[3]
-        if not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()):
+        if visible.device.type != "meta" and not (
+            torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+        ):
             most = int(visible.sum(-1).max())
             if most > k:
                 raise ValueError(

@@ -218,6 +218,8 @@ class TrackFormer(nn.Module):
         self.query_init = query_init
         h, w = self.bev_hw
         if query_init == "bev_heatmap":
+            if h * w > 65536:
+                raise ValueError(f"bev_heatmap selection supports up to 65536 cells, got {h} x {w}")
             if num_det_queries > h * w:
                 raise ValueError(
                     f"num_det_queries ({num_det_queries}) exceeds the BEV cells ({h} x {w})"
@@ -260,11 +262,16 @@ class TrackFormer(nn.Module):
         b, hw, d = bev.shape
         h, w = self.bev_hw
         heatmap = self.heatmap_branch(bev)  # (B, HW, C)
-        score = heatmap.sigmoid().amax(-1).reshape(b, 1, h, w)
-        pooled = F.max_pool2d(score, 3, stride=1, padding=1)
-        # local maxima first; the others keep their order behind them (no ties at zero)
-        score = score - (score < pooled).to(score.dtype) * 2.0
-        index = score.reshape(b, hw).topk(self.num_det_queries, dim=1).indices  # (B, Nd)
+        # Selection on the heatmap logit quantised to 1/16 (exact integers in float32), with
+        # the cell index breaking ties: the ranking is then the same in every backend (torch
+        # and onnxruntime differ by ~1e-6, which reorders near-equal scores otherwise) unless a
+        # logit sits within that much of a bin edge. 3 x 3 local maxima first, then the rest.
+        q = torch.floor(heatmap.amax(-1).clamp(-4096.0, 4096.0) * 16.0)  # (B, HW)
+        pooled = F.max_pool2d(q.reshape(b, 1, h, w), 3, stride=1, padding=1).reshape(b, hw)
+        peak = (q >= pooled).long()
+        cells = torch.arange(hw, device=bev.device)
+        key = ((q.long() + 65536 + peak * 262144) * 65536) + (65535 - cells)  # distinct int64
+        index = key.topk(self.num_det_queries, dim=1).indices  # (B, Nd)
         ref_xy = torch.gather(
             self.cell_centres.expand(b, hw, 2), 1, index[..., None].expand(-1, -1, 2)
         )
