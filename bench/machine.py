@@ -151,3 +151,59 @@ def measure_peaks(threads: int | None = None) -> dict[str, float | None]:
 
 def _round(x: float | None) -> float | None:
     return None if x is None else round(x, 1)
+
+
+#: The nano temporal self-attention's sampling: (B*nH*queues, Dh, H, W) values, (.., P, Q, 2) grid.
+GRID_SAMPLE_SHAPE = {"value": (8, 16, 50, 50), "grid": (8, 4, 2500, 2)}
+
+
+def grid_sample_ms(threads: int | None = None, repeats: int = 10) -> dict[str, float | None]:
+    """Best-of time (ms) of one bilinear grid sample of ``GRID_SAMPLE_SHAPE``: torch
+    ``F.grid_sample`` and an onnxruntime ``GridSample`` graph; the deformable attention of
+    every graph is built on it, so it bounds what onnxruntime can gain over torch there."""
+    rng = np.random.default_rng(0)
+    value = rng.standard_normal(GRID_SAMPLE_SHAPE["value"]).astype(np.float32)
+    grid = (rng.random(GRID_SAMPLE_SHAPE["grid"]) * 2.0 - 1.0).astype(np.float32)
+    out: dict[str, float | None] = {"torch": None, "onnxruntime": None}
+    try:
+        import torch
+        import torch.nn.functional as F
+
+        if threads:
+            torch.set_num_threads(threads)
+        v, g = torch.from_numpy(value), torch.from_numpy(grid)
+        out["torch"] = 1000.0 * _time_best(
+            lambda: F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False),
+            repeats,
+        )
+    except ImportError:
+        pass
+    try:
+        import onnxruntime as ort
+        from onnx import TensorProto, helper
+    except ImportError:
+        return out
+    n, c, h, w = value.shape
+    _, p, q, _ = grid.shape
+    node = helper.make_node(
+        "GridSample", ["v", "g"], ["y"], mode="bilinear", padding_mode="zeros", align_corners=0
+    )
+    graph = helper.make_graph(
+        [node],
+        "grid_sample",
+        [
+            helper.make_tensor_value_info("v", TensorProto.FLOAT, list(value.shape)),
+            helper.make_tensor_value_info("g", TensorProto.FLOAT, list(grid.shape)),
+        ],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, c, p, q])],
+    )
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = threads
+    sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    out["onnxruntime"] = 1000.0 * _time_best(
+        lambda: sess.run(None, {"v": value, "g": grid}), repeats
+    )
+    return {k: _round(v) if v is None else round(v, 2) for k, v in out.items()}

@@ -48,6 +48,16 @@ def markdown(report: dict[str, Any]) -> str:
         "Matmul peaks measured on this machine: "
         + ", ".join(f"{k} {_fmt(v)}" for k, v in report.get("peaks", {}).items()),
         "",
+        *(
+            [
+                "One bilinear grid sample of the nano temporal self-attention (values "
+                "8 x 16 x 50 x 50, grid 8 x 4 x 2500): torch "
+                f"{_fmt(gs.get('torch'), 2)} ms, onnxruntime {_fmt(gs.get('onnxruntime'), 2)} ms.",
+                "",
+            ]
+            if (gs := report.get("grid_sample_ms"))
+            else []
+        ),
         "| module | GFLOPs | onnxruntime p50 / p90 / p99 ms | torch eager p50 / p90 / p99 ms | speed-up | ORT GFLOP/s | % of ORT fp32 peak |",
         "|---|---|---|---|---|---|---|",
     ]

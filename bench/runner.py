@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from bench.machine import cpu_info, measure_peaks, peak_rss_mib
+from bench.machine import cpu_info, grid_sample_ms, measure_peaks, peak_rss_mib
 from bench.report import chart, markdown, percentiles
 from uniad.conventions import CAMERAS, COMMANDS
 from uniad.geometry import matrix_to_quat
@@ -370,6 +370,7 @@ def run_bench(args: argparse.Namespace) -> int:
 
     print("matmul peaks ...")
     report["peaks"] = measure_peaks(threads)
+    report["grid_sample_ms"] = grid_sample_ms(threads)
 
     report["service"] = {}
     if not args.no_service:
