@@ -31,7 +31,6 @@ def main() -> int:
     from export.cli import load_model
     from export.exporter import export_model
     from model.checkpoint import load_checkpoint, save_checkpoint
-
     from model.config import CONFIGS
 
     model, cfg, info = load_model(args.checkpoint)
