@@ -78,6 +78,19 @@ def _time_best(fn, repeats: int) -> float:
     return best
 
 
+def _one_graph_session(graph: Any, threads: int | None) -> Any:
+    """An onnxruntime CPU session over a one-node ``onnx.helper`` graph (opset 17)."""
+    import onnxruntime as ort
+    from onnx import helper
+
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = threads
+    return ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+
+
 def torch_matmul_peak(
     dtype: str, n: int = 2048, threads: int | None = None, repeats: int = 5
 ) -> float | None:
@@ -101,7 +114,7 @@ def ort_matmul_peak(
     """GFLOP/s (int8: GOP/s) of an onnxruntime MatMul ("float32") or MatMulInteger ("int8")."""
     try:
         import onnx
-        import onnxruntime as ort
+        import onnxruntime  # noqa: F401 - None below when it is missing
         from onnx import TensorProto, helper
     except ImportError:
         return None
@@ -128,12 +141,7 @@ def ort_matmul_peak(
         ],
         [helper.make_tensor_value_info("y", out_t, [n, n])],
     )
-    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    m.ir_version = 8
-    so = ort.SessionOptions()
-    if threads:
-        so.intra_op_num_threads = threads
-    sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    sess = _one_graph_session(graph, threads)
     sec = _time_best(lambda: sess.run(None, {"a": a, "b": b}), repeats)
     del onnx
     return 2.0 * n**3 / sec / 1e9
@@ -179,7 +187,7 @@ def grid_sample_ms(threads: int | None = None, repeats: int = 10) -> dict[str, f
     except ImportError:
         pass
     try:
-        import onnxruntime as ort
+        import onnxruntime  # noqa: F401 - None below when it is missing
         from onnx import TensorProto, helper
     except ImportError:
         return out
@@ -197,12 +205,7 @@ def grid_sample_ms(threads: int | None = None, repeats: int = 10) -> dict[str, f
         ],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, c, p, q])],
     )
-    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    m.ir_version = 8
-    so = ort.SessionOptions()
-    if threads:
-        so.intra_op_num_threads = threads
-    sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    sess = _one_graph_session(graph, threads)
     out["onnxruntime"] = 1000.0 * _time_best(
         lambda: sess.run(None, {"v": value, "g": grid}), repeats
     )

@@ -17,9 +17,9 @@ D, ND, NT, C = 32, 16, 8, 10
 PC = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 
 
-def _track_former(decoder_layers: int) -> TrackFormer:
+def _track_former(decoder_layers: int, **overrides) -> TrackFormer:
     """A small TrackFormer (D=32, 16 detection queries, 10 classes, a 20 x 20 BEV)."""
-    return TrackFormer(
+    kwargs = dict(
         embed_dims=D,
         num_det_queries=ND,
         num_classes=C,
@@ -30,6 +30,7 @@ def _track_former(decoder_layers: int) -> TrackFormer:
         bev_hw=(20, 20),
         pc_range=PC,
     )
+    return TrackFormer(**{**kwargs, **overrides})
 
 
 @pytest.fixture(scope="module")
@@ -197,18 +198,7 @@ def test_next_slots_keeps_positions_and_fills_free_slots():
 
 def _heatmap_former() -> TrackFormer:
     torch.manual_seed(0)
-    return TrackFormer(
-        embed_dims=D,
-        num_det_queries=ND,
-        num_classes=C,
-        decoder_layers=1,
-        num_heads=4,
-        num_points=4,
-        ffn_dim=64,
-        bev_hw=(20, 20),
-        pc_range=PC,
-        query_init="bev_heatmap",
-    ).eval()
+    return _track_former(1, query_init="bev_heatmap").eval()
 
 
 def test_bev_heatmap_queries_start_at_the_heatmap_peaks():
@@ -266,28 +256,6 @@ def test_bev_heatmap_gets_gradient_and_rejects_too_many_queries():
     assert tf.select_feat[0].weight.grad.abs().sum() > 0
     assert bev.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="exceeds the BEV cells"):
-        TrackFormer(
-            embed_dims=D,
-            num_det_queries=500,
-            num_classes=C,
-            decoder_layers=1,
-            num_heads=4,
-            num_points=4,
-            ffn_dim=64,
-            bev_hw=(20, 20),
-            pc_range=PC,
-            query_init="bev_heatmap",
-        )
+        _track_former(1, num_det_queries=500, query_init="bev_heatmap")
     with pytest.raises(ValueError, match="query_init"):
-        TrackFormer(
-            embed_dims=D,
-            num_det_queries=4,
-            num_classes=C,
-            decoder_layers=1,
-            num_heads=4,
-            num_points=4,
-            ffn_dim=64,
-            bev_hw=(20, 20),
-            pc_range=PC,
-            query_init="anchors",
-        )
+        _track_former(1, num_det_queries=4, query_init="anchors")
