@@ -67,6 +67,10 @@ class TrackConfig:
     # model/track_former.py); nano uses the latter
     query_init: str = "learned"
     heatmap_weight: float = 1.0  # weight of the BEV centre-heatmap loss (bev_heatmap only)
+    # sigmoid focal loss alpha of the classification (official 0.25); 0.25 weights a positive
+    # a third of a negative, which holds an undertrained detector's scores under the runtime's
+    # absolute 0.4 birth score, so nano uses 0.5 (see docs/TRAINING.md)
+    focal_alpha: float = 0.25
 
 
 @dataclass
@@ -234,6 +238,7 @@ def nano() -> UniADConfig:
             num_heads=4,
             ffn_dim=128,
             query_init="bev_heatmap",
+            focal_alpha=0.5,
         ),
         map=MapConfig(
             num_thing_queries=24,

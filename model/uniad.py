@@ -565,7 +565,9 @@ def build_uniad(cfg: UniADConfig) -> UniAD:
         motion_head=build_motion_head(cfg),
         occ_head=build_occ_head(cfg),
         planning_head=build_planning_head(cfg),
-        criterion=TrackLoss(num_classes=t.num_classes, heatmap_weight=t.heatmap_weight),
+        criterion=TrackLoss(
+            num_classes=t.num_classes, heatmap_weight=t.heatmap_weight, alpha=t.focal_alpha
+        ),
         track_capacity=t.track_capacity,
         memory_len=t.memory_bank_len,
     )

@@ -49,3 +49,38 @@ def test_focal_loss_is_lower_for_the_right_heatmap_and_normalised_by_peaks():
     assert heatmap_focal_loss(flat, t) == pytest.approx(
         float(heatmap_focal_loss(flat, one)), rel=0.05
     )
+
+
+def _optimal_score(alpha: float, positive_rate: float) -> float:
+    """The score that minimises TrackLoss's classification term for a query that is a true
+    positive in ``positive_rate`` of the samples (found by gradient descent on one logit)."""
+    from model.losses.track_loss import TrackLoss
+
+    crit = TrackLoss(num_classes=1, alpha=alpha)
+    logit = torch.zeros(1, requires_grad=True)
+    opt = torch.optim.SGD([logit], lr=0.5)
+    labels = torch.tensor([0, -1])
+    weights = torch.tensor([positive_rate, 1.0 - positive_rate])
+    for _ in range(400):
+        opt.zero_grad()
+        crit._cls(logit.expand(2)[:, None], labels, weights, 1.0).backward()
+        opt.step()
+    return float(torch.sigmoid(logit.detach()))
+
+
+def test_focal_alpha_sets_where_an_ambiguous_query_scores_against_the_birth_score():
+    # official alpha 0.25: a query right 60 % of the time stays under the runtime's 0.4 birth
+    # score; nano's 0.5 puts it above (the reason for nano's focal_alpha, docs/TRAINING.md)
+    assert _optimal_score(0.25, 0.6) < 0.45
+    assert _optimal_score(0.5, 0.6) > 0.5
+    assert _optimal_score(0.5, 0.5) == pytest.approx(0.5, abs=0.01)
+
+
+def test_nano_criterion_uses_the_configured_focal_alpha():
+    from model.config import get_config
+    from model.uniad import build_uniad
+
+    cfg = get_config("nano")
+    assert cfg.track.focal_alpha == 0.5
+    assert build_uniad(cfg).criterion.alpha == 0.5
+    assert get_config("base").track.focal_alpha == 0.25
