@@ -279,6 +279,10 @@ def decode_image(data: bytes, min_hw: tuple[int, int] | None = None) -> np.ndarr
     the image is then smaller than the one sent, so pass the sent size
     (``encoded_image_size``) as ``Frame.image_sizes`` for the intrinsics. PNGs and small
     JPEGs decode at full size.
+
+    An EXIF orientation tag is ignored: the calibration's intrinsics describe the pixel grid
+    as the camera stored it (OpenCV would otherwise rotate the image and its size would no
+    longer match the intrinsics, or the header size used for the scaled decoding).
     """
     if not isinstance(data, bytes | bytearray | memoryview) or len(data) == 0:
         raise FrameError("bad_image", "image is empty; send a JPEG or PNG file")
@@ -288,7 +292,7 @@ def decode_image(data: bytes, min_hw: tuple[int, int] | None = None) -> np.ndarr
         if size is not None:
             flag = _REDUCED_FLAGS.get(jpeg_reduction(size, min_hw), cv2.IMREAD_COLOR)
     buf = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(buf, flag)
+    img = cv2.imdecode(buf, flag | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
         raise FrameError(
             "bad_image", f"could not decode the image ({len(data)} bytes); send a JPEG or PNG file"

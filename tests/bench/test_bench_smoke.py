@@ -35,6 +35,7 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
             "1,2",
             "--service-frames",
             "2",
+            "--int8",
         ]
     )
     assert rc == 0
@@ -54,6 +55,11 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         assert set(e2e) >= {"p50", "p90", "p99"} and e2e["n"] == 2
         assert {"bev_encoder", "track", "planner"} <= set(report[backend]["modules_ms"])
     assert report["speedup_onnxruntime_over_torch"] > 0
+    # --int8: the quantized export timed in the same run, with its distance from fp32
+    q = report["onnxruntime_int8"]
+    assert q["end_to_end_ms"]["n"] == 2 and {"bev_encoder", "occ"} <= set(q["modules_ms"])
+    assert q["calibration_frames"] >= 1 and q["versus_fp32"]["plan_max_abs_m"] >= 0
+    assert report["speedup_onnxruntime_int8_over_torch"] > 0
     assert set(report["gflops"]) >= {"bev_encoder", "track", "map", "motion", "occ", "planner"}
     runs = report["service"]["runs"]
     assert {(r["transport"], r["streams"]) for r in runs} == {
@@ -63,5 +69,6 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         ("zenoh", 2),
     }
     assert all(r["lost"] == 0 and r["frames"] == 2 * r["streams"] for r in runs)
-    assert (out / "bench.md").read_text().startswith("# uniad bench")
+    md = (out / "bench.md").read_text()
+    assert md.startswith("# uniad bench") and "### onnxruntime int8" in md
     assert (out / "latency_breakdown.png").stat().st_size > 1000

@@ -285,6 +285,36 @@ def test_reduced_jpeg_decode_matches_full_decode_after_the_resize() -> None:
     assert ok and decode_image(png.tobytes(), (128, 224)).shape == (900, 1600, 3)
 
 
+def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """The JPEG with an APP1 EXIF segment holding only an orientation tag (0x0112)."""
+    ifd = (
+        (1).to_bytes(2, "little")
+        + (0x0112).to_bytes(2, "little")  # tag: orientation
+        + (3).to_bytes(2, "little")  # type SHORT
+        + (1).to_bytes(4, "little")  # count
+        + orientation.to_bytes(2, "little")
+        + b"\x00\x00"
+        + (0).to_bytes(4, "little")  # no next IFD
+    )
+    tiff = b"II*\x00" + (8).to_bytes(4, "little") + ifd
+    body = b"Exif\x00\x00" + tiff
+    app1 = b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body
+    return jpeg[:2] + app1 + jpeg[2:]
+
+
+def test_decode_ignores_exif_orientation_so_the_size_matches_the_intrinsics() -> None:
+    from service.validation import encoded_image_size
+
+    img = _scene_image(900, 1600)
+    data = _with_exif_orientation(_jpeg(img), 6)  # "rotate 90 degrees clockwise to display"
+    # OpenCV on its own applies the tag: the image would arrive as 1600 x 900
+    plain = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert plain.shape == (1600, 900, 3)
+    assert encoded_image_size(data) == (900, 1600)
+    assert decode_image(data).shape == (900, 1600, 3)
+    assert decode_image(data, (128, 224)).shape == (225, 400, 3)  # reduced decode, same grid
+
+
 def test_runtime_checks_image_sizes() -> None:
     from service.validation import check_image_sizes
 
