@@ -37,6 +37,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch eager comparison")
+    p.add_argument(
+        "--int8",
+        action="store_true",
+        help="also quantize the export to int8 (export.quantize) and time it",
+    )
     p.add_argument("--no-service", action="store_true", help="skip the HTTP / zenoh service path")
     p.add_argument(
         "--no-full-size", action="store_true", help="service path without 1600x900 images"

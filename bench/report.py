@@ -109,6 +109,7 @@ def markdown(report: dict[str, Any]) -> str:
         f"sequential, {_fmt(report.get('speedup_onnxruntime_over_torch_overlapped'), 2)}x overlapped; "
         f"peak RSS {_fmt(report.get('peak_rss_mib'))} MiB.",
     ]
+    lines += _int8_lines(report)
     svc = report.get("service") or {}
     if svc.get("runs"):
         lines += [
@@ -126,6 +127,55 @@ def markdown(report: dict[str, Any]) -> str:
                 f"{_fmt(r.get('decode_ms_p50'))} | {_fmt(r.get('overhead_ms_p50'))} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _int8_lines(report: dict[str, Any]) -> list[str]:
+    """The int8 section (``uniad bench --int8``): per module against fp32 and torch eager."""
+    q = report.get("onnxruntime_int8")
+    if not q:
+        return []
+    ort, tor = report.get("onnxruntime") or {}, report.get("torch") or {}
+    lines = [
+        "",
+        "### onnxruntime int8 (`uniad bench --int8`)",
+        "",
+        f"Quantized in this run by `export.quantize` ({q.get('schemes')}), calibrated on "
+        f"{q.get('calibration_frames')} frames of the benchmark scene.",
+        "",
+        "| module | int8 p50 / p90 / p99 ms | over ORT fp32 | over torch eager |",
+        "|---|---|---|---|",
+    ]
+    names = list((q.get("modules_ms") or {}).keys())
+    for name in [*names, "end_to_end"]:
+
+        def get(rep: dict[str, Any], name: str = name) -> dict[str, Any] | None:
+            if name == "end_to_end":
+                return rep.get("end_to_end_ms")
+            return (rep.get("modules_ms") or {}).get(name)
+
+        i, o, t = get(q), get(ort), get(tor)
+        ip = (i or {}).get("p50") or 0.0
+        op_, tp = (o or {}).get("p50") or 0.0, (t or {}).get("p50") or 0.0
+        lines.append(
+            f"| {name} | "
+            + (f"{_fmt(i['p50'])} / {_fmt(i['p90'])} / {_fmt(i['p99'])}" if i else "-")
+            + f" | {_fmt(op_ / ip if ip and op_ else None, 2)}x"
+            + f" | {_fmt(tp / ip if ip and tp else None, 2)}x |"
+        )
+    o2 = (report.get("onnxruntime_int8_overlapped") or {}).get("end_to_end_ms")
+    if o2:
+        lines.append(
+            f"| end_to_end, graphs overlapped | {_fmt(o2['p50'])} / {_fmt(o2['p90'])} / "
+            f"{_fmt(o2['p99'])} | - | - |"
+        )
+    d = q.get("versus_fp32") or {}
+    lines += [
+        "",
+        f"int8 against fp32 on the timed frames: plan max |difference| {_fmt(d.get('plan_max_abs_m'), 3)} m, "
+        f"tracks {d.get('tracks_int8')} (fp32 {d.get('tracks_fp32')}), median distance from an "
+        f"fp32 track to the nearest int8 track {_fmt(d.get('track_nearest_median_m'), 3)} m.",
+    ]
+    return lines
 
 
 def chart(report: dict[str, Any], path: Path) -> None:

@@ -36,7 +36,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _scene(
+def open_scene(
     data: str | None, scene: str | None, n: int, size_wh: tuple[int, int], seed: int, tmp: Path
 ):
     """(dataroot, scene name) with at least ``n`` keyframes; generates one if none is given."""
@@ -95,9 +95,15 @@ def runtime_frames(ds: Any, scene: str, n: int) -> tuple[dict[str, Any], list[An
 
 
 def time_runtime(
-    rt: Any, cal: dict[str, Any], frames: list[Any], warmup: int, desc: str
+    rt: Any,
+    cal: dict[str, Any],
+    frames: list[Any],
+    warmup: int,
+    desc: str,
+    results: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """Step a stream through ``frames``; percentiles of every timing stage after ``warmup``."""
+    """Step a stream through ``frames``; percentiles of every timing stage after ``warmup``
+    (``results``, when given, receives each timed frame's result)."""
     state = rt.new_state(cal)
     stages: dict[str, list[float]] = {}
     e2e: list[float] = []
@@ -109,6 +115,8 @@ def time_runtime(
         if i < warmup:
             continue
         e2e.append(wall)
+        if results is not None:
+            results.append(res)
         tracks.append(len(res.get("tracks") or []))
         for k, v in (res.get("timing_ms") or {}).items():
             if k != "total":
@@ -276,6 +284,68 @@ def service_bench(
 
 
 # --- the command -----------------------------------------------------------------------------
+def compare_results(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, Any]:
+    """How far results ``b`` are from ``a`` (same frames): the plan, and for each track of
+    ``a`` the distance to the nearest track of ``b`` in the same frame (ids may differ)."""
+    plan = 0.0
+    na = nb = 0
+    nearest: list[float] = []
+    for ra, rb in zip(a, b, strict=True):
+        pa = np.asarray(ra["plan"]["trajectory"], dtype=float)
+        pb = np.asarray(rb["plan"]["trajectory"], dtype=float)
+        plan = max(plan, float(np.abs(pa - pb).max()))
+        ca = np.asarray([t["center"][:2] for t in ra.get("tracks") or []], dtype=float)
+        cb = np.asarray([t["center"][:2] for t in rb.get("tracks") or []], dtype=float)
+        na, nb = na + len(ca), nb + len(cb)
+        if len(ca) and len(cb):
+            d = np.linalg.norm(ca[:, None, :] - cb[None, :, :], axis=-1).min(1)
+            nearest.extend(float(x) for x in d)
+    return {
+        "plan_max_abs_m": round(plan, 4),
+        "tracks_fp32": na,
+        "tracks_int8": nb,
+        "track_nearest_median_m": round(float(np.median(nearest)), 4) if nearest else None,
+    }
+
+
+def int8_bench(
+    models_dir: Path,
+    tmp: Path,
+    cal: dict[str, Any],
+    frames: list[Any],
+    warmup: int,
+    threads: int,
+    fp32_results: list[dict[str, Any]],
+    calibration_frames: int = 4,
+) -> dict[str, Any]:
+    """Quantize the export (``export.quantize``, calibrated on the scene's first frames) and
+    time it like the fp32 one; keys ``onnxruntime_int8`` (+ ``_overlapped``)."""
+    from export.quantize import SCHEMES, quantize_export
+    from service.runtime import Runtime
+
+    qdir = tmp / "int8"
+    calib = frames[: max(1, min(calibration_frames, len(frames)))]
+    print(f"quantizing to int8 (calibration: {len(calib)} frames) ...")
+    quantize_export(models_dir, qdir, cal, calib, threads=threads, describe_frames="bench scene")
+    qrt = Runtime(qdir, threads=threads, overlap=False)
+    res: list[dict[str, Any]] = []
+    out: dict[str, Any] = {}
+    out["onnxruntime_int8"] = time_runtime(qrt, cal, frames, warmup, "onnxruntime int8", res)
+    qrt.overlap = True
+    out["onnxruntime_int8_overlapped"] = time_runtime(
+        qrt, cal, frames, warmup, "onnxruntime int8, overlapped"
+    )
+    qrt.close()
+    out["onnxruntime_int8"].update(
+        {
+            "schemes": dict(SCHEMES),
+            "calibration_frames": len(calib),
+            "versus_fp32": compare_results(fp32_results, res),
+        }
+    )
+    return out
+
+
 def run_bench(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -305,7 +375,7 @@ def run_bench(args: argparse.Namespace) -> int:
     report["config"] = rt.config["name"]
     hi, wi = rt.config["image_size_hw"]
     n = args.warmup + args.frames
-    ds, scene = _scene(args.data, args.scene, n, (int(wi), int(hi)), args.seed, tmp)
+    ds, scene = open_scene(args.data, args.scene, n, (int(wi), int(hi)), args.seed, tmp)
     report.update({"scene": scene, "frames": args.frames, "warmup": args.warmup})
     cal, frames = runtime_frames(ds, scene, n)
     if len(frames) <= args.warmup:
@@ -317,13 +387,16 @@ def run_bench(args: argparse.Namespace) -> int:
     # per-module figures with the graphs one after another; end to end also with the
     # independent graphs overlapped (the runtime's default, Runtime(overlap=True))
     rt.overlap = False
-    report["onnxruntime"] = time_runtime(rt, cal, frames, args.warmup, "onnxruntime")
+    fp32_results: list[dict[str, Any]] = []
+    report["onnxruntime"] = time_runtime(rt, cal, frames, args.warmup, "onnxruntime", fp32_results)
     rt.overlap = True
     report["onnxruntime_overlapped"] = time_runtime(
         rt, cal, frames, args.warmup, "onnxruntime, overlapped"
     )
     rt.close()
     report["peak_rss_mib_onnxruntime"] = round(peak_rss_mib(), 1)
+    if getattr(args, "int8", False):
+        report.update(int8_bench(models_dir, tmp, cal, frames, args.warmup, threads, fp32_results))
 
     report["gflops"] = {}
     if not args.no_torch:
@@ -362,6 +435,9 @@ def run_bench(args: argparse.Namespace) -> int:
             report["torch_overlapped"]["end_to_end_ms"]["p50"],
         )
         report["speedup_onnxruntime_over_torch_overlapped"] = round(t2 / o2, 3) if o2 > 0 else None
+        if report.get("onnxruntime_int8"):
+            q = report["onnxruntime_int8"]["end_to_end_ms"]["p50"]
+            report["speedup_onnxruntime_int8_over_torch"] = round(t / q, 3) if q > 0 else None
     else:
         report["torch"] = report["torch_overlapped"] = None
         report["speedup_onnxruntime_over_torch"] = None
@@ -377,7 +453,9 @@ def run_bench(args: argparse.Namespace) -> int:
         streams = [int(x) for x in str(args.streams).split(",") if x.strip()]
         sizes = {f"{wi}x{hi}": (ds, scene)}
         if not args.no_full_size:
-            sizes["1600x900"] = _scene(None, None, args.service_frames, (1600, 900), args.seed, tmp)
+            sizes["1600x900"] = open_scene(
+                None, None, args.service_frames, (1600, 900), args.seed, tmp
+            )
         print(f"service path: streams {streams}, {args.service_frames} frames per stream ...")
         report["service"] = service_bench(models_dir, sizes, streams, args.service_frames, threads)
 

@@ -43,6 +43,27 @@ def register(subparsers: Any) -> None:
     )
     p.set_defaults(func=run_export)
 
+    q = subparsers.add_parser(
+        "quantize",
+        help="write the int8 variant of an export (int8 Conv and MatMul, standard ONNX ops)",
+        description="Quantize an export directory to int8 (export.quantize): Conv static QDQ "
+        "calibrated on real frames through the runtime, MatMul dynamic. Pays off for the large "
+        "configs (tiny, base); see docs/BENCHMARKS.md.",
+    )
+    q.add_argument("--models", type=Path, help="source export (default: the bundled model)")
+    q.add_argument("--out", type=Path, required=True, help="output directory")
+    q.add_argument(
+        "--data", help="nuScenes-format dataroot of the calibration frames (default: generate one)"
+    )
+    q.add_argument("--scene", help="scene of --data (default: the first)")
+    q.add_argument("--frames", type=int, default=8, help="calibration frames (default 8)")
+    q.add_argument(
+        "--ops", default="Conv,MatMul", help="operator types to quantize (default Conv,MatMul)"
+    )
+    q.add_argument("--seed", type=int, default=1, help="seed of a generated calibration scene")
+    q.add_argument("--threads", type=int, default=None, help="onnxruntime threads")
+    q.set_defaults(func=run_quantize)
+
 
 def load_model(
     checkpoint: Path | None = None, config_name: str | None = None, seed: int = 0
@@ -131,4 +152,51 @@ def run_export(args: argparse.Namespace) -> int:
         )
         (Path(args.out) / "parity.json").write_text(json.dumps(report, indent=2))
         print(json.dumps(report["summary"], indent=2))
+    return 0
+
+
+def run_quantize(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from bench.runner import open_scene, runtime_frames
+    from export.quantize import quantize_export
+    from service.manifest import ManifestError, bundled_models_dir, load_manifest
+
+    src = args.models or bundled_models_dir()
+    try:
+        cfg = load_manifest(src)["config"]
+    except (ManifestError, FileNotFoundError) as e:
+        print(f"uniad quantize: {e}", file=sys.stderr)
+        return 2
+    if args.frames < 1:
+        print("uniad quantize: --frames must be >= 1", file=sys.stderr)
+        return 2
+    hi, wi = cfg["image_size_hw"]
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="uniad-quantize-") as tmp:
+        ds, scene = open_scene(
+            args.data, args.scene, args.frames, (int(wi), int(hi)), args.seed, Path(tmp)
+        )
+        cal, frames = runtime_frames(ds, scene, args.frames)
+        where = f"{args.data or 'generated'} {scene}" + ("" if args.data else f" seed {args.seed}")
+        try:
+            m = quantize_export(
+                src,
+                args.out,
+                cal,
+                frames,
+                ops=[o.strip() for o in args.ops.split(",") if o.strip()],
+                threads=args.threads,
+                describe_frames=where,
+                log=print,
+            )
+        except ValueError as e:
+            print(f"uniad quantize: {e}", file=sys.stderr)
+            return 2
+    total = sum(g["size_bytes"] for g in m["graphs"].values())
+    print(
+        f"int8 {m['model']['name']} {m['model']['version']}: {total / 1e6:.1f} MB, "
+        f"calibrated on {len(frames)} frames of {where}, {time.perf_counter() - t0:.1f} s "
+        f"-> {args.out}"
+    )
     return 0

@@ -34,6 +34,13 @@ def package_version() -> str:
         return "0.0.0"
 
 
+def content_version(graphs: dict[str, Any]) -> str:
+    """Model version: the package version + the first 8 hex digits of a sha256 over the
+    graphs' sha256s (``graphs``: the manifest's ``graphs`` block)."""
+    content = hashlib.sha256("".join(graphs[n]["sha256"] for n in GRAPHS).encode()).hexdigest()
+    return f"{package_version()}+{content[:8]}"
+
+
 def build_manifest(
     out_dir: str | Path,
     config: dict[str, Any],
@@ -61,7 +68,6 @@ def build_manifest(
             "inputs": io_entries(specs[name]["inputs"]),
             "outputs": io_entries(specs[name]["outputs"]),
         }
-    content = hashlib.sha256("".join(graphs[n]["sha256"] for n in GRAPHS).encode()).hexdigest()
     bev = config["bev"]
     r = float(bev["range_m"])
     grid = BEVGrid(-r, r, -r, r, int(bev["bev_w"]), int(bev["bev_h"]))
@@ -70,7 +76,7 @@ def build_manifest(
         "format_version": MANIFEST_VERSION,
         "model": {
             "name": f"uniad-{config['name']}",
-            "version": f"{package_version()}+{content[:8]}",
+            "version": content_version(graphs),
         },
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "config_name": config["name"],
