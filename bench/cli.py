@@ -38,6 +38,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch eager comparison")
     p.add_argument(
+        "--no-overlap",
+        action="store_true",
+        help="time the graphs one after another only (halves the time of a large config)",
+    )
+    p.add_argument(
         "--int8",
         action="store_true",
         help="also quantize the export to int8 (export.quantize) and time it",

@@ -316,6 +316,7 @@ def int8_bench(
     warmup: int,
     threads: int,
     fp32_results: list[dict[str, Any]],
+    overlap: bool = True,
     calibration_frames: int = 4,
 ) -> dict[str, Any]:
     """Quantize the export (``export.quantize``, calibrated on the scene's first frames) and
@@ -332,8 +333,8 @@ def int8_bench(
     out: dict[str, Any] = {}
     out["onnxruntime_int8"] = time_runtime(qrt, cal, frames, warmup, "onnxruntime int8", res)
     qrt.overlap = True
-    out["onnxruntime_int8_overlapped"] = time_runtime(
-        qrt, cal, frames, warmup, "onnxruntime int8, overlapped"
+    out["onnxruntime_int8_overlapped"] = (
+        time_runtime(qrt, cal, frames, warmup, "onnxruntime int8, overlapped") if overlap else None
     )
     qrt.close()
     out["onnxruntime_int8"].update(
@@ -389,14 +390,17 @@ def run_bench(args: argparse.Namespace) -> int:
     rt.overlap = False
     fp32_results: list[dict[str, Any]] = []
     report["onnxruntime"] = time_runtime(rt, cal, frames, args.warmup, "onnxruntime", fp32_results)
+    overlap = not getattr(args, "no_overlap", False)
     rt.overlap = True
-    report["onnxruntime_overlapped"] = time_runtime(
-        rt, cal, frames, args.warmup, "onnxruntime, overlapped"
+    report["onnxruntime_overlapped"] = (
+        time_runtime(rt, cal, frames, args.warmup, "onnxruntime, overlapped") if overlap else None
     )
     rt.close()
     report["peak_rss_mib_onnxruntime"] = round(peak_rss_mib(), 1)
     if getattr(args, "int8", False):
-        report.update(int8_bench(models_dir, tmp, cal, frames, args.warmup, threads, fp32_results))
+        report.update(
+            int8_bench(models_dir, tmp, cal, frames, args.warmup, threads, fp32_results, overlap)
+        )
 
     report["gflops"] = {}
     if not args.no_torch:
@@ -418,8 +422,8 @@ def run_bench(args: argparse.Namespace) -> int:
         print(f"torch eager ({threads} threads) ...")
         report["torch"] = time_runtime(trt, cal, frames, args.warmup, "torch")
         trt.overlap = True
-        report["torch_overlapped"] = time_runtime(
-            trt, cal, frames, args.warmup, "torch, overlapped"
+        report["torch_overlapped"] = (
+            time_runtime(trt, cal, frames, args.warmup, "torch, overlapped") if overlap else None
         )
         trt.close()
         from model.config import UniADConfig
@@ -430,11 +434,15 @@ def run_bench(args: argparse.Namespace) -> int:
             report["torch"]["end_to_end_ms"]["p50"],
         )
         report["speedup_onnxruntime_over_torch"] = round(t / o, 3) if o > 0 else None
-        o2, t2 = (
-            report["onnxruntime_overlapped"]["end_to_end_ms"]["p50"],
-            report["torch_overlapped"]["end_to_end_ms"]["p50"],
-        )
-        report["speedup_onnxruntime_over_torch_overlapped"] = round(t2 / o2, 3) if o2 > 0 else None
+        if overlap:
+            o2, t2 = (
+                report["onnxruntime_overlapped"]["end_to_end_ms"]["p50"],
+                report["torch_overlapped"]["end_to_end_ms"]["p50"],
+            )
+            su2 = round(t2 / o2, 3) if o2 > 0 else None
+        else:
+            su2 = None
+        report["speedup_onnxruntime_over_torch_overlapped"] = su2
         if report.get("onnxruntime_int8"):
             q = report["onnxruntime_int8"]["end_to_end_ms"]["p50"]
             report["speedup_onnxruntime_int8_over_torch"] = round(t / q, 3) if q > 0 else None
