@@ -256,6 +256,10 @@ class Runtime:
         self.map_query_score = float(rt.get("map_query_score", MAP_QUERY_SCORE))
         thr = float(rt.get("occ_threshold", self.config["occ"]["mask_threshold"]))
         self.occ_logit_threshold = float(np.log(thr / (1.0 - thr)))
+        # map mask probabilities above which a cell belongs to a thing / the stuff class
+        # (manifest "runtime"; scripts/calibrate_map.py picks them on training-seed scenes)
+        self.map_mask_logit = _logit(float(rt.get("map_mask_threshold", 0.5)))
+        self.map_stuff_logit = _logit(float(rt.get("map_stuff_threshold", 0.5)))
         self.optimizer_cfg: dict[str, Any] = dict(self.config.get("optimizer", {}))
         if backend is None:
             backend = OnnxBackend(self.models_dir, self.manifest, threads, providers, memory_arena)
@@ -642,11 +646,17 @@ class Runtime:
         labels: np.ndarray,
         scores: np.ndarray,
     ) -> dict[str, Any]:
-        things = mp["map_thing_masks"][0][keep] > 0.0  # sigmoid > 0.5
-        stuff = mp["map_stuff_masks"][0] > 0.0
+        things = mp["map_thing_masks"][0][keep] > self.map_mask_logit
+        stuff = mp["map_stuff_masks"][0] > self.map_stuff_logit
         return map_json(
             things, labels[keep], scores[keep], mp["map_boxes"][0][keep], stuff, self.grid
         )
+
+
+def _logit(p: float) -> float:
+    if not 0.0 < p < 1.0:
+        raise ManifestError(f"a mask threshold must be a probability in (0, 1), got {p}")
+    return float(np.log(p / (1.0 - p)))
 
 
 def _ms(t0: float) -> float:

@@ -7,6 +7,7 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from service.manifest import MODELS_ENV, ManifestError, bundled_models_dir, sha256_file
@@ -88,3 +89,26 @@ def test_models_env_overrides_the_bundled_dir(nano_export, monkeypatch, tmp_path
         Runtime()
     monkeypatch.delenv(MODELS_ENV)
     assert bundled_models_dir() == Path(__file__).resolve().parents[2] / "models" / "uniad-nano"
+
+
+def test_map_mask_thresholds_come_from_the_manifest(model_copy: Path, small_world) -> None:
+    from metrics.map_iou import decode_map
+    from tests.fixtures.models import scene_frames
+
+    frames, calib = scene_frames(small_world, 1)
+
+    def cells(thing: float, stuff: float) -> np.ndarray:
+        _edit_manifest(
+            model_copy,
+            lambda m: m["runtime"].update(map_mask_threshold=thing, map_stuff_threshold=stuff),
+        )
+        rt = Runtime(model_copy, threads=1)
+        _, res = rt.step(rt.new_state(calib), frames[0], include_map=True)
+        return decode_map(res["map"])[0]
+
+    default, strict = cells(0.5, 0.5), cells(0.99, 0.99)
+    loose = cells(0.01, 0.01)
+    assert not (strict & ~default).any() and not (default & ~loose).any()  # nested masks
+    assert strict.sum() < loose.sum()
+    with pytest.raises(ManifestError, match="probability in"):
+        cells(1.5, 0.5)

@@ -1,0 +1,170 @@
+"""Pick the map's runtime thresholds on training-seed scenes and write them into a manifest.
+
+The runtime turns MapFormer's outputs into the result's map masks with three numbers from the
+manifest's ``runtime`` block: ``map_query_score`` (a thing query is kept when its best class
+probability reaches it), ``map_mask_threshold`` (a kept thing's mask probability above which a
+cell is that class) and ``map_stuff_threshold`` (the same for the drivable-area stuff mask).
+The exporter writes 0.3 / 0.5 / 0.5. This script replays scenes through the runtime once,
+keeps MapFormer's raw outputs (the ``trace``) and the GT map masks, and scores every pair
+(query score, mask threshold) by the pooled IoU of ``metrics.map_iou``, as ``uniad eval``
+computes it; the pair with the best mean thing-class IoU and the best stuff threshold win.
+
+Calibrate on scenes of the training seed (e.g. the ``val`` split of ``data/train2``), never on
+the held-out scenes the metrics are reported on.
+
+    python scripts/calibrate_map.py --models models/uniad-nano --data data/train2 --split val --write
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from metrics.evaluate import _calibration, _frame  # noqa: E402
+from service.manifest import MANIFEST_NAME  # noqa: E402
+from service.runtime import Frame, Runtime  # noqa: E402
+from uniad.conventions import MAP_CLASSES, MAP_THING_CLASSES  # noqa: E402
+from uniad.dataset import NuScenesDataset  # noqa: E402
+
+SCORES = [round(x, 2) for x in np.arange(0.10, 0.61, 0.05)]
+MASKS = [round(x, 2) for x in np.arange(0.20, 0.71, 0.05)]
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def collect(
+    models: Path, data: Path, split: str, max_scenes: int | None, threads: int | None
+) -> list[dict[str, np.ndarray]]:
+    """Per keyframe: thing class probabilities (M, C), thing / stuff mask probabilities, GT."""
+    rt = Runtime(models, threads=threads, overlap=False)
+    ds = NuScenesDataset(data, split=split)
+    scenes = ds.scene_names()[:max_scenes] if max_scenes else ds.scene_names()
+    if not scenes:
+        raise SystemExit(f"split {split!r} of {data} has no scenes")
+    out = []
+    total = sum(len(ds.scene_samples(s)) for s in scenes)
+    with tqdm(total=total, desc="replay", unit="frame") as bar:
+        for scene in scenes:
+            state = None
+            for tok in ds.scene_samples(scene):
+                sample = ds.load(tok, grid=rt.grid)
+                if state is None:
+                    state = rt.new_state(_calibration(sample))
+                trace: dict[str, Any] = {}
+                state, _ = rt.step(state, _frame(sample, Frame), trace=trace)
+                mp = trace["map"]["outputs"]
+                things = mp["map_thing_masks"][0]
+                gt = sample.map_masks
+                if gt.shape[-2:] != things.shape[-2:]:
+                    raise SystemExit(
+                        f"GT map {gt.shape} and prediction {things.shape} differ in grid"
+                    )
+                out.append(
+                    {
+                        "cls": sigmoid(mp["map_cls_logits"][0]),
+                        "things": sigmoid(things),
+                        "stuff": sigmoid(mp["map_stuff_masks"][0]),
+                        "gt": gt.astype(bool),
+                    }
+                )
+                bar.update(1)
+    return out
+
+
+def sweep(frames: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+    """IoU per class for every (query score, mask threshold) and every stuff threshold."""
+    nt = len(MAP_THING_CLASSES)
+    table: dict[tuple[float, float], list[float]] = {}
+    for s in SCORES:
+        for m in MASKS:
+            inter, union = np.zeros(nt), np.zeros(nt)
+            for f in frames:
+                score, label = f["cls"].max(1), f["cls"].argmax(1)
+                keep = score >= s
+                for c in range(nt):
+                    sel = f["things"][keep & (label == c)]
+                    pred = (sel > m).any(0) if len(sel) else np.zeros(f["gt"].shape[1:], bool)
+                    g = f["gt"][c]
+                    inter[c] += (pred & g).sum()
+                    union[c] += (pred | g).sum()
+            table[(s, m)] = [
+                float(i / u) if u else float("nan") for i, u in zip(inter, union, strict=True)
+            ]
+    stuff: dict[float, float] = {}
+    for m in MASKS:
+        i = u = 0.0
+        for f in frames:
+            pred, g = f["stuff"][0] > m, f["gt"][nt]
+            i += (pred & g).sum()
+            u += (pred | g).sum()
+        stuff[m] = float(i / u) if u else float("nan")
+    best = max(table, key=lambda k: float(np.nanmean(table[k])))
+    best_stuff = max(stuff, key=lambda k: stuff[k])
+    return {"table": table, "stuff": stuff, "best": best, "best_stuff": best_stuff}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", type=Path, default=ROOT / "models" / "uniad-nano")
+    p.add_argument("--data", type=Path, required=True, help="dataroot of training-seed scenes")
+    p.add_argument("--split", default="val")
+    p.add_argument("--max-scenes", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--write", action="store_true", help="write the thresholds into the manifest")
+    args = p.parse_args()
+
+    frames = collect(args.models, args.data, args.split, args.max_scenes, args.threads)
+    res = sweep(frames)
+    names = list(MAP_THING_CLASSES)
+    mpath = args.models / MANIFEST_NAME
+    manifest = json.loads(mpath.read_text())
+    rt = manifest.setdefault("runtime", {})
+    cur = (float(rt.get("map_query_score", 0.3)), float(rt.get("map_mask_threshold", 0.5)))
+    cur = min(res["table"], key=lambda k: abs(k[0] - cur[0]) + abs(k[1] - cur[1]))
+    cur_stuff = min(res["stuff"], key=lambda k: abs(k - float(rt.get("map_stuff_threshold", 0.5))))
+    s, m = res["best"]
+    print(f"{len(frames)} keyframes of {args.data} split {args.split}")
+    print("query score, mask threshold -> IoU " + " / ".join(names))
+    for k in (cur, res["best"]):
+        tag = "current" if k == cur else "best"
+        iou = " / ".join(f"{v:.3f}" for v in res["table"][k])
+        print(f"  {tag:8s} {k[0]:.2f}, {k[1]:.2f} -> {iou}")
+    print(
+        f"stuff ({MAP_CLASSES[-1]}) threshold: current {cur_stuff:.2f} -> "
+        f"{res['stuff'][cur_stuff]:.3f}, best {res['best_stuff']:.2f} -> "
+        f"{res['stuff'][res['best_stuff']]:.3f}"
+    )
+    if args.write:
+        rt.update(
+            {
+                "map_query_score": s,
+                "map_mask_threshold": m,
+                "map_stuff_threshold": res["best_stuff"],
+                "map_calibration": {
+                    "data": str(args.data),
+                    "split": args.split,
+                    "keyframes": len(frames),
+                    "iou_things": dict(zip(names, res["table"][res["best"]], strict=True)),
+                    "iou_stuff": res["stuff"][res["best_stuff"]],
+                    "script": "scripts/calibrate_map.py",
+                },
+            }
+        )
+        mpath.write_text(json.dumps(manifest, indent=2) + "\n")
+        print(f"wrote the thresholds into {mpath}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
