@@ -11,6 +11,7 @@ stream counts. This is a benchmark, not a test: nothing here asserts a time.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import socket
 import subprocess
@@ -337,6 +338,8 @@ def int8_bench(
         time_runtime(qrt, cal, frames, warmup, "onnxruntime int8, overlapped") if overlap else None
     )
     qrt.close()
+    del qrt
+    gc.collect()
     out["onnxruntime_int8"].update(
         {
             "schemes": dict(SCHEMES),
@@ -396,6 +399,11 @@ def run_bench(args: argparse.Namespace) -> int:
         time_runtime(rt, cal, frames, args.warmup, "onnxruntime, overlapped") if overlap else None
     )
     rt.close()
+    model_config = rt.config
+    # free the sessions (and their memory arenas, which keep the peak activations) before
+    # the next backend: with them alive, base's torch pass reached 20-22 GB RSS (of 24)
+    del rt
+    gc.collect()
     report["peak_rss_mib_onnxruntime"] = round(peak_rss_mib(), 1)
     if getattr(args, "int8", False):
         report.update(
@@ -428,7 +436,7 @@ def run_bench(args: argparse.Namespace) -> int:
         trt.close()
         from model.config import UniADConfig
 
-        report["gflops"] = graph_gflops(backend, cfg_obj or UniADConfig.from_dict(rt.config))
+        report["gflops"] = graph_gflops(backend, cfg_obj or UniADConfig.from_dict(model_config))
         o, t = (
             report["onnxruntime"]["end_to_end_ms"]["p50"],
             report["torch"]["end_to_end_ms"]["p50"],
