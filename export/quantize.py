@@ -14,8 +14,9 @@ machine) when it loads them. Two schemes, chosen per operator type:
   calibrated on a few frames would clip (measured on tiny: static int8 for the BEV encoder's
   MatMul products gave a relative BEV error of 0.45, against 2e-4 with the convolutions alone).
 
-Quantization pays where the arithmetic dominates (tiny, base); the small ``nano`` graphs are
-bound by per-operator overhead and the int8 ones are not faster (docs/BENCHMARKS.md).
+Quantization pays where the arithmetic dominates (tiny: 1.46x over fp32 end to end at 2
+threads); the small ``nano`` graphs are bound by per-operator overhead, the int8 ones are not
+faster and forecast worse (docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -103,6 +104,7 @@ def quantize_graph(
         quantize_dynamic,
         quantize_static,
     )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
 
     present = _op_types(src)
     todo = [op for op in ops if op in present]
@@ -110,7 +112,11 @@ def quantize_graph(
         shutil.copyfile(src, dst)
         return []
     with tempfile.TemporaryDirectory(prefix="uniad-quant-") as tmp:
-        cur = src
+        # onnxruntime's recommended pre-processing: its graph optimisations (e.g. batch-norm
+        # folded into the convolution) before the quantize / dequantize pairs are placed, so
+        # the int8 kernels see the fused operators
+        cur = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(src), str(cur), skip_symbolic_shape=True)
         if "Conv" in todo:
             if not feeds:
                 raise ValueError(f"{src.name}: no calibration inputs were recorded")
