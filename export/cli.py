@@ -47,8 +47,8 @@ def register(subparsers: Any) -> None:
         "quantize",
         help="write the int8 variant of an export (int8 Conv and MatMul, standard ONNX ops)",
         description="Quantize an export directory to int8 (export.quantize): Conv static QDQ "
-        "calibrated on real frames through the runtime, MatMul dynamic. Pays off for the large "
-        "configs (tiny, base); see docs/BENCHMARKS.md.",
+        "calibrated on real frames through the runtime, MatMul dynamic. Pays off where the "
+        "arithmetic dominates (tiny: 1.46x), not on nano; see docs/BENCHMARKS.md.",
     )
     q.add_argument("--models", type=Path, help="source export (default: the bundled model)")
     q.add_argument("--out", type=Path, required=True, help="output directory")

@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from metrics.evaluate import _calibration, _frame  # noqa: E402
+from metrics.map_iou import MapAccumulator  # noqa: E402
 from service.manifest import MANIFEST_NAME  # noqa: E402
 from service.runtime import Frame, Runtime  # noqa: E402
 from uniad.conventions import MAP_CLASSES, MAP_THING_CLASSES  # noqa: E402
@@ -83,32 +84,24 @@ def collect(
 
 
 def sweep(frames: list[dict[str, np.ndarray]]) -> dict[str, Any]:
-    """IoU per class for every (query score, mask threshold) and every stuff threshold."""
+    """IoU per class (``metrics.map_iou.MapAccumulator``, as ``uniad eval``) for every
+    (query score, mask threshold); the stuff mask uses the same mask threshold."""
     nt = len(MAP_THING_CLASSES)
-    table: dict[tuple[float, float], list[float]] = {}
-    for s in SCORES:
-        for m in MASKS:
-            inter, union = np.zeros(nt), np.zeros(nt)
-            for f in frames:
-                score, label = f["cls"].max(1), f["cls"].argmax(1)
-                keep = score >= s
-                for c in range(nt):
-                    sel = f["things"][keep & (label == c)]
-                    pred = (sel > m).any(0) if len(sel) else np.zeros(f["gt"].shape[1:], bool)
-                    g = f["gt"][c]
-                    inter[c] += (pred & g).sum()
-                    union[c] += (pred | g).sum()
-            table[(s, m)] = [
-                float(i / u) if u else float("nan") for i, u in zip(inter, union, strict=True)
-            ]
-    stuff: dict[float, float] = {}
-    for m in MASKS:
-        i = u = 0.0
-        for f in frames:
-            pred, g = f["stuff"][0] > m, f["gt"][nt]
-            i += (pred & g).sum()
-            u += (pred | g).sum()
-        stuff[m] = float(i / u) if u else float("nan")
+    acc = {(s, m): MapAccumulator() for s in SCORES for m in MASKS}
+    for f in frames:
+        score, label = f["cls"].max(1), f["cls"].argmax(1)
+        for (s, m), a in acc.items():
+            keep = score >= s
+            pred = np.zeros(f["gt"].shape, bool)
+            for c in range(nt):
+                sel = f["things"][keep & (label == c)]
+                if len(sel):
+                    pred[c] = (sel > m).any(0)
+            pred[nt] = f["stuff"][0] > m
+            a.update(pred, f["gt"])
+    ious = {k: [a.compute()["iou"][c] for c in MAP_CLASSES] for k, a in acc.items()}
+    table = {k: v[:nt] for k, v in ious.items()}
+    stuff = {m: ious[(SCORES[0], m)][nt] for m in MASKS}
     best = max(table, key=lambda k: float(np.nanmean(table[k])))
     best_stuff = max(stuff, key=lambda k: stuff[k])
     return {"table": table, "stuff": stuff, "best": best, "best_stuff": best_stuff}
