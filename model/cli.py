@@ -90,4 +90,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="warm start from this checkpoint (tensors with the same name and shape; "
         "ignored with --resume)",
     )
+    t.add_argument(
+        "--plan-only",
+        dest="plan_only",
+        action="store_true",
+        default=None,
+        help="the paper's planning-only ablation: stage 2 trains a planner that sees only the "
+        "BEV and the command (use with --stage 2 --init STAGE1_CKPT)",
+    )
     t.set_defaults(func=_train)

@@ -119,6 +119,10 @@ class PlannerConfig:
     ffn_dim: int = 512
     num_commands: int = 3
     bev_adapter_dim: int = 128
+    # The paper's planning-only ablation (Table 2): the planner sees only the BEV and the
+    # command; learned queries stand in for the ego track query and the ego motion queries.
+    # Off in every shipped config (no extra tensors then).
+    plan_only: bool = False
 
 
 @dataclass

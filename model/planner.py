@@ -66,6 +66,10 @@ class PlanningHead(nn.Module):
         bev_hw: (H, W) of the BEV.
         bev_adapter_dim: hidden channels of the residual BEV adapter (0: no adapter).
         dropout: of the decoder layers (0.1 official).
+        plan_only: the planning-only ablation (paper Table 2): learned ``plan_only_track_query``
+            (1, D) and ``plan_only_mode_queries`` (K, D) replace the upstream ego queries, so
+            the plan depends on the BEV and the command alone.
+        num_modes: K, the ego motion modes (sizes ``plan_only_mode_queries``).
     """
 
     def __init__(
@@ -80,6 +84,8 @@ class PlanningHead(nn.Module):
         bev_hw: tuple[int, int],
         bev_adapter_dim: int,
         dropout: float = 0.1,
+        plan_only: bool = False,
+        num_modes: int = 6,
     ) -> None:
         super().__init__()
         d = embed_dims
@@ -106,6 +112,10 @@ class PlanningHead(nn.Module):
             )
         else:
             self.bev_adapter = None
+        self.plan_only = plan_only
+        if plan_only:
+            self.plan_only_track_query = nn.Parameter(torch.randn(1, d) * 0.02)
+            self.plan_only_mode_queries = nn.Parameter(torch.randn(num_modes, d) * 0.02)
 
     def forward(
         self, bev: Tensor, sdc_query: Tensor, sdc_motion_queries: Tensor, command: Tensor
@@ -117,15 +127,23 @@ class PlanningHead(nn.Module):
             sdc_query: the ego track query, (B, 1, D) (detached, as official).
             sdc_motion_queries: the ego row of Q_ctx, (B, K, D).
             command: (B,) int64 official index (0 right, 1 left, 2 straight).
+            With ``plan_only`` the two query inputs are ignored (the exported graph keeps
+            them as unused inputs, so the runtime is the same).
 
         Returns:
             ``plan`` (B, T_p, 2) waypoints at t+0.5 .. t+T_p*0.5 s, ego frame, metres.
         """
-        b, k, d = sdc_motion_queries.shape
+        b, d = bev.shape[0], self.embed_dims
         h, w = self.bev_hw
+        if self.plan_only:
+            k = self.plan_only_mode_queries.shape[0]
+            sdc_motion_queries = self.plan_only_mode_queries[None].expand(b, k, d)
+            sdc_query = self.plan_only_track_query[None].expand(b, 1, d)
+        k = sdc_motion_queries.shape[1]
         cmd = command.long().clamp(0, self.num_commands - 1)
         navi = F.embedding(cmd, self.navi_embed.weight)[:, None, :].expand(b, k, d)
-        track = sdc_query.detach().expand(b, k, d)
+        # the official head detaches the ego track query; the ablation's own query must learn
+        track = (sdc_query if self.plan_only else sdc_query.detach()).expand(b, k, d)
         plan_query = self.mlp_fuser(torch.cat([sdc_motion_queries, track, navi], dim=-1))
         plan_query = plan_query.max(dim=1, keepdim=True)[0]  # (B, 1, D), max over modes
         plan_query = plan_query + self.pos_embed.weight[None]
@@ -152,4 +170,6 @@ def build_planning_head(cfg: UniADConfig) -> PlanningHead:
         num_commands=p.num_commands,
         bev_hw=(cfg.bev.bev_h, cfg.bev.bev_w),
         bev_adapter_dim=p.bev_adapter_dim,
+        plan_only=p.plan_only,
+        num_modes=cfg.motion.num_modes,
     )

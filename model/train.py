@@ -55,6 +55,7 @@ class TrainSettings:
     log_every: int = 1
     stop_after: int = 0  # stop (with a resumable checkpoint) after this many steps of this run
     init: str = ""  # warm start: a checkpoint whose same-name, same-shape tensors are loaded
+    plan_only: bool = False  # the planning-only ablation: stage 2 trains a BEV-only planner
 
 
 class _Stop(Exception):
@@ -220,12 +221,15 @@ def run_training(args: argparse.Namespace) -> int:
     out = Path(s.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, s.threads))
-    cfg: UniADConfig = get_config(s.config)
-
     latest = out / "latest.pt"
     resume = bool(getattr(args, "resume", False)) and latest.exists()
     if getattr(args, "resume", False) and not latest.exists():
         print(f"--resume: no {latest} yet, starting from scratch")
+    ckpt = torch.load(latest, map_location="cpu", weights_only=False) if resume else None
+    if ckpt is not None:  # the variant is part of the model: the checkpoint's wins
+        s.plan_only = bool(ckpt.get("train_settings", {}).get("plan_only", False))
+    cfg: UniADConfig = get_config(s.config)
+    cfg.planner.plan_only = s.plan_only
 
     random.seed(s.seed)
     np.random.seed(s.seed)
@@ -239,9 +243,7 @@ def run_training(args: argparse.Namespace) -> int:
 
     stages = _stages(s)
     progress = {"stage_idx": 0, "step": 0, "epoch": 0, "pos": 0, "elapsed_s": 0.0}
-    ckpt = None
-    if resume:
-        ckpt = torch.load(latest, map_location="cpu", weights_only=False)
+    if ckpt is not None:
         saved = ckpt.get("train_settings", {})
         explicit = {k for k in ("steps1", "steps2") if getattr(args, k, None) is not None}
         for k in explicit:  # a longer (or shorter) schedule may be asked for on resume

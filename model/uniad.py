@@ -166,11 +166,15 @@ class UniAD(nn.Module):
         Stage 1: image encoder, BEV encoder, TrackFormer (+ memory bank, QIM) and MapFormer
         train; the motion, occupancy and planning heads are frozen (they get no loss).
         Stage 2: everything trains except the image encoder and the BEV encoder (paper Sec. 4).
+        With ``config.planner.plan_only`` (the planning-only ablation) stage 2 trains the
+        planning head alone.
         """
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage!r}")
         self._stage = stage
         frozen = STAGE2_ONLY if stage == 1 else STAGE2_FROZEN
+        if stage == 2 and self.config.planner.plan_only:
+            frozen = tuple(n for n, _ in self.named_children() if n != "planning_head")
         for name, module in self.named_children():
             trainable = name not in frozen
             for p in module.parameters():
@@ -260,6 +264,8 @@ class UniAD(nn.Module):
         self, bev: Tensor, fr: dict[str, Any], tracks: TrainTracks, prev2curr: Tensor, stage: int
     ) -> tuple[dict[str, Tensor], TrainTracks, dict[str, Tensor]]:
         """One frame of ``forward_train``: losses, the next slots, and the frame's outputs."""
+        if stage == 2 and self.config.planner.plan_only:
+            return self._plan_only(bev, fr), tracks, {}
         dev = bev.device
         th = self.track_head
         nd, nt = th.num_det_queries, self.track_capacity
@@ -348,6 +354,15 @@ class UniAD(nn.Module):
             )
         return losses, next_tracks, frame_out
 
+    def _plan_only(self, bev: Tensor, fr: dict[str, Any]) -> dict[str, Tensor]:
+        """Stage 2 of the planning-only ablation: the planning loss of the BEV-only planner."""
+        d, k = self.config.embed_dims, self.config.motion.num_modes
+        unused = bev.new_zeros(1, 1, d)  # the plan-only head ignores its query inputs
+        pl = self.planning_head(
+            bev, unused, unused.expand(1, k, d), fr["command"].long().reshape(1)
+        )
+        return self._planning_loss(pl["plan"][0], fr)
+
     # --- targets -----------------------------------------------------------------------------
     def _sdc_code(self, fr: dict[str, Any]) -> Tensor:
         """(10,) encoded ego box: centred on the ego origin, yaw 0, can-bus velocity."""
@@ -407,11 +422,10 @@ class UniAD(nn.Module):
         """
         from model.losses.motion_loss import motion_loss
         from model.losses.occ_loss import occ_loss
-        from model.losses.planning_loss import planning_loss
 
         dev = bev.device
         nt = self.track_capacity
-        steps, tp = self.config.motion.steps, self.config.planner.steps
+        steps = self.config.motion.steps
         m = plan.mask[None]  # (1, Nt)
         src = plan.source.clamp(min=0)
         agent_boxes = decode_box_code(track_out["box_code"][:, src]) * m[..., None]  # (1, Nt, 9)
@@ -476,20 +490,27 @@ class UniAD(nn.Module):
             bev, sdc_query, mo["motion_queries"][:, nt], fr["command"].long().reshape(1)
         )
         frame_out.update(motion=mo, occ=oo, planner=pl)
-        boxes = fr["gt_boxes"].float().reshape(g, 9)
-        agents = boxes[:, None, :].repeat(1, tp, 1)  # (G, Tp, 9) future boxes of the agents
-        agents[..., :2] = fut[:, :tp]
-        losses.update(
-            planning_loss(
-                pl["plan"][0],
-                fr["ego_future_traj"].float()[:tp],
-                fr["ego_future_valid"].bool()[:tp],
-                agents,
-                fr["ego_size"].float(),
-                agent_future_valid=fut_v[:, :tp],
-            )
-        )
+        losses.update(self._planning_loss(pl["plan"][0], fr))
         return losses
+
+    def _planning_loss(self, plan: Tensor, fr: dict[str, Any]) -> dict[str, Tensor]:
+        """Planning losses of the plan (T_p, 2) against the frame's ego future and GT agents."""
+        from model.losses.planning_loss import planning_loss
+
+        tp = self.config.planner.steps
+        g = fr["gt_instance_ids"].numel()
+        fut = _rows(fr["gt_future_traj"].float(), g)  # (G, T, 2)
+        fut_v = _rows(fr["gt_future_valid"].bool(), g)  # (G, T)
+        agents = fr["gt_boxes"].float().reshape(g, 9)[:, None, :].repeat(1, tp, 1)  # (G, Tp, 9)
+        agents[..., :2] = fut[:, :tp]  # the agents' future boxes
+        return planning_loss(
+            plan,
+            fr["ego_future_traj"].float()[:tp],
+            fr["ego_future_valid"].bool()[:tp],
+            agents,
+            fr["ego_size"].float(),
+            agent_future_valid=fut_v[:, :tp],
+        )
 
 
 def _rows(x: Tensor, g: int) -> Tensor:

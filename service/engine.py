@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -108,6 +109,15 @@ def decode_image_bytes(
     return rgb, sent
 
 
+class RenderedResult(dict):
+    """A result dict with its JSON body (``body``: compact UTF-8, NaN / inf rejected with
+    ``ValueError``), rendered once in the worker thread and sent as is by HTTP and zenoh."""
+
+    def __init__(self, result: dict[str, Any]) -> None:
+        super().__init__(result)
+        self.body: bytes = json.dumps(result, allow_nan=False, separators=(",", ":")).encode()
+
+
 def check_cameras(images: dict[str, Any]) -> None:
     """400 ``missing_image`` / ``unknown_part`` unless ``images`` names exactly the six cameras."""
     missing = [c for c in CAMERAS if c not in images]
@@ -182,6 +192,13 @@ class Engine:
         self._queued = 0
         self._pool = ThreadPoolExecutor(
             max_workers=settings.max_concurrent_streams, thread_name_prefix="uniad-stream"
+        )
+        n_dec = settings.decode_threads or min(len(CAMERAS), os.cpu_count() or 1)
+        # cv2.imdecode releases the GIL: the six images of a frame decode side by side
+        self._decode_pool = (
+            ThreadPoolExecutor(max_workers=n_dec, thread_name_prefix="uniad-decode")
+            if n_dec > 1
+            else None
         )
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -262,6 +279,8 @@ class Engine:
                     )
         self._stop.set()
         self._pool.shutdown(wait=True)
+        if self._decode_pool is not None:
+            self._decode_pool.shutdown(wait=True)
         for t in self._threads:
             t.join(timeout=5)
 
@@ -386,10 +405,7 @@ class Engine:
             queue_ms = (time.perf_counter() - t_enq) * 1000.0
             t0 = time.perf_counter()
             min_hw = (rt.sym["Hi"], rt.sym["Wi"]) if self.settings.fast_decode else None
-            pairs = {
-                c: decode_image_bytes(c, images[c], self.settings.max_image_pixels, min_hw)
-                for c in CAMERAS
-            }
+            pairs = self._decode_all(images, min_hw)
             decoded = {c: p[0] for c, p in pairs.items()}
             decode_ms = (time.perf_counter() - t0) * 1000.0
             calibration = meta.cameras.to_calibration() if meta.cameras else None
@@ -413,8 +429,12 @@ class Engine:
                 )
             except Exception as e:
                 raise self._frame_error(e) from None
-            try:  # a result must be valid JSON: no NaN / inf from absurd inputs
-                json.dumps(result, allow_nan=False)
+            timing = dict(result.get("timing_ms") or {})
+            timing["decode"] = decode_ms
+            timing["total"] = float(timing.get("total", 0.0)) + decode_ms
+            timing["queue"] = queue_ms
+            try:  # serialised once, here; a result must be valid JSON (no NaN / inf)
+                out = RenderedResult({"stream_id": stream_id, **result, "timing_ms": timing})
             except ValueError:
                 raise ServiceError(
                     422,
@@ -422,11 +442,6 @@ class Engine:
                     "the model produced non-finite numbers for this frame; check that the "
                     "calibration and the ego pose are in metres and of plausible magnitude",
                 ) from None
-            timing = dict(result.get("timing_ms") or {})
-            timing["decode"] = decode_ms
-            timing["total"] = float(timing.get("total", 0.0)) + decode_ms
-            timing["queue"] = queue_ms
-            out = {"stream_id": stream_id, **result, "timing_ms": timing}
             stream.state = new_state
             if calibration is not None:
                 stream.calibration = calibration
@@ -443,6 +458,20 @@ class Engine:
 
         t_enq = time.perf_counter()
         return self._submit(stream_id, run, is_frame=True)
+
+    def _decode_all(
+        self, images: dict[str, bytes], min_hw: tuple[int, int] | None
+    ) -> dict[str, tuple[np.ndarray, tuple[int, int]]]:
+        """The six cameras' images decoded (in parallel on the decode pool); the first bad
+        camera in camera order raises, as a sequential decode would."""
+        limit = self.settings.max_image_pixels
+        if self._decode_pool is None:
+            return {c: decode_image_bytes(c, images[c], limit, min_hw) for c in CAMERAS}
+        futs = {
+            c: self._decode_pool.submit(decode_image_bytes, c, images[c], limit, min_hw)
+            for c in CAMERAS
+        }
+        return {c: f.result() for c, f in futs.items()}
 
     def submit_get_state(self, stream_id: str) -> Future:
         """-> the stream's state snapshot (bytes), after the frames queued before it."""

@@ -42,8 +42,19 @@ def rle_decode(runs: list[int], shape: tuple[int, ...] | list[int]) -> np.ndarra
     return np.repeat(values, r).reshape(tuple(shape))
 
 
-def _round_list(a: np.ndarray) -> list[Any]:
-    return np.asarray(a, dtype=np.float64).tolist()
+#: Decimals of the result's numbers: 0.1 mm for positions, sizes and trajectories, 1e-5 for
+#: scores, probabilities and angles. float32 model outputs carry ~7 significant digits; their
+#: float64 reprs (17 digits) made the JSON 2-3x larger and slower to write and to parse.
+METRE_DECIMALS = 4
+UNIT_DECIMALS = 5
+
+
+def _round_list(a: np.ndarray, decimals: int = METRE_DECIMALS) -> list[Any]:
+    return np.round(np.asarray(a, dtype=np.float64), decimals).tolist()
+
+
+def _round(x: float, decimals: int = UNIT_DECIMALS) -> float:
+    return round(float(x), decimals)
 
 
 def tracks_json(
@@ -57,10 +68,10 @@ def tracks_json(
             {
                 "id": int(ids[i]),
                 "label": CLASSES[int(labels[i])],
-                "score": float(scores[i]),
+                "score": _round(scores[i]),
                 "center": _round_list(b[0:3]),
                 "size": _round_list(b[3:6]),
-                "yaw": float(b[6]),
+                "yaw": _round(b[6]),
                 "velocity": _round_list(b[7:9]),
             }
         )
@@ -73,7 +84,7 @@ def forecasts_json(ids: np.ndarray, traj_xy: np.ndarray, probs: np.ndarray) -> l
         {
             "track_id": int(ids[i]),
             "modes": [
-                {"probability": float(probs[i, k]), "trajectory": _round_list(traj_xy[i, k])}
+                {"probability": _round(probs[i, k]), "trajectory": _round_list(traj_xy[i, k])}
                 for k in range(traj_xy.shape[1])
             ],
         }
@@ -124,7 +135,7 @@ def map_json(
         elements.append(
             {
                 "label": MAP_THING_CLASSES[int(thing_labels[i])],
-                "score": float(thing_scores[i]),
+                "score": _round(thing_scores[i]),
                 "box": {
                     "center": _round_list(centre),
                     "size": _round_list(np.array([w, h]) * ext),

@@ -86,6 +86,12 @@ class Settings(BaseSettings):
         description="decode large JPEGs at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling) when "
         "that still covers the model input size; false: full decode, then resize",
     )
+    decode_threads: int = Field(
+        default=0,
+        ge=0,
+        description="threads that decode a frame's six images in parallel (0 = one per CPU "
+        "core, at most six; 1 = decode in the stream's worker thread)",
+    )
     request_timeout_s: float = Field(
         default=120.0, gt=0, description="longest wait for a frame's result before 503"
     )

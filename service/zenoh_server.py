@@ -121,7 +121,7 @@ class ZenohServer:
         if self.session is None:
             return
         try:
-            self.session.put(key(self.prefix, stream_id, "result"), dumps_json(obj), encoding=_JSON)
+            self.session.put(key(self.prefix, stream_id, "result"), _body(obj), encoding=_JSON)
         except Exception:  # session closed during shutdown
             log.warning("could not publish on %s", key(self.prefix, stream_id, "result"))
 
@@ -180,7 +180,7 @@ class ZenohServer:
     @staticmethod
     def _reply_json(query: Any, obj: dict[str, Any]) -> None:
         try:
-            query.reply(query.key_expr, dumps_json(obj), encoding=_JSON)
+            query.reply(query.key_expr, _body(obj), encoding=_JSON)
         finally:
             query.drop()
 
@@ -327,3 +327,9 @@ class ZenohServer:
             self._reply_json(query, status)
         except Exception as e:
             self._reply_err(query, self._error(e, sid, "status", None))
+
+
+def _body(obj: dict[str, Any]) -> bytes:
+    """The JSON bytes of a result or error (a result rendered by the engine carries them)."""
+    body = getattr(obj, "body", None)
+    return body if isinstance(body, bytes) else dumps_json(obj)

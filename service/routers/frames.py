@@ -11,7 +11,7 @@ import json
 from typing import Any
 
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
@@ -159,4 +159,7 @@ async def post_frame(
     """Run one frame of a registered stream; frames of a stream are processed in arrival order."""
     images, meta = await read_frame(request)
     result = await await_job(engine.submit_frame(stream_id, images, meta, "http"), settings)
+    body = getattr(result, "body", None)  # rendered once by the engine (RenderedResult)
+    if body is not None:
+        return Response(body, media_type="application/json")
     return JSONResponse(result)

@@ -189,3 +189,24 @@ def test_base_parameters_have_the_official_shapes() -> None:
     assert mapping["planning_head.positional_encoding.row_embed.weight"] == (
         "pts_bbox_head.positional_encoding.row_embed.weight"
     )
+
+
+def test_plan_only_head_ignores_the_upstream_queries_and_learns_its_own() -> None:
+    cfg = nano()
+    cfg.planner.plan_only = True
+    torch.manual_seed(0)
+    head = build_planning_head(cfg).train()
+    a, b = _inputs(0), _inputs(1)
+    b["bev"] = a["bev"]  # same BEV and command, different ego queries
+    torch.manual_seed(5)
+    pa = head(**a)["plan"]
+    torch.manual_seed(5)  # same dropout draw
+    pb = head(**b)["plan"]
+    torch.testing.assert_close(pa, pb)
+    (pa**2).sum().backward()
+    for name in ("plan_only_track_query", "plan_only_mode_queries"):
+        grad = getattr(head, name).grad
+        assert grad is not None and float(grad.abs().sum()) > 0, name
+    # the shipped configs carry no ablation tensors (base stays checkpoint-compatible)
+    names = {n for n, _ in build_planning_head(base()).named_parameters()}
+    assert not any(n.startswith("plan_only") for n in names)

@@ -87,3 +87,23 @@ def test_warm_start_loads_same_shape_tensors_and_names_the_rest(tmp_path, capsys
     assert "kept the initialisation" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="does not exist"):
         _warm_start(new, tmp_path / "missing.pt")
+
+
+def test_plan_only_stage2_trains_the_planner_alone(small_world, tmp_path):
+    first = tmp_path / "s1"
+    assert run_training(_args(small_world, first, stage="1")) == 0
+    ab = tmp_path / "plan_only"
+    args = _args(small_world, ab, stage="2", init=str(first / "final.pt"), plan_only=True)
+    assert run_training(args) == 0
+    blob = torch.load(ab / "final.pt", map_location="cpu", weights_only=False)
+    assert blob["config"]["planner"]["plan_only"] is True
+    rows = [json.loads(x) for x in (ab / "log.jsonl").read_text().splitlines()]
+    terms = {k for r in rows for k in r} - {"stage", "step", "epoch", "lr", "grad_norm"}
+    terms -= {"step_s", "time_s", "loss"}
+    assert terms and all(k.startswith("plan_") for k in terms), sorted(terms)
+    before, after = _weights(first / "final.pt"), blob["model"]
+    changed = {
+        k.split(".")[0] for k in after if k in before and not torch.equal(before[k], after[k])
+    }
+    assert changed == {"planning_head"}, changed
+    assert "planning_head.plan_only_mode_queries" in after

@@ -330,3 +330,17 @@ def test_settings_from_environment(monkeypatch) -> None:
     s = Settings()
     assert s.api_key == "k1" and s.max_concurrent_streams == 3
     assert s.zenoh_listen == ["tcp/127.0.0.1:7001", "tcp/127.0.0.1:7002"]
+
+
+def test_two_bad_images_name_the_first_camera_in_camera_order(live_service, service_scene) -> None:
+    # the six images decode in parallel; the error is still the one a sequential decode gives
+    calibration, frames = service_scene
+    imgs = {**frames[0].images, "CAM_BACK_RIGHT": b"not an image", "CAM_FRONT_LEFT": b"\xff\xd8x"}
+    with HttpClient(live_service.url, "two-bad") as c:
+        c.register_stream(calibration)
+        r = httpx.post(
+            f"{live_service.url}/v1/streams/two-bad/frames", files=_files(imgs, frames[0].meta)
+        )
+    assert r.status_code == 400, r.text
+    err = r.json()["error"]
+    assert err["code"] == "bad_image" and "CAM_FRONT_LEFT" in err["message"], err
