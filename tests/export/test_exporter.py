@@ -142,3 +142,30 @@ def test_cli_refuses_a_checkpoint_of_another_config(nano_export, tmp_path: Path,
     rc = main(["export", "--config", "nano", "--checkpoint", str(tmp_path / "none.pt"), "--out",
                str(tmp_path / "x")])  # fmt: skip
     assert rc == 2
+
+
+def test_plan_only_planner_exports_with_the_contract_inputs(tmp_path: Path) -> None:
+    # the ablation's planner ignores its two query inputs; the file still takes all four, so
+    # the runtime serves it unchanged
+    from model.graphs import build_graph, example_inputs
+    from model.uniad import build_uniad
+
+    cfg = nano()
+    cfg.planner.plan_only = True
+    torch.manual_seed(0)
+    model = build_uniad(cfg).eval()
+    spec = graph_specs(cfg.to_dict())["planner"]
+    args = tuple(example_inputs(cfg, "planner"))
+    names = [n for n, _, _ in spec["inputs"]]
+    path = tmp_path / "planner.onnx"
+    _export_one(build_graph(model, "planner"), args, path, names, ["plan"], 17)
+    m = onnx.load(str(path))
+    conform_io(m, spec)
+    assert [i.name for i in m.graph.input] == names
+    sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+    feeds = {n: a.numpy() for n, a in zip(names, args, strict=True)}
+    (a,) = sess.run(None, feeds)
+    feeds["sdc_query"] = feeds["sdc_query"] + 5.0
+    feeds["sdc_motion_queries"] = feeds["sdc_motion_queries"] - 3.0
+    (b,) = sess.run(None, feeds)
+    np.testing.assert_array_equal(a, b)
