@@ -102,10 +102,11 @@ class OnnxBackend:
     """One onnxruntime ``InferenceSession`` per graph of an exported model directory.
 
     ``threads`` sets the intra-op thread count of every session (None: onnxruntime's default,
-    all cores); ``providers`` the execution providers (default CPU). ``memory_arena=False``
-    turns off onnxruntime's CPU arena and memory pattern: the peak memory is then the graph's
-    true peak (the arena can round a large request up to the next power of two), at about 5 %
-    more latency on nano; meant for the large configs.
+    all cores), ``graph_threads`` overrides it per graph (``{"map": 1}``); ``providers`` the
+    execution providers (default CPU). ``memory_arena=False`` turns off onnxruntime's CPU arena
+    and memory pattern: the peak memory is then the graph's true peak (the arena can round a
+    large request up to the next power of two), at about 5 % more latency on nano; meant for the
+    large configs.
     """
 
     name = "onnxruntime"
@@ -117,6 +118,7 @@ class OnnxBackend:
         threads: int | None = None,
         providers: list[str] | None = None,
         memory_arena: bool = True,
+        graph_threads: Mapping[str, int] | None = None,
     ) -> None:
         import onnxruntime as ort
 
@@ -139,9 +141,18 @@ class OnnxBackend:
             if threads < 1:
                 raise ValueError(f"threads must be >= 1, got {threads}")
             opts.intra_op_num_threads = int(threads)
+        unknown = sorted(set(graph_threads or {}) - set(GRAPHS))
+        if unknown:
+            raise ValueError(f"graph_threads names unknown graphs {unknown}; graphs: {GRAPHS}")
+        self.graph_threads: dict[str, int | None] = {}
         for name in GRAPHS:
             g = manifest["graphs"][name]
             path = self.models_dir / g["file"]
+            n = (graph_threads or {}).get(name, threads)
+            if n is not None and n < 1:
+                raise ValueError(f"graph_threads[{name!r}] must be >= 1, got {n}")
+            self.graph_threads[name] = n
+            opts.intra_op_num_threads = int(n) if n is not None else 0  # 0: onnxruntime's default
             try:
                 sess = ort.InferenceSession(
                     str(path), sess_options=opts, providers=providers or ["CPUExecutionProvider"]
@@ -222,7 +233,8 @@ class Runtime:
     ``overlap``: run the graphs that do not depend on each other at the same time on a second
     thread (``map`` beside ``track`` + ``track_update``, ``planner`` beside ``occ``); the
     results are the same either way, only the wall time differs (timing_ms then holds each
-    graph's own wall time, and the graphs' sum exceeds ``total``).
+    graph's own wall time, and the graphs' sum exceeds ``total``). ``graph_threads``: per-graph
+    intra-op threads that override ``threads`` (OnnxBackend).
     Raises :class:`ManifestError` for a directory that cannot be served.
     """
 
@@ -235,6 +247,7 @@ class Runtime:
         verify_files: bool = True,
         memory_arena: bool = True,
         overlap: bool = True,
+        graph_threads: Mapping[str, int] | None = None,
     ) -> None:
         self.overlap = bool(overlap)
         self._seen_ok: set[bytes] = set()
@@ -262,7 +275,9 @@ class Runtime:
         self.map_stuff_logit = _logit(float(rt.get("map_stuff_threshold", 0.5)))
         self.optimizer_cfg: dict[str, Any] = dict(self.config.get("optimizer", {}))
         if backend is None:
-            backend = OnnxBackend(self.models_dir, self.manifest, threads, providers, memory_arena)
+            backend = OnnxBackend(
+                self.models_dir, self.manifest, threads, providers, memory_arena, graph_threads
+            )
         else:
             cfg = getattr(backend, "config", None)
             diff = [] if cfg is None else config_differences(cfg, self.config)

@@ -112,3 +112,14 @@ def test_map_mask_thresholds_come_from_the_manifest(model_copy: Path, small_worl
     assert strict.sum() < loose.sum()
     with pytest.raises(ManifestError, match="probability in"):
         cells(1.5, 0.5)
+
+
+def test_graph_threads_override_the_thread_count_per_graph() -> None:
+    rt = Runtime(threads=2, graph_threads={"map": 1, "planner": 1})
+    got = {g: s.get_session_options().intra_op_num_threads for g, s in rt.backend.sessions.items()}
+    assert got["map"] == got["planner"] == 1
+    assert all(n == 2 for g, n in got.items() if g not in ("map", "planner")), got
+    with pytest.raises(ValueError, match="unknown graphs"):
+        Runtime(threads=2, graph_threads={"mapformer": 1})
+    with pytest.raises(ValueError, match="must be >= 1"):
+        Runtime(threads=2, graph_threads={"map": 0})
