@@ -94,6 +94,7 @@ def build_manifest(
         "conventions": conventions_dict(),
         "runtime": {
             "map_query_score": MAP_QUERY_SCORE,
+            "motion_map_score": MAP_QUERY_SCORE,
             "map_mask_threshold": 0.5,
             "map_stuff_threshold": 0.5,
             "occ_threshold": float(config["occ"]["mask_threshold"]),

@@ -33,6 +33,7 @@ from model.matcher import assign_targets, next_slots
 from model.memory_bank import MemoryBank
 from model.query_interaction import QueryInteractionModule
 from model.track_former import TrackFormer, compensate_refs
+from service.manifest import MAP_QUERY_SCORE
 from uniad.conventions import MAP_THING_CLASSES, class_index, decode_boxes, encode_boxes
 
 #: Stage-1 modules (tracking + mapping, with the image and BEV encoders).
@@ -48,8 +49,8 @@ STAGE1_MODULES = (
 STAGE2_FROZEN = ("image_encoder", "bev_encoder")
 #: Modules trained only in stage 2.
 STAGE2_ONLY = ("motion_head", "occ_head", "planning_head")
-#: Map queries below this score are masked out of motion (as the runtime does).
-MAP_SCORE = 0.3
+#: Map queries below this score are masked out of motion (the runtime's ``motion_map_score``).
+MAP_SCORE = MAP_QUERY_SCORE
 
 
 @dataclass

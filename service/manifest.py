@@ -17,7 +17,7 @@ model: one ONNX file per task graph of ``uniad.graph_spec.GRAPHS`` beside it. Fo
                         "inputs": [{"name", "shape", "dtype"}], "outputs": [...]}},
       "classes": [...], "map_classes": [...], "commands": [...],
       "grid": BEVGrid.to_dict(), "conventions": uniad.conventions.conventions_dict(),
-      "runtime": {"map_query_score": 0.3, "occ_threshold": 0.5}
+      "runtime": {"map_query_score": 0.3, "motion_map_score": 0.3, "occ_threshold": 0.5}
     }
 
 The model version is the package version plus the first 8 hex digits of a sha256 over the

@@ -20,7 +20,8 @@ One step (docs/DESIGN.md "Task graphs"; docs/RUNTIME.md for the rules):
 2. ``bev_encoder`` with the previous BEV (zeros and ``prev_bev_valid = 0`` on a first frame);
 3. ``track`` on the ego-motion compensated track slots; the lifecycle (``tracker``);
 4. ``track_update`` (memory bank + QIM) over the slots; the memory bank shifts in numpy;
-5. ``map``; thing queries with score < ``MAP_QUERY_SCORE`` are masked out of motion;
+5. ``map``; thing queries with score < ``motion_map_score`` (the training's ``MAP_QUERY_SCORE``)
+   are masked out of motion;
 6. ``motion`` for the reported tracks plus the ego row; 7. ``occ``, thresholded and merged;
 8. ``planner``, then the collision optimizer ``uniad.planning.optimize_plan``;
 9. the result dict (ARCHITECTURE.md schema minus ``stream_id``).
@@ -266,7 +267,11 @@ class Runtime:
         self.model_name = str(self.manifest["model"]["name"])
         self.model_version = str(self.manifest["model"]["version"])
         rt = self.manifest.get("runtime", {})
+        # which map queries the result's map keeps (calibrated) and which motion attends (the
+        # value the model was trained with): two settings, so calibrating the map output does
+        # not change the forecasts
         self.map_query_score = float(rt.get("map_query_score", MAP_QUERY_SCORE))
+        self.motion_map_score = float(rt.get("motion_map_score", MAP_QUERY_SCORE))
         thr = float(rt.get("occ_threshold", self.config["occ"]["mask_threshold"]))
         self.occ_logit_threshold = float(np.log(thr / (1.0 - thr)))
         # map mask probabilities above which a cell belongs to a thing / the stuff class
@@ -449,6 +454,7 @@ class Runtime:
         map_scores = map_probs.max(axis=1)
         map_labels = map_probs.argmax(axis=1)
         map_keep = map_scores >= self.map_query_score
+        map_attend = map_scores >= self.motion_map_score
 
         # --- motion, occupancy, planning --------------------------------------------------------
         mo = self._run(
@@ -463,7 +469,7 @@ class Runtime:
                 "sdc_box": sdc_box[None].astype(f32),
                 "map_queries": mp["map_queries"],
                 "map_boxes": mp["map_boxes"],
-                "map_mask": map_keep[None].astype(f32),
+                "map_mask": map_attend[None].astype(f32),
             },
             timing,
             trace,

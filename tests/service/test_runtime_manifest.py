@@ -123,3 +123,27 @@ def test_graph_threads_override_the_thread_count_per_graph() -> None:
         Runtime(threads=2, graph_threads={"mapformer": 1})
     with pytest.raises(ValueError, match="must be >= 1"):
         Runtime(threads=2, graph_threads={"map": 0})
+
+
+def test_the_map_output_score_does_not_change_what_motion_attends(
+    model_copy: Path, small_world
+) -> None:
+    from tests.fixtures.models import scene_frames
+
+    frames, calib = scene_frames(small_world, 1)
+
+    def run(**runtime: float) -> tuple[dict, dict]:
+        _edit_manifest(model_copy, lambda m: m["runtime"].update(runtime))
+        rt = Runtime(model_copy, threads=1)
+        trace: dict = {}
+        _, res = rt.step(rt.new_state(calib), frames[0], include_map=True, trace=trace)
+        return res, trace["motion"]["inputs"]
+
+    base, base_in = run(map_query_score=0.3, motion_map_score=0.3)
+    out_only, out_in = run(map_query_score=0.0, motion_map_score=0.3)
+    np.testing.assert_array_equal(base_in["map_mask"], out_in["map_mask"])
+    assert base["forecasts"] == out_only["forecasts"] and base["plan"] == out_only["plan"]
+    assert len(out_only["map"]["elements"]) >= len(base["map"]["elements"])
+    _, all_in = run(map_query_score=0.3, motion_map_score=0.0)  # motion attends every query
+    _, none_in = run(map_query_score=0.3, motion_map_score=1.1)  # and none
+    assert all_in["map_mask"].all() and not none_in["map_mask"].any()
