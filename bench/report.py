@@ -101,9 +101,10 @@ def markdown(report: dict[str, Any]) -> str:
         )
     lines += [
         "",
-        "Modules: the graphs run one after another (`Runtime(overlap=False)`); the last row runs "
-        "`map` beside `track` and `planner` beside `occ` on a second thread (the runtime's "
-        "default).",
+        "Modules: the graphs run one after another (`Runtime(overlap=False)`), every one with "
+        "the same intra-op threads; the last row is the runtime as `uniad serve` runs it: `map` "
+        "beside `track` and `planner` beside `occ` on a second thread, onnxruntime threads per "
+        f"graph {_graph_threads(report)} (torch keeps its threads).",
         "",
         f"onnxruntime over torch eager (end to end p50): {_fmt(report.get('speedup_onnxruntime_over_torch'), 2)}x "
         f"sequential, {_fmt(report.get('speedup_onnxruntime_over_torch_overlapped'), 2)}x overlapped; "
@@ -127,6 +128,11 @@ def markdown(report: dict[str, Any]) -> str:
                 f"{_fmt(r.get('decode_ms_p50'))} | {_fmt(r.get('overhead_ms_p50'))} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _graph_threads(report: dict[str, Any]) -> str:
+    gt = (report.get("onnxruntime_overlapped") or {}).get("graph_threads") or {}
+    return ", ".join(f"{g} {n}" for g, n in gt.items()) if gt else "as above"
 
 
 def _int8_lines(report: dict[str, Any]) -> list[str]:

@@ -309,6 +309,39 @@ def compare_results(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[st
     }
 
 
+def time_sequential_and_overlapped(
+    models_dir: Path,
+    threads: int,
+    cal: dict[str, Any],
+    frames: list[Any],
+    warmup: int,
+    label: str,
+    results: list[dict[str, Any]] | None = None,
+    overlap: bool = True,
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Time an export twice, each with its own runtime: with the graphs one after another and
+    ``threads`` for every graph (the per-module figures, comparable with eager), then as
+    ``uniad serve`` runs it (``Runtime(models_dir, threads)``: independent graphs overlapped,
+    ``service.runtime.overlap_threads``). The sessions are freed after each pass (their arenas
+    keep the peak activations; base's torch pass reached 20-22 GB RSS with them alive)."""
+    from service.runtime import Runtime
+
+    rt = Runtime(models_dir, threads=threads, overlap=False)
+    seq = time_runtime(rt, cal, frames, warmup, label, results)
+    rt.close()
+    del rt
+    gc.collect()
+    ovl = None
+    if overlap:
+        rt = Runtime(models_dir, threads=threads)
+        ovl = time_runtime(rt, cal, frames, warmup, f"{label}, overlapped")
+        ovl["graph_threads"] = dict(rt.backend.graph_threads)
+        rt.close()
+        del rt
+        gc.collect()
+    return seq, ovl
+
+
 def int8_bench(
     models_dir: Path,
     tmp: Path,
@@ -323,23 +356,16 @@ def int8_bench(
     """Quantize the export (``export.quantize``, calibrated on the scene's first frames) and
     time it like the fp32 one; keys ``onnxruntime_int8`` (+ ``_overlapped``)."""
     from export.quantize import SCHEMES, quantize_export
-    from service.runtime import Runtime
 
     qdir = tmp / "int8"
     calib = frames[: max(1, min(calibration_frames, len(frames)))]
     print(f"quantizing to int8 (calibration: {len(calib)} frames) ...")
     quantize_export(models_dir, qdir, cal, calib, threads=threads, describe_frames="bench scene")
-    qrt = Runtime(qdir, threads=threads, overlap=False)
     res: list[dict[str, Any]] = []
-    out: dict[str, Any] = {}
-    out["onnxruntime_int8"] = time_runtime(qrt, cal, frames, warmup, "onnxruntime int8", res)
-    qrt.overlap = True
-    out["onnxruntime_int8_overlapped"] = (
-        time_runtime(qrt, cal, frames, warmup, "onnxruntime int8, overlapped") if overlap else None
+    seq, ovl = time_sequential_and_overlapped(
+        qdir, threads, cal, frames, warmup, "onnxruntime int8", res, overlap
     )
-    qrt.close()
-    del qrt
-    gc.collect()
+    out: dict[str, Any] = {"onnxruntime_int8": seq, "onnxruntime_int8_overlapped": ovl}
     out["onnxruntime_int8"].update(
         {
             "schemes": dict(SCHEMES),
@@ -373,11 +399,12 @@ def run_bench(args: argparse.Namespace) -> int:
         models_dir = Path(args.models) if args.models else bundled_models_dir()
         report["weights"] = str(models_dir)
 
+    from service.manifest import load_manifest
     from service.runtime import Runtime
 
-    rt = Runtime(models_dir, threads=threads)
-    report["config"] = rt.config["name"]
-    hi, wi = rt.config["image_size_hw"]
+    model_config = load_manifest(models_dir, verify_files=False)["config"]
+    report["config"] = model_config["name"]
+    hi, wi = model_config["image_size_hw"]
     n = args.warmup + args.frames
     ds, scene = open_scene(args.data, args.scene, n, (int(wi), int(hi)), args.seed, tmp)
     report.update({"scene": scene, "frames": args.frames, "warmup": args.warmup})
@@ -388,22 +415,11 @@ def run_bench(args: argparse.Namespace) -> int:
         )
 
     print(f"onnxruntime ({threads} threads), {len(frames)} frames of {scene} ...")
-    # per-module figures with the graphs one after another; end to end also with the
-    # independent graphs overlapped (the runtime's default, Runtime(overlap=True))
-    rt.overlap = False
     fp32_results: list[dict[str, Any]] = []
-    report["onnxruntime"] = time_runtime(rt, cal, frames, args.warmup, "onnxruntime", fp32_results)
     overlap = not getattr(args, "no_overlap", False)
-    rt.overlap = True
-    report["onnxruntime_overlapped"] = (
-        time_runtime(rt, cal, frames, args.warmup, "onnxruntime, overlapped") if overlap else None
+    report["onnxruntime"], report["onnxruntime_overlapped"] = time_sequential_and_overlapped(
+        models_dir, threads, cal, frames, args.warmup, "onnxruntime", fp32_results, overlap
     )
-    rt.close()
-    model_config = rt.config
-    # free the sessions (and their memory arenas, which keep the peak activations) before
-    # the next backend: with them alive, base's torch pass reached 20-22 GB RSS (of 24)
-    del rt
-    gc.collect()
     report["peak_rss_mib_onnxruntime"] = round(peak_rss_mib(), 1)
     if getattr(args, "int8", False):
         report.update(

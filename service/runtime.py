@@ -99,6 +99,23 @@ class Backend(Protocol):
     def run(self, graph: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
 
 
+#: Graphs that run beside another one with ``overlap``: ``map`` beside ``track`` and
+#: ``track_update``, ``planner`` beside ``occ`` (which runs on alone after the short planner).
+SIDE_BY_SIDE = ("track", "track_update", "map", "planner")
+
+
+def overlap_threads(threads: int) -> dict[str, int]:
+    """Per-graph intra-op threads for the overlapped runtime: half of ``threads`` for each of
+    the graphs that run side by side, so two of them do not oversubscribe the cores.
+
+    Measured on the build machine (nano graphs, 2 threads, scratch script): ``track`` beside
+    ``map`` took 11.1 ms at one thread each against 15.7 ms at two each (20.2 one after the
+    other); ``occ`` beside ``planner`` 24.4 ms either way.
+    """
+    half = max(1, threads // 2)
+    return {g: half for g in SIDE_BY_SIDE}
+
+
 class OnnxBackend:
     """One onnxruntime ``InferenceSession`` per graph of an exported model directory.
 
@@ -235,7 +252,8 @@ class Runtime:
     thread (``map`` beside ``track`` + ``track_update``, ``planner`` beside ``occ``); the
     results are the same either way, only the wall time differs (timing_ms then holds each
     graph's own wall time, and the graphs' sum exceeds ``total``). ``graph_threads``: per-graph
-    intra-op threads that override ``threads`` (OnnxBackend).
+    intra-op threads that override ``threads`` (OnnxBackend); by default, with ``overlap`` and
+    ``threads`` > 1, the graphs that run side by side share the threads (``overlap_threads``).
     Raises :class:`ManifestError` for a directory that cannot be served.
     """
 
@@ -280,6 +298,8 @@ class Runtime:
         self.map_stuff_logit = _logit(float(rt.get("map_stuff_threshold", 0.5)))
         self.optimizer_cfg: dict[str, Any] = dict(self.config.get("optimizer", {}))
         if backend is None:
+            if graph_threads is None and self.overlap and threads is not None and threads > 1:
+                graph_threads = overlap_threads(threads)
             backend = OnnxBackend(
                 self.models_dir, self.manifest, threads, providers, memory_arena, graph_threads
             )
