@@ -264,8 +264,26 @@ def export_model(
             "simplified": bool(simplify),
         },  # fmt: skip
     )
+    manifest["runtime"]["overlap_split_threads"] = overlap_split_threads(cfg)
     write_manifest(out, manifest)
     return manifest
+
+
+#: Below this many GFLOPs per frame a graph is bound by per-operator overhead, not arithmetic:
+#: two such graphs side by side run faster on one thread each than on all threads each.
+#: Measured on the build machine at 2 threads (docs/BENCHMARKS.md): nano's track + map (0.23 +
+#: 0.34 GFLOPs) 11.1 ms at one thread each, 15.7 ms at two each; tiny's (21 + 33 GFLOPs) made
+#: the overlapped frame 13 % slower at one thread each (1935 vs 1711 ms sequential).
+OVERHEAD_BOUND_GFLOPS = 1.0
+
+
+def overlap_split_threads(cfg: Any) -> bool:
+    """Whether the runtime should split its threads between graphs that run side by side
+    (``service.runtime.overlap_threads``): when each of them is overhead-bound."""
+    from model.flops import model_info
+
+    mods = model_info(cfg)["modules"]
+    return all(mods[m]["gflops"] < OVERHEAD_BOUND_GFLOPS for m in ("track", "map", "planner"))
 
 
 def _save_checked(proto: onnx.ModelProto, path: Path) -> None:

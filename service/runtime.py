@@ -252,8 +252,10 @@ class Runtime:
     thread (``map`` beside ``track`` + ``track_update``, ``planner`` beside ``occ``); the
     results are the same either way, only the wall time differs (timing_ms then holds each
     graph's own wall time, and the graphs' sum exceeds ``total``). ``graph_threads``: per-graph
-    intra-op threads that override ``threads`` (OnnxBackend); by default, with ``overlap`` and
-    ``threads`` > 1, the graphs that run side by side share the threads (``overlap_threads``).
+    intra-op threads that override ``threads`` (OnnxBackend); by default, with ``overlap``,
+    ``threads`` > 1 and a manifest whose ``runtime.overlap_split_threads`` is true (small,
+    overhead-bound graphs: nano), the graphs that run side by side share the threads
+    (``overlap_threads``).
     Raises :class:`ManifestError` for a directory that cannot be served.
     """
 
@@ -298,7 +300,8 @@ class Runtime:
         self.map_stuff_logit = _logit(float(rt.get("map_stuff_threshold", 0.5)))
         self.optimizer_cfg: dict[str, Any] = dict(self.config.get("optimizer", {}))
         if backend is None:
-            if graph_threads is None and self.overlap and threads is not None and threads > 1:
+            split = bool(rt.get("overlap_split_threads", False))  # written by the exporter
+            if split and graph_threads is None and self.overlap and threads and threads > 1:
                 graph_threads = overlap_threads(threads)
             backend = OnnxBackend(
                 self.models_dir, self.manifest, threads, providers, memory_arena, graph_threads

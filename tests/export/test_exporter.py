@@ -169,3 +169,13 @@ def test_plan_only_planner_exports_with_the_contract_inputs(tmp_path: Path) -> N
     feeds["sdc_motion_queries"] = feeds["sdc_motion_queries"] - 3.0
     (b,) = sess.run(None, feeds)
     np.testing.assert_array_equal(a, b)
+
+
+def test_the_manifest_says_whether_side_by_side_graphs_split_the_threads(nano_export) -> None:
+    from export.exporter import overlap_split_threads
+    from model.config import tiny
+
+    # nano's graphs are overhead-bound (< 1 GFLOP each), tiny's are not (docs/BENCHMARKS.md)
+    assert overlap_split_threads(nano()) is True and overlap_split_threads(tiny()) is False
+    manifest = json.loads((Path(nano_export[0]) / "manifest.json").read_text())
+    assert manifest["runtime"]["overlap_split_threads"] is True

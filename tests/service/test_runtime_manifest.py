@@ -114,6 +114,14 @@ def test_map_mask_thresholds_come_from_the_manifest(model_copy: Path, small_worl
         cells(1.5, 0.5)
 
 
+def test_split_threads_only_when_the_manifest_asks(model_copy: Path) -> None:
+    _edit_manifest(model_copy, lambda m: m["runtime"].update(overlap_split_threads=False))
+    assert set(Runtime(model_copy, threads=2).backend.graph_threads.values()) == {2}
+    _edit_manifest(model_copy, lambda m: m["runtime"].update(overlap_split_threads=True))
+    assert Runtime(model_copy, threads=2).backend.graph_threads["planner"] == 1
+    assert set(Runtime(model_copy, threads=2, overlap=False).backend.graph_threads.values()) == {2}
+
+
 def test_graph_threads_override_the_thread_count_per_graph() -> None:
     rt = Runtime(threads=2, graph_threads={"map": 1, "planner": 1})
     got = {g: s.get_session_options().intra_op_num_threads for g, s in rt.backend.sessions.items()}
@@ -147,3 +155,27 @@ def test_the_map_output_score_does_not_change_what_motion_attends(
     _, all_in = run(map_query_score=0.3, motion_map_score=0.0)  # motion attends every query
     _, none_in = run(map_query_score=0.3, motion_map_score=1.1)  # and none
     assert all_in["map_mask"].all() and not none_in["map_mask"].any()
+
+
+def test_overlapped_runtime_gives_the_sequential_results(small_world) -> None:
+    # overlap (side thread + per-graph threads of overlap_threads) changes the wall time only
+    from service.runtime import SIDE_BY_SIDE, overlap_threads
+    from tests.fixtures.models import scene_frames
+
+    assert overlap_threads(2) == {g: 1 for g in SIDE_BY_SIDE}
+    assert overlap_threads(1) == {g: 1 for g in SIDE_BY_SIDE}
+    assert overlap_threads(8) == {g: 4 for g in SIDE_BY_SIDE}
+    frames, calib = scene_frames(small_world, 4)
+    ovl, seq = Runtime(threads=2), Runtime(threads=2, overlap=False)
+    # the bundled manifest asks for split threads (overhead-bound nano graphs)
+    assert ovl.backend.graph_threads["map"] == 1 and seq.backend.graph_threads["map"] == 2
+    s_o, s_s = ovl.new_state(calib), seq.new_state(calib)
+    for fr in frames:
+        s_o, a = ovl.step(s_o, fr)
+        s_s, b = seq.step(s_s, fr)
+        assert [t["id"] for t in a["tracks"]] == [t["id"] for t in b["tracks"]]
+        for ta, tb in zip(a["tracks"], b["tracks"], strict=True):
+            np.testing.assert_allclose(ta["center"], tb["center"], atol=1e-3)
+        np.testing.assert_allclose(a["plan"]["trajectory"], b["plan"]["trajectory"], atol=1e-3)
+        assert a["occupancy"]["shape"] == b["occupancy"]["shape"]
+    ovl.close()
