@@ -1,0 +1,86 @@
+"""Classify a model's output tracks on held-out frames (a diagnostic, not a metric).
+
+    .venv/bin/python scripts/probe_tracks.py --models models/uniad-nano --data data/val
+
+Replays the first ``--frames`` keyframes of the first ``--scenes`` scenes through the runtime and
+puts every output track, highest score first, in one of four bins by its BEV centre: ``tp`` (a
+GT box of its class within 2 m that no higher-scored track took), ``dup`` (such a box, already
+taken), ``other_class`` (only a box of another class within 2 m) or ``far`` (no GT box within 2
+m). Prints the count, the median score and the range from the ego per bin: whether the false
+positives that keep AMOTA at 0 are duplicates of found objects or detections of nothing
+(docs/TRAINING.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+MATCH_M = 2.0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", type=Path, default=None, help="export directory (default: bundled)")
+    ap.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    ap.add_argument("--scenes", type=int, default=6, help="first N scenes")
+    ap.add_argument("--frames", type=int, default=40, help="keyframes per scene")
+    args = ap.parse_args()
+
+    from metrics.evaluate import _calibration, _frame
+    from service.runtime import Frame, Runtime
+    from uniad.conventions import CLASSES
+    from uniad.dataset import NuScenesDataset
+
+    ds = NuScenesDataset(args.data, split="all")
+    rt = Runtime(args.models, threads=1)
+    bins: dict[str, list[tuple[float, float, float]]] = {
+        k: [] for k in ("tp", "dup", "other_class", "far")
+    }  # (score, range from the ego, distance to the nearest GT box)
+    frames = 0
+    for scene in ds.scene_names()[: args.scenes]:
+        state = None
+        for tok in ds.scene_samples(scene)[: args.frames]:
+            s = ds.load(tok)
+            if state is None:
+                state = rt.new_state(_calibration(s))
+            state, res = rt.step(state, _frame(s, Frame))
+            frames += 1
+            gt = s.gt_boxes[:, :2]
+            gt_cls = np.array([CLASSES[int(c)] for c in s.gt_labels])
+            taken: set[int] = set()
+            for t in sorted(res["tracks"], key=lambda t: -t["score"]):
+                c = np.asarray(t["center"][:2])
+                d = np.linalg.norm(gt - c, axis=1) if len(gt) else np.full(1, np.inf)
+                same = (gt_cls == t["label"]) if len(gt) else np.zeros(1, bool)
+                ds_same = np.where(same, d, np.inf)
+                j = int(np.argmin(ds_same))
+                if ds_same[j] < MATCH_M:
+                    kind = "dup" if j in taken else "tp"
+                    taken.add(j)
+                else:
+                    kind = "other_class" if d.min() < MATCH_M else "far"
+                bins[kind].append((t["score"], float(np.linalg.norm(c)), float(d.min())))
+    print(f"{frames} keyframes of {min(args.scenes, len(ds.scene_names()))} scenes of {args.data}")
+    for kind, rows in bins.items():
+        if not rows:
+            print(f"{kind:12s} n=0")
+            continue
+        a = np.asarray(rows)
+        rng = a[:, 1]
+        print(
+            f"{kind:12s} n={len(a):5d}  score median {np.median(a[:, 0]):.3f}  range from the "
+            f"ego <20 m {np.mean(rng < 20):.2f}, 20-35 m {np.mean((rng >= 20) & (rng < 35)):.2f}, "
+            f">35 m {np.mean(rng >= 35):.2f}"
+            + (f"  nearest GT median {np.median(a[:, 2]):.1f} m" if kind == "far" else "")
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
