@@ -155,10 +155,8 @@ class OnnxBackend:
         # just finished would steal the cores from the next one (measured: 2 threads were
         # slower than 1 with spinning on), so idle workers sleep instead.
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        if threads is not None:
-            if threads < 1:
-                raise ValueError(f"threads must be >= 1, got {threads}")
-            opts.intra_op_num_threads = int(threads)
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
         unknown = sorted(set(graph_threads or {}) - set(GRAPHS))
         if unknown:
             raise ValueError(f"graph_threads names unknown graphs {unknown}; graphs: {GRAPHS}")
