@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from service.providers import PRECISIONS, PROVIDER_CHOICES
+
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
@@ -36,6 +38,21 @@ def register(subparsers: Any) -> None:
     p.add_argument("--warmup", type=int, default=3, help="warm-up frames (default 3)")
     p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--provider",
+        choices=PROVIDER_CHOICES,
+        default="auto",
+        help="onnxruntime execution provider (default auto, as uniad serve: openvino where "
+        "installed, else cpu); with another than cpu the CPU provider is timed too",
+    )
+    p.add_argument(
+        "--precision", choices=PRECISIONS, default="fp32", help="fp32, or bf16 with openvino"
+    )
+    p.add_argument(
+        "--no-cpu-provider",
+        action="store_true",
+        help="do not also time onnxruntime's CPU provider when --provider is another",
+    )
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch eager comparison")
     p.add_argument(
         "--no-overlap",

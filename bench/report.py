@@ -41,7 +41,8 @@ def markdown(report: dict[str, Any]) -> str:
         f"# uniad bench: config `{report['config']}`",
         "",
         f"Machine: {m.get('cpu')} ({m.get('logical_cores')} logical cores, {m.get('memory_gib')} GiB, "
-        f"ISA {', '.join(m.get('isa', []))}); threads {report.get('threads')}; "
+        f"ISA {', '.join(m.get('isa', []))}); threads {report.get('threads')}; onnxruntime "
+        f"execution provider `{report.get('provider', 'cpu')}`, {report.get('precision', 'fp32')}; "
         f"{report.get('frames')} timed frames after {report.get('warmup')} warm-up frames of scene "
         f"`{report.get('scene')}`.",
         "",
@@ -58,10 +59,16 @@ def markdown(report: dict[str, Any]) -> str:
             if (gs := report.get("grid_sample_ms"))
             else []
         ),
-        "| module | GFLOPs | onnxruntime p50 / p90 / p99 ms | torch eager p50 / p90 / p99 ms | speed-up | ORT GFLOP/s | % of ORT fp32 peak |",
-        "|---|---|---|---|---|---|---|",
     ]
     ort, tor = report.get("onnxruntime") or {}, report.get("torch") or {}
+    cpu = report.get("onnxruntime_cpu") or {}
+    prov = report.get("provider", "cpu")
+    lines += [
+        f"| module | GFLOPs | onnxruntime {prov} p50 / p90 / p99 ms | torch eager p50 / p90 / p99 ms "
+        f"| speed-up | ORT GFLOP/s | % of ORT fp32 peak |"
+        + (" onnxruntime cpu p50 ms | cpu speed-up |" if cpu else ""),
+        "|---|---|---|---|---|---|---|" + ("---|---|" if cpu else ""),
+    ]
     peak = report.get("peaks", {}).get("ort_fp32_gflops") or float("nan")
     gfl = report.get("gflops", {})
     names = list((ort.get("modules_ms") or {}).keys()) or list((tor.get("modules_ms") or {}).keys())
@@ -76,6 +83,11 @@ def markdown(report: dict[str, Any]) -> str:
             if name == "end_to_end"
             else (tor.get("modules_ms") or {}).get(name)
         )
+        c = (
+            cpu.get("end_to_end_ms")
+            if name == "end_to_end"
+            else (cpu.get("modules_ms") or {}).get(name)
+        )
         g = sum(v for v in gfl.values() if v) if name == "end_to_end" else gfl.get(name)
         o_p50 = (o or {}).get("p50") or 0.0
         t_p50 = (t or {}).get("p50") or 0.0
@@ -87,6 +99,7 @@ def markdown(report: dict[str, Any]) -> str:
             + " | "
             + (f"{_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p99'])}" if t else "-")
             + f" | {_fmt(su, 2)}x | {_fmt(ach)} | {_fmt(100 * ach / peak if ach else None)} |"
+            + (_cpu_cells(c, t_p50) if cpu else "")
         )
     o2 = (report.get("onnxruntime_overlapped") or {}).get("end_to_end_ms")
     t2 = (report.get("torch_overlapped") or {}).get("end_to_end_ms")
@@ -98,18 +111,33 @@ def markdown(report: dict[str, Any]) -> str:
             + " | "
             + (f"{_fmt(t2['p50'])} / {_fmt(t2['p90'])} / {_fmt(t2['p99'])}" if t2 else "-")
             + f" | {_fmt(su2, 2)}x | - | - |"
+            + (" - | - |" if cpu else "")
         )
     lines += [
         "",
         "Modules: the graphs run one after another (`Runtime(overlap=False)`), every one with "
-        "the same intra-op threads; the last row is the runtime as `uniad serve` runs it: `map` "
-        "beside `track` and `planner` beside `occ` on a second thread, onnxruntime threads per "
-        f"graph {_graph_threads(report)} (torch keeps its threads).",
+        "the same intra-op threads; the overlapped row runs `map` beside `track` and `planner` "
+        "beside `occ` on a second thread, onnxruntime threads per graph "
+        f"{_graph_threads(report)} (torch keeps its threads). `uniad serve` runs the "
+        + (
+            "overlapped way."
+            if report.get("served_overlapped", True)
+            else f"graphs one after another on the {prov} provider (the end_to_end row)."
+        ),
         "",
         f"onnxruntime over torch eager (end to end p50): {_fmt(report.get('speedup_onnxruntime_over_torch'), 2)}x "
         f"sequential, {_fmt(report.get('speedup_onnxruntime_over_torch_overlapped'), 2)}x overlapped; "
         f"peak RSS {_fmt(report.get('peak_rss_mib'))} MiB.",
     ]
+    if cpu:
+        d = cpu.get(f"versus_{prov}") or {}
+        lines += [
+            "",
+            f"onnxruntime's CPU provider on the same export and frames (one graph after another): "
+            f"{_fmt(report.get('speedup_onnxruntime_cpu_over_torch'), 2)}x torch eager; its "
+            f"results against {prov}'s: plan max |difference| {_fmt(d.get('plan_max_abs_m'), 4)} m, "
+            f"tracks {d.get(f'tracks_{prov}')} ({d.get('tracks_cpu')} on cpu).",
+        ]
     lines += _int8_lines(report)
     svc = report.get("service") or {}
     if svc.get("runs"):
@@ -130,6 +158,12 @@ def markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _cpu_cells(c: dict[str, Any] | None, t_p50: float) -> str:
+    """The CPU-provider cells of a row: p50 and its speed-up over torch eager."""
+    cp = (c or {}).get("p50") or 0.0
+    return f" {_fmt(cp or None)} | {_fmt(t_p50 / cp if cp and t_p50 else None, 2)}x |"
+
+
 def _graph_threads(report: dict[str, Any]) -> str:
     gt = (report.get("onnxruntime_overlapped") or {}).get("graph_threads") or {}
     return ", ".join(f"{g} {n}" for g, n in gt.items()) if gt else "as above"
@@ -140,15 +174,17 @@ def _int8_lines(report: dict[str, Any]) -> list[str]:
     q = report.get("onnxruntime_int8")
     if not q:
         return []
-    ort, tor = report.get("onnxruntime") or {}, report.get("torch") or {}
+    # int8 runs on the CPU provider: compare with its fp32 figures where they were timed
+    ort = report.get("onnxruntime_cpu") or report.get("onnxruntime") or {}
+    tor = report.get("torch") or {}
     lines = [
         "",
-        "### onnxruntime int8 (`uniad bench --int8`)",
+        "### onnxruntime int8 (`uniad bench --int8`, CPU provider)",
         "",
         f"Quantized in this run by `export.quantize` ({q.get('schemes')}), calibrated on "
         f"{q.get('calibration_frames')} frames of the benchmark scene.",
         "",
-        "| module | int8 p50 / p90 / p99 ms | over ORT fp32 | over torch eager |",
+        "| module | int8 p50 / p90 / p99 ms | over ORT cpu fp32 | over torch eager |",
         "|---|---|---|---|",
     ]
     names = list((q.get("modules_ms") or {}).keys())

@@ -152,7 +152,14 @@ def graph_gflops(backend: Any, cfg: Any) -> dict[str, float]:
 class _Server:
     """``uniad serve`` in a subprocess on loopback, stopped on exit."""
 
-    def __init__(self, models_dir: Path, threads: int, streams: int) -> None:
+    def __init__(
+        self,
+        models_dir: Path,
+        threads: int,
+        streams: int,
+        provider: str = "auto",
+        precision: str = "fp32",
+    ) -> None:
         self.port, self.zport = _free_port(), _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.zenoh = f"tcp/127.0.0.1:{self.zport}"
@@ -169,6 +176,10 @@ class _Server:
             self.zenoh,
             "--threads",
             str(threads),
+            "--provider",
+            provider,
+            "--precision",
+            precision,
             "--max-concurrent-streams",
             str(streams),
             "--log-level",
@@ -264,12 +275,18 @@ def _service_run(
 
 
 def service_bench(
-    models_dir: Path, scenes: dict[str, tuple[Any, str]], streams: list[int], n: int, threads: int
+    models_dir: Path,
+    scenes: dict[str, tuple[Any, str]],
+    streams: list[int],
+    n: int,
+    threads: int,
+    provider: str = "auto",
+    precision: str = "fp32",
 ) -> dict[str, Any]:
     from clients.replay import scene_frames
 
     runs = []
-    with _Server(models_dir, threads, max(streams)) as server:
+    with _Server(models_dir, threads, max(streams), provider, precision) as server:
         for label, (ds, name) in scenes.items():
             cal, it, _ = scene_frames(ds.dataroot, name, max_frames=n)
             frames = list(it)
@@ -285,9 +302,14 @@ def service_bench(
 
 
 # --- the command -----------------------------------------------------------------------------
-def compare_results(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, Any]:
+def compare_results(
+    a: list[dict[str, Any]],
+    b: list[dict[str, Any]],
+    names: tuple[str, str] = ("fp32", "int8"),
+) -> dict[str, Any]:
     """How far results ``b`` are from ``a`` (same frames): the plan, and for each track of
-    ``a`` the distance to the nearest track of ``b`` in the same frame (ids may differ)."""
+    ``a`` the distance to the nearest track of ``b`` in the same frame (ids may differ);
+    ``names`` label the track counts (``tracks_<name>``)."""
     plan = 0.0
     na = nb = 0
     nearest: list[float] = []
@@ -303,8 +325,8 @@ def compare_results(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[st
             nearest.extend(float(x) for x in d)
     return {
         "plan_max_abs_m": round(plan, 4),
-        "tracks_fp32": na,
-        "tracks_int8": nb,
+        f"tracks_{names[0]}": na,
+        f"tracks_{names[1]}": nb,
         "track_nearest_median_m": round(float(np.median(nearest)), 4) if nearest else None,
     }
 
@@ -318,22 +340,27 @@ def time_sequential_and_overlapped(
     label: str,
     results: list[dict[str, Any]] | None = None,
     overlap: bool = True,
+    provider: str = "cpu",
+    precision: str = "fp32",
 ) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """Time an export twice, each with its own runtime: with the graphs one after another and
     ``threads`` for every graph (the per-module figures, comparable with eager), then as
-    ``uniad serve`` runs it (``Runtime(models_dir, threads)``: independent graphs overlapped,
-    ``service.runtime.overlap_threads``). The sessions are freed after each pass (their arenas
-    keep the peak activations; base's torch pass reached 20-22 GB RSS with them alive)."""
+    overlapped as ``uniad serve`` runs them on the cpu provider (``Runtime(models_dir,
+    threads)``: independent graphs side by side, ``service.runtime.overlap_threads``; on
+    openvino the service runs them one after another, the first pass). The sessions are freed after each pass (their arenas
+    keep the peak activations; base's torch pass reached 20-22 GB RSS with them alive).
+    ``provider`` / ``precision``: the execution provider of both passes (service.providers)."""
     from service.runtime import Runtime
 
-    rt = Runtime(models_dir, threads=threads, overlap=False)
+    kw = {"provider": provider, "precision": precision}
+    rt = Runtime(models_dir, threads=threads, overlap=False, **kw)
     seq = time_runtime(rt, cal, frames, warmup, label, results)
     rt.close()
     del rt
     gc.collect()
     ovl = None
     if overlap:
-        rt = Runtime(models_dir, threads=threads)
+        rt = Runtime(models_dir, threads=threads, overlap=True, **kw)
         ovl = time_runtime(rt, cal, frames, warmup, f"{label}, overlapped")
         ovl["graph_threads"] = dict(rt.backend.graph_threads)
         rt.close()
@@ -354,7 +381,9 @@ def int8_bench(
     calibration_frames: int = 4,
 ) -> dict[str, Any]:
     """Quantize the export (``export.quantize``, calibrated on the scene's first frames) and
-    time it like the fp32 one; keys ``onnxruntime_int8`` (+ ``_overlapped``)."""
+    time it like the fp32 one on onnxruntime's CPU provider (its int8 kernels; OpenVINO ran
+    the nano int8 graphs no faster than its fp32 ones); keys ``onnxruntime_int8`` (+
+    ``_overlapped``)."""
     from export.quantize import SCHEMES, quantize_export
 
     qdir = tmp / "int8"
@@ -382,7 +411,18 @@ def run_bench(args: argparse.Namespace) -> int:
     tmp_ctx = tempfile.TemporaryDirectory(prefix="uniad-bench-")
     tmp = Path(tmp_ctx.name)
     threads = int(args.threads)
-    report: dict[str, Any] = {"machine": cpu_info(), "threads": threads}
+    from service.providers import check_precision, resolve_provider
+
+    provider = resolve_provider(getattr(args, "provider", "auto"))
+    precision = check_precision(provider, getattr(args, "precision", "fp32"))
+    report: dict[str, Any] = {
+        "machine": cpu_info(),
+        "threads": threads,
+        "provider": provider,
+        "precision": precision,
+        # what uniad serve runs with this provider (Runtime's default)
+        "served_overlapped": provider == "cpu",
+    }
 
     model = cfg = None
     if args.config:
@@ -414,13 +454,35 @@ def run_bench(args: argparse.Namespace) -> int:
             f"uniad bench: scene {scene!r} has {len(frames)} keyframes, need > {args.warmup}"
         )
 
-    print(f"onnxruntime ({threads} threads), {len(frames)} frames of {scene} ...")
+    print(
+        f"onnxruntime ({provider} provider, {precision}, {threads} threads), {len(frames)} "
+        f"frames of {scene} ..."
+    )
     fp32_results: list[dict[str, Any]] = []
     overlap = not getattr(args, "no_overlap", False)
     report["onnxruntime"], report["onnxruntime_overlapped"] = time_sequential_and_overlapped(
-        models_dir, threads, cal, frames, args.warmup, "onnxruntime", fp32_results, overlap
+        models_dir,
+        threads,
+        cal,
+        frames,
+        args.warmup,
+        f"onnxruntime {provider}",
+        fp32_results,
+        overlap,
+        provider,
+        precision,
     )
     report["peak_rss_mib_onnxruntime"] = round(peak_rss_mib(), 1)
+    report["onnxruntime_cpu"] = None
+    if provider != "cpu" and not getattr(args, "no_cpu_provider", False):
+        # the CPU provider on the same export and frames, one graph after another
+        cpu_results: list[dict[str, Any]] = []
+        report["onnxruntime_cpu"], _ = time_sequential_and_overlapped(
+            models_dir, threads, cal, frames, args.warmup, "onnxruntime cpu", cpu_results, False
+        )
+        report["onnxruntime_cpu"]["versus_" + provider] = compare_results(
+            cpu_results, fp32_results, ("cpu", provider)
+        )
     if getattr(args, "int8", False):
         report.update(
             int8_bench(models_dir, tmp, cal, frames, args.warmup, threads, fp32_results, overlap)
@@ -458,6 +520,9 @@ def run_bench(args: argparse.Namespace) -> int:
             report["torch"]["end_to_end_ms"]["p50"],
         )
         report["speedup_onnxruntime_over_torch"] = round(t / o, 3) if o > 0 else None
+        if report.get("onnxruntime_cpu"):
+            c = report["onnxruntime_cpu"]["end_to_end_ms"]["p50"]
+            report["speedup_onnxruntime_cpu_over_torch"] = round(t / c, 3) if c > 0 else None
         if overlap:
             o2, t2 = (
                 report["onnxruntime_overlapped"]["end_to_end_ms"]["p50"],
@@ -489,7 +554,9 @@ def run_bench(args: argparse.Namespace) -> int:
                 None, None, args.service_frames, (1600, 900), args.seed, tmp
             )
         print(f"service path: streams {streams}, {args.service_frames} frames per stream ...")
-        report["service"] = service_bench(models_dir, sizes, streams, args.service_frames, threads)
+        report["service"] = service_bench(
+            models_dir, sizes, streams, args.service_frames, threads, provider, precision
+        )
 
     (out / "bench.json").write_text(json.dumps(report, indent=2, allow_nan=False))
     md = markdown(report)

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from service.providers import PRECISIONS, PROVIDER_CHOICES
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -22,6 +24,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--max-scenes", type=int, default=None, help="only the first N scenes")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument(
+        "--provider",
+        choices=PROVIDER_CHOICES,
+        default="auto",
+        help="onnxruntime execution provider (default auto, as uniad serve)",
+    )
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="fp32 or bf16")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -44,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
             models=args.models,
             max_scenes=args.max_scenes,
             threads=args.threads,
+            provider=args.provider,
+            precision=args.precision,
             progress=not args.no_progress,
         )
     except ValueError as e:  # DatasetError, ManifestError and bad arguments

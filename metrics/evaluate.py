@@ -347,6 +347,8 @@ def evaluate_split(
     max_scenes: int | None = None,
     threads: int | None = None,
     progress: bool = True,
+    provider: str | None = None,
+    precision: str = "fp32",
 ) -> dict[str, Any]:
     """Replay ``split`` of the dataroot ``data`` through ``Runtime(models)``; returns metrics.
 
@@ -368,7 +370,12 @@ def evaluate_split(
         scenes = scenes[:max_scenes]
     if not scenes:
         raise ValueError(f"split {split!r} of {data} has no scenes; pick another split or 'all'")
-    rt = Runtime(Path(models) if models is not None else None, threads=threads)
+    rt = Runtime(
+        Path(models) if models is not None else None,
+        threads=threads,
+        provider=provider,
+        precision=precision,
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     ev = Evaluator(rt.grid)
     total = sum(len(ds.scene_samples(s)) for s in scenes)
@@ -415,6 +422,8 @@ def evaluate_split(
         "models": str(rt.models_dir),
         "model": {"name": rt.model_name, "version": rt.model_version},
         "config": rt.config.get("name"),
+        "provider": getattr(rt.backend, "provider", None),
+        "precision": getattr(rt.backend, "precision", None),
         "replay_s": round(replay_s, 3),
         "frames_per_s": round(ev.num_frames / replay_s, 3) if replay_s > 0 else None,
     }

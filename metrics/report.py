@@ -44,7 +44,8 @@ def markdown_report(metrics: dict[str, Any]) -> str:
             f"Model `{model.get('name', '?')}` {model.get('version', '')} (config "
             f"`{meta.get('config')}`) on `{meta.get('data')}`, split `{meta.get('split')}`: "
             f"{len(meta.get('scenes', []))} scenes, {meta.get('frames')} keyframes, replayed "
-            f"through the ONNX runtime at {_fmt(meta.get('frames_per_s'), 2)} frames/s.",
+            f"through the ONNX runtime ({meta.get('provider') or 'cpu'} provider, "
+            f"{meta.get('precision') or 'fp32'}) at {_fmt(meta.get('frames_per_s'), 2)} frames/s.",
             "",
         ]
     header = (

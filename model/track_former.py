@@ -45,6 +45,8 @@ QUERY_INITS = ("learned", "bev_heatmap")
 
 #: Additive attention bias of a masked key (finite, so a fully masked row stays NaN-free).
 MASK_BIAS = -1e9
+#: |heatmap logit| above which BEV query selection ranks cells by index alone (sigmoid 1 - 2e-28)
+LOGIT_CLAMP = 64.0
 
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
@@ -266,11 +268,13 @@ class TrackFormer(nn.Module):
         # the cell index breaking ties: the ranking is then the same in every backend (torch
         # and onnxruntime differ by ~1e-6, which reorders near-equal scores otherwise) unless a
         # logit sits within that much of a bin edge. 3 x 3 local maxima first, then the rest.
-        q = torch.floor(heatmap.amax(-1).clamp(-4096.0, 4096.0) * 16.0)  # (B, HW)
+        # The key is int32 (at most 6144 * 2**16 < 2**31): OpenVINO's CPU plugin computes
+        # int64 as int32, and a wider key overflowed there (every selection differed).
+        q = torch.floor(heatmap.amax(-1).clamp(-LOGIT_CLAMP, LOGIT_CLAMP) * 16.0)  # (B, HW)
         pooled = F.max_pool2d(q.reshape(b, 1, h, w), 3, stride=1, padding=1).reshape(b, hw)
-        peak = (q >= pooled).long()
-        cells = torch.arange(hw, device=bev.device)
-        key = ((q.long() + 65536 + peak * 262144) * 65536) + (65535 - cells)  # distinct int64
+        peak = (q >= pooled).int()
+        cells = torch.arange(hw, device=bev.device, dtype=torch.int32)
+        key = (q.int() + 1024 + peak * 4096) * 65536 + (65535 - cells)  # (B, HW) distinct int32
         index = key.topk(self.num_det_queries, dim=1).indices  # (B, Nd)
         ref_xy = torch.gather(
             self.cell_centres.expand(b, hw, 2), 1, index[..., None].expand(-1, -1, 2)

@@ -10,6 +10,8 @@ import argparse
 import logging
 import sys
 
+from service.providers import PRECISIONS, PROVIDER_CHOICES
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -37,6 +39,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-zenoh", action="store_true", help="HTTP only")
     p.add_argument("--threads", type=int, help="onnxruntime threads per graph session")
     p.add_argument(
+        "--provider",
+        choices=PROVIDER_CHOICES,
+        help="onnxruntime execution provider (default auto: openvino where installed, else cpu)",
+    )
+    p.add_argument("--precision", choices=PRECISIONS, help="fp32 (default), or bf16 with openvino")
+    p.add_argument(
         "--max-concurrent-streams",
         type=int,
         metavar="N",
@@ -62,6 +70,8 @@ def settings_from_args(args: argparse.Namespace):  # -> Settings (imported lazil
         "zenoh_connect": args.zenoh_connect,
         "zenoh_prefix": args.zenoh_prefix,
         "threads": args.threads,
+        "provider": args.provider,
+        "precision": args.precision,
         "max_concurrent_streams": args.max_concurrent_streams,
         "stream_idle_s": args.stream_idle_s,
         "max_body_bytes": args.max_body_bytes,

@@ -176,7 +176,8 @@ class Engine:
     """Owns the runtime, the streams and the worker pool; thread-safe.
 
     ``runtime`` may be given (tests share one); otherwise ``start()`` loads
-    ``Runtime(settings.models_dir, settings.threads)`` in a background thread and ``ready``
+    ``Runtime(settings.models_dir, settings.threads, provider=..., precision=...)`` in a
+    background thread and ``ready``
     turns true once it is loaded.
     """
 
@@ -223,9 +224,18 @@ class Engine:
             from service.runtime import Runtime
 
             self._runtime = Runtime(
-                models_dir=self.settings.models_dir, threads=self.settings.threads
+                models_dir=self.settings.models_dir,
+                threads=self.settings.threads,
+                provider=self.settings.provider,
+                precision=self.settings.precision,
             )
-            log.info("models loaded from %s", self.settings.models_dir or "the bundled model")
+            backend = self._runtime.backend
+            log.info(
+                "models loaded from %s (onnxruntime %s provider, %s)",
+                self.settings.models_dir or "the bundled model",
+                getattr(backend, "provider", "?"),
+                getattr(backend, "precision", "?"),
+            )
         except Exception as e:  # surfaced by /readyz and every request
             self._load_error = f"{type(e).__name__}: {e}"
             log.error("could not load the models: %s", self._load_error)

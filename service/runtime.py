@@ -47,6 +47,13 @@ from service.manifest import (
     manifest_summary,
 )
 from service.preprocess import preprocess_cameras
+from service.providers import (
+    check_precision,
+    default_provider,
+    disabled_optimizers,
+    resolve_provider,
+    session_providers,
+)
 from service.result import forecasts_json, map_json, occupancy_json, tracks_json
 from service.stream_state import StateError, StreamState
 from service.tracker import (
@@ -120,8 +127,9 @@ class OnnxBackend:
     """One onnxruntime ``InferenceSession`` per graph of an exported model directory.
 
     ``threads`` sets the intra-op thread count of every session (None: onnxruntime's default,
-    all cores), ``graph_threads`` overrides it per graph (``{"map": 1}``); ``providers`` the
-    execution providers (default CPU). ``memory_arena=False`` turns off onnxruntime's CPU arena
+    all cores), ``graph_threads`` overrides it per graph (``{"map": 1}``); ``provider`` the
+    execution provider (``service.providers``: "auto", "cpu", "openvino") and ``precision``
+    ("fp32", or "bf16" with openvino). ``memory_arena=False`` turns off onnxruntime's CPU arena
     and memory pattern: the peak memory is then the graph's true peak (the arena can round a
     large request up to the next power of two), at about 5 % more latency on nano; meant for the
     large configs.
@@ -134,12 +142,15 @@ class OnnxBackend:
         models_dir: str | Path,
         manifest: dict[str, Any],
         threads: int | None = None,
-        providers: list[str] | None = None,
+        provider: str | None = None,
         memory_arena: bool = True,
         graph_threads: Mapping[str, int] | None = None,
+        precision: str = "fp32",
     ) -> None:
         import onnxruntime as ort
 
+        self.provider = resolve_provider(provider)
+        self.precision = check_precision(self.provider, precision)
         self.models_dir = Path(models_dir)
         self.sessions: dict[str, Any] = {}
         self.output_names: dict[str, list[str]] = {}
@@ -171,11 +182,15 @@ class OnnxBackend:
             opts.intra_op_num_threads = int(n) if n is not None else 0  # 0: onnxruntime's default
             try:
                 sess = ort.InferenceSession(
-                    str(path), sess_options=opts, providers=providers or ["CPUExecutionProvider"]
+                    str(path),
+                    sess_options=opts,
+                    providers=session_providers(self.provider, n, self.precision),
+                    disabled_optimizers=disabled_optimizers(manifest),
                 )
             except Exception as e:  # noqa: BLE001 - onnxruntime raises several types
                 raise ManifestError(
-                    f"onnxruntime cannot load graph {name!r} from {path}: {e}"
+                    f"onnxruntime ({self.provider} provider) cannot load graph {name!r} from "
+                    f"{path}: {e}"
                 ) from None
             ins = [i.name for i in sess.get_inputs()]
             outs = [o.name for o in sess.get_outputs()]
@@ -244,12 +259,16 @@ class Runtime:
     ``models_dir``: an export directory with ``manifest.json`` (None: ``$UNIAD_MODELS`` or the
     bundled ``models/uniad-nano``). ``threads``: onnxruntime intra-op threads per session.
     ``backend``: run the graphs elsewhere (e.g. ``export.torch_backend.TorchBackend``); the
-    manifest still defines the model. ``providers``: onnxruntime execution providers.
+    manifest still defines the model. ``provider`` / ``precision``: onnxruntime's execution
+    provider ("auto" = openvino where installed, else cpu; ``service.providers``).
     ``verify_files``: check every graph's sha256 on load. ``memory_arena``: see OnnxBackend.
     ``overlap``: run the graphs that do not depend on each other at the same time on a second
     thread (``map`` beside ``track`` + ``track_update``, ``planner`` beside ``occ``); the
     results are the same either way, only the wall time differs (timing_ms then holds each
-    graph's own wall time, and the graphs' sum exceeds ``total``). ``graph_threads``: per-graph
+    graph's own wall time, and the graphs' sum exceeds ``total``). None (the default): overlap
+    on the cpu provider and with a given backend, not on openvino (OpenVINO sessions side by
+    side slowed each other down: nano 49.6-53.9 ms overlapped against 47.6-51.1 ms one after
+    another, build machine, 2 threads). ``graph_threads``: per-graph
     intra-op threads that override ``threads`` (OnnxBackend); by default, with ``overlap``,
     ``threads`` > 1 and a manifest whose ``runtime.overlap_split_threads`` is true (small,
     overhead-bound graphs: nano), the graphs that run side by side share the threads
@@ -262,18 +281,25 @@ class Runtime:
         models_dir: str | Path | None = None,
         threads: int | None = None,
         backend: Backend | None = None,
-        providers: list[str] | None = None,
+        provider: str | None = None,
         verify_files: bool = True,
         memory_arena: bool = True,
-        overlap: bool = True,
+        overlap: bool | None = None,
         graph_threads: Mapping[str, int] | None = None,
+        precision: str = "fp32",
     ) -> None:
-        self.overlap = bool(overlap)
+        if backend is None:
+            resolve_provider(provider)  # a bad name fails before the manifest is read
         self._seen_ok: set[bytes] = set()
         self._side: ThreadPoolExecutor | None = None
         self._side_lock = threading.Lock()
         self.models_dir = Path(models_dir) if models_dir is not None else bundled_models_dir()
         self.manifest = load_manifest(self.models_dir, verify_files=verify_files)
+        if backend is None:
+            provider = default_provider(self.manifest, provider)
+        if overlap is None:
+            overlap = backend is not None or provider == "cpu"
+        self.overlap = bool(overlap)
         self.config: dict[str, Any] = self.manifest["config"]
         self.sym = symbols(self.config)
         self.specs = graph_specs(self.config)
@@ -302,7 +328,13 @@ class Runtime:
             if split and graph_threads is None and self.overlap and threads and threads > 1:
                 graph_threads = overlap_threads(threads)
             backend = OnnxBackend(
-                self.models_dir, self.manifest, threads, providers, memory_arena, graph_threads
+                self.models_dir,
+                self.manifest,
+                threads,
+                provider,
+                memory_arena,
+                graph_threads,
+                precision,
             )
         else:
             cfg = getattr(backend, "config", None)

@@ -15,6 +15,8 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from service.providers import PRECISIONS, PROVIDER_CHOICES
+
 #: ``proto/host:port`` as zenoh locators spell them (IPv6 hosts in brackets).
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
 #: A zenoh key-expression prefix: chunks of ``[A-Za-z0-9_\-.]`` separated by ``/``, no wildcards.
@@ -61,6 +63,14 @@ class Settings(BaseSettings):
     zenoh_prefix: str = Field(default="uniad", description="zenoh key prefix")
     threads: int | None = Field(
         default=None, ge=1, description="onnxruntime intra-op threads per session (None = auto)"
+    )
+    provider: str = Field(
+        default="auto",
+        description="onnxruntime execution provider: auto (openvino where installed, else "
+        "cpu), cpu or openvino",
+    )
+    precision: str = Field(
+        default="fp32", description="graph precision: fp32, or bf16 with the openvino provider"
     )
     max_concurrent_streams: int = Field(
         default=2, ge=1, description="streams whose frames run at the same time (worker threads)"
@@ -110,6 +120,22 @@ class Settings(BaseSettings):
     @classmethod
     def _endpoints(cls, v: list[str]) -> list[str]:
         return [check_endpoint(e) for e in v]
+
+    @field_validator("provider")
+    @classmethod
+    def _provider(cls, v: str) -> str:
+        v = v.strip().lower()
+        if v not in PROVIDER_CHOICES:
+            raise ValueError(f"unknown provider {v!r}; choose one of {', '.join(PROVIDER_CHOICES)}")
+        return v
+
+    @field_validator("precision")
+    @classmethod
+    def _precision(cls, v: str) -> str:
+        v = v.strip().lower()
+        if v not in PRECISIONS:
+            raise ValueError(f"unknown precision {v!r}; choose one of {', '.join(PRECISIONS)}")
+        return v
 
     @field_validator("zenoh_prefix")
     @classmethod

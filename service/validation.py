@@ -72,6 +72,11 @@ def _field(obj: Any, name: str) -> Any:
     return getattr(obj, name, None)
 
 
+#: Largest accepted |ego position| coordinate in metres (ten times the Earth's radius): beyond it
+#: a pose is a unit or encoding mistake, and the graphs' float32 inputs would lose all precision.
+MAX_GLOBAL_M = 1e8
+
+
 def _finite_array(value: Any, shape: tuple[int, ...], what: str, code: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -193,6 +198,12 @@ def check_image_sizes(
 def check_pose(translation: Any, rotation: Any) -> tuple[np.ndarray, np.ndarray]:
     """Ego-to-global translation (3,) and quaternion (4,) wxyz, finite; raises ``bad_pose``."""
     t = _finite_array(translation, (3,), "ego_pose translation", "bad_pose")
+    if float(np.abs(t).max()) > MAX_GLOBAL_M:
+        raise FrameError(
+            "bad_pose",
+            f"ego_pose translation {t.tolist()} is more than {MAX_GLOBAL_M:.0e} m from the global "
+            "origin; send metres in a local map frame (nuScenes ego_pose convention)",
+        )
     q = _quaternion(rotation, "ego_pose rotation", "bad_pose")
     return t, q
 

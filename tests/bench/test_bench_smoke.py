@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from service.providers import resolve_provider
 from uniad.cli import main
 
 
@@ -55,6 +56,13 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         assert set(e2e) >= {"p50", "p90", "p99"} and e2e["n"] == 2
         assert {"bev_encoder", "track", "planner"} <= set(report[backend]["modules_ms"])
     assert report["speedup_onnxruntime_over_torch"] > 0
+    # the provider uniad serve would pick; with openvino the CPU provider is timed beside it
+    assert report["provider"] == resolve_provider("auto") and report["precision"] == "fp32"
+    if report["provider"] != "cpu":
+        c = report["onnxruntime_cpu"]
+        assert c["end_to_end_ms"]["n"] == 2 and "bev_encoder" in c["modules_ms"]
+        assert c[f"versus_{report['provider']}"]["plan_max_abs_m"] < 1e-2
+        assert report["speedup_onnxruntime_cpu_over_torch"] > 0
     # --int8: the quantized export timed in the same run, with its distance from fp32
     q = report["onnxruntime_int8"]
     assert q["end_to_end_ms"]["n"] == 2 and {"bev_encoder", "occ"} <= set(q["modules_ms"])

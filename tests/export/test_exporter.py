@@ -15,7 +15,8 @@ from onnx import TensorProto, helper
 from export.exporter import ExportError, _export_one, conform_io, non_standard_ops
 from model.config import nano
 from service.manifest import load_manifest, sha256_file
-from service.runtime import Runtime
+from service.providers import ProviderError, available_providers
+from service.runtime import OnnxBackend, Runtime
 from uniad.cli import main
 from uniad.conventions import BEVGrid, conventions_dict
 from uniad.graph_spec import GRAPHS, graph_specs
@@ -119,6 +120,15 @@ def test_cli_export_from_checkpoint_with_simplify(nano_export, tmp_path: Path) -
     m = load_manifest(out)
     assert m["simplified"] is True and m["source"]["checkpoint"] == str(ckpt)
     specs = graph_specs(m["config"])
+    # simplified exports run on the CPU provider (service.providers.default_provider)
+    assert Runtime(out, threads=1).backend.provider == "cpu"
+    if "openvino" in available_providers():
+        with pytest.raises(ProviderError, match="--simplify"):
+            Runtime(out, threads=1, provider="openvino")
+    backends = {
+        kind: OnnxBackend(d, load_manifest(d), 1, "cpu")
+        for kind, d in (("plain", models_dir), ("simplified", out))
+    }
     for graph in GRAPHS:
         feeds = {
             n: a.numpy()
@@ -126,11 +136,11 @@ def test_cli_export_from_checkpoint_with_simplify(nano_export, tmp_path: Path) -
                 specs[graph]["inputs"], example_inputs(nano(), graph), strict=True
             )
         }
-        a = ort.InferenceSession(str(models_dir / f"{graph}.onnx")).run(None, feeds)
-        b = ort.InferenceSession(str(out / f"{graph}.onnx")).run(None, feeds)
-        for x, y in zip(a, b, strict=True):
+        # as the runtime opens them (OnnxBackend: no ConstantFolding for simplified graphs)
+        a, b = backends["plain"].run(graph, feeds), backends["simplified"].run(graph, feeds)
+        for k, x in a.items():
             tol = 1e-4 * max(1.0, float(np.abs(x).max()))
-            assert float(np.abs(x - y).max()) <= tol, graph
+            assert float(np.abs(x - b[k]).max()) <= tol, (graph, k)
     Runtime(out, threads=1)
 
 

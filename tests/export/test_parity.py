@@ -21,6 +21,7 @@ import torch
 
 from export.parity import compare_runs
 from export.torch_backend import TorchBackend
+from service.providers import PROVIDERS, available_providers, session_providers
 from service.runtime import Runtime
 from tests.fixtures.models import scene_frames
 from uniad.graph_spec import GRAPHS
@@ -36,11 +37,15 @@ def torch_backend(nano_export) -> TorchBackend:
     return TorchBackend.from_checkpoint(nano_export[1])
 
 
+@pytest.mark.parametrize("provider", list(PROVIDERS))
 @pytest.mark.parametrize("graph", GRAPHS)
 def test_graph_parity_on_example_inputs(
-    nano_export, torch_backend: TorchBackend, graph: str
+    nano_export, torch_backend: TorchBackend, graph: str, provider: str
 ) -> None:
-    """Each exported graph matches its model/graphs.py module on the same fixed inputs."""
+    """Each exported graph matches its model/graphs.py module on the same fixed inputs, on
+    every execution provider this onnxruntime build offers."""
+    if provider not in available_providers():
+        pytest.skip(f"onnxruntime here has no {provider} provider")
     from model.config import nano
     from model.graphs import example_inputs
 
@@ -49,7 +54,7 @@ def test_graph_parity_on_example_inputs(
     args = example_inputs(nano(), graph, seed=1)
     feeds = {n: a.numpy() for (n, _, _), a in zip(spec["inputs"], args, strict=True)}
     sess = ort.InferenceSession(
-        str(models_dir / f"{graph}.onnx"), providers=["CPUExecutionProvider"]
+        str(models_dir / f"{graph}.onnx"), providers=session_providers(provider, 1)
     )
     onnx_out = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, feeds), strict=True))
     torch_out = torch_backend.run(graph, feeds)
@@ -63,11 +68,18 @@ def test_graph_parity_on_example_inputs(
         assert diff <= tol, f"{graph}.{name}: max abs diff {diff:.3g} > {tol:.3g}"
 
 
-def test_end_to_end_parity_on_a_small_world_scene(nano_export, torch_backend, small_world) -> None:
+@pytest.mark.parametrize("provider", list(PROVIDERS))
+def test_end_to_end_parity_on_a_small_world_scene(
+    nano_export, torch_backend, small_world, provider: str
+) -> None:
+    if provider not in available_providers():
+        pytest.skip(f"onnxruntime here has no {provider} provider")
     models_dir, _ = nano_export
     frames, calib = scene_frames(small_world, SCENE_FRAMES)
     assert len(frames) == SCENE_FRAMES
-    onnx_rt = Runtime(models_dir, threads=1)  # one thread each: robust on a loaded machine
+    # one thread each: robust on a loaded machine
+    onnx_rt = Runtime(models_dir, threads=1, provider=provider)
+    assert onnx_rt.backend.provider == provider
     torch_rt = Runtime(models_dir, backend=torch_backend)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -259,3 +259,37 @@ def test_bev_heatmap_gets_gradient_and_rejects_too_many_queries():
         _track_former(1, num_det_queries=500, query_init="bev_heatmap")
     with pytest.raises(ValueError, match="query_init"):
         _track_former(1, num_det_queries=4, query_init="anchors")
+
+
+def test_bev_query_selection_ranks_like_the_reference_on_a_base_sized_grid():
+    """Peaks first, then the logit quantised to 1/16 (clamped at +-LOGIT_CLAMP), then the lower
+    cell: the int32 key must not overflow on 200 x 200 cells with logits far outside +-64."""
+    import numpy as np
+
+    from model.track_former import LOGIT_CLAMP
+
+    torch.manual_seed(0)
+    h = w = 200
+    tf = _track_former(1, query_init="bev_heatmap", bev_hw=(h, w), num_det_queries=300).eval()
+    with torch.no_grad():
+        for m in tf.heatmap_branch:
+            if isinstance(m, torch.nn.Linear):
+                m.weight.zero_()
+                m.bias.zero_()
+        tf.heatmap_branch[0].weight[0, 0] = 1.0
+        tf.heatmap_branch[2].weight[:, 0] = 1.0
+        tf.heatmap_branch[2].bias.fill_(-100.0)
+    g = torch.Generator().manual_seed(1)
+    bev = torch.zeros(1, h * w, D)
+    bev[0, :, 0] = torch.rand(h * w, generator=g) * 200.0  # logits in [-100, 100]
+    bev[0, :5000, 0] = torch.floor(bev[0, :5000, 0])  # many exact ties
+    with torch.no_grad():
+        sel = tf.select_queries(bev)
+        logit = tf.heatmap_branch(bev)[0].amax(-1).numpy().astype(np.float64)
+    q = np.floor(np.clip(logit, -LOGIT_CLAMP, LOGIT_CLAMP) * 16.0).reshape(h, w)
+    pad = np.pad(q, 1, constant_values=-np.inf)
+    pooled = np.max([pad[i : i + h, j : j + w] for i in range(3) for j in range(3)], axis=0)
+    peak = (q >= pooled).reshape(-1)
+    cells = np.arange(h * w)
+    order = np.lexsort((cells, -q.reshape(-1), -peak.astype(int)))  # last key sorts first
+    assert sel["index"][0].tolist() == order[:300].tolist()

@@ -50,7 +50,7 @@ def _bad_frames(frames: list) -> list[tuple[str, Any, str | None, Any]]:
         ("negative timestamp", 422, "invalid_meta", _files(imgs, {**meta, "timestamp": -5})),
         ("unknown meta key", 422, "invalid_meta", _files(imgs, {**meta, "speed": 3})),
         ("inline calibration lacks a camera", 422, "invalid_meta", _files(imgs, {**meta, "cameras": {"CAM_FRONT": {"intrinsic": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "translation": [0, 0, 0], "rotation": [1, 0, 0, 0]}}})),
-        ("absurd ego position", (400, 422), None, _files(imgs, {**meta, "ego_pose": {"translation": [1e300, 0, 0], "rotation": [1, 0, 0, 0]}})),
+        ("absurd ego position", 400, "bad_pose", _files(imgs, {**meta, "ego_pose": {"translation": [1e300, 0, 0], "rotation": [1, 0, 0, 0]}})),
         ("timestamp not after the last", 409, "non_monotonic_timestamp", _files(imgs, frames[1].meta)),
         ("equal timestamp", 409, "non_monotonic_timestamp", _files(imgs, {**meta, "timestamp": frames[1].meta["timestamp"]})),
     ]  # fmt: skip

@@ -116,9 +116,9 @@ def test_map_mask_thresholds_come_from_the_manifest(model_copy: Path, small_worl
 
 def test_split_threads_only_when_the_manifest_asks(model_copy: Path) -> None:
     _edit_manifest(model_copy, lambda m: m["runtime"].update(overlap_split_threads=False))
-    assert set(Runtime(model_copy, threads=2).backend.graph_threads.values()) == {2}
+    assert set(Runtime(model_copy, threads=2, overlap=True).backend.graph_threads.values()) == {2}
     _edit_manifest(model_copy, lambda m: m["runtime"].update(overlap_split_threads=True))
-    assert Runtime(model_copy, threads=2).backend.graph_threads["planner"] == 1
+    assert Runtime(model_copy, threads=2, overlap=True).backend.graph_threads["planner"] == 1
     assert set(Runtime(model_copy, threads=2, overlap=False).backend.graph_threads.values()) == {2}
 
 
@@ -166,7 +166,7 @@ def test_overlapped_runtime_gives_the_sequential_results(small_world) -> None:
     assert overlap_threads(1) == {g: 1 for g in SIDE_BY_SIDE}
     assert overlap_threads(8) == {g: 4 for g in SIDE_BY_SIDE}
     frames, calib = scene_frames(small_world, 4)
-    ovl, seq = Runtime(threads=2), Runtime(threads=2, overlap=False)
+    ovl, seq = Runtime(threads=2, overlap=True), Runtime(threads=2, overlap=False)
     # the bundled manifest asks for split threads (overhead-bound nano graphs)
     assert ovl.backend.graph_threads["map"] == 1 and seq.backend.graph_threads["map"] == 2
     s_o, s_s = ovl.new_state(calib), seq.new_state(calib)

@@ -53,6 +53,9 @@ def test_invalid_frames_raise_and_leave_the_state_untouched(nano_runtime) -> Non
     f = _frame(2)
     f.ego_translation = [np.inf, 0.0, 0.0]
     cases.append((f, "bad_pose", "translation"))
+    f = _frame(2)
+    f.ego_translation = [1e300, 0.0, 0.0]  # finite, but no map frame is that large
+    cases.append((f, "bad_pose", "global origin"))
     f = _frame(1)
     cases.append((f, "non_monotonic_timestamp", "reset"))
     for frame, code, words in cases:

@@ -1,0 +1,133 @@
+"""Execution providers: choosing one, clear errors, and the bundled model on each of them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from service.providers import (
+    PROVIDERS,
+    ProviderError,
+    available_providers,
+    check_precision,
+    resolve_provider,
+    session_providers,
+)
+from service.runtime import Runtime
+from service.settings import Settings
+from tests.fixtures.models import scene_frames
+
+HAVE_OPENVINO = "openvino" in available_providers()
+needs_openvino = pytest.mark.skipif(not HAVE_OPENVINO, reason="no OpenVINO provider here")
+
+
+def test_auto_picks_openvino_where_installed_and_cpu_is_always_there():
+    assert "cpu" in available_providers()
+    assert resolve_provider("auto") == resolve_provider(None)
+    assert resolve_provider("auto") == ("openvino" if HAVE_OPENVINO else "cpu")
+    assert resolve_provider(" CPU ") == "cpu"
+
+
+def test_unknown_or_missing_providers_and_precisions_say_what_to_do():
+    with pytest.raises(ProviderError, match="choose one of auto, cpu, openvino"):
+        resolve_provider("cuda")
+    with pytest.raises(ProviderError, match="bf16 needs the openvino provider"):
+        check_precision("cpu", "bf16")
+    with pytest.raises(ProviderError, match="unknown precision"):
+        check_precision("openvino", "fp8")
+    with pytest.raises(ProviderError, match="choose one of auto"):
+        Runtime(provider="tensorrt")
+    if not HAVE_OPENVINO:
+        with pytest.raises(ProviderError, match="onnxruntime-openvino"):
+            resolve_provider("openvino")
+
+
+def test_session_providers_pass_threads_and_precision_to_openvino():
+    assert session_providers("cpu", 2) == ["CPUExecutionProvider"]
+    (ep, opts), fallback = session_providers("openvino", 3)
+    assert ep == PROVIDERS["openvino"] and fallback == "CPUExecutionProvider"
+    assert opts == {"device_type": "CPU", "num_of_threads": "3", "precision": "FP32"}
+    (_, opts), _ = session_providers("openvino", None, "bf16")
+    assert "num_of_threads" not in opts and "precision" not in opts
+    assert json.loads(opts["load_config"]) == {"CPU": {"INFERENCE_PRECISION_HINT": "bf16"}}
+
+
+def test_settings_validate_provider_and_precision(monkeypatch):
+    monkeypatch.setenv("UNIAD_PROVIDER", "CPU")
+    monkeypatch.setenv("UNIAD_PRECISION", "bf16")
+    s = Settings()
+    assert (s.provider, s.precision) == ("cpu", "bf16")
+    with pytest.raises(ValidationError, match="unknown provider"):
+        Settings(provider="gpu")
+    with pytest.raises(ValidationError, match="unknown precision"):
+        Settings(precision="int4")
+
+
+def test_overlap_follows_the_provider_unless_asked():
+    cpu = Runtime(provider="cpu", threads=1)
+    assert cpu.overlap and cpu.backend.provider == "cpu"
+    assert Runtime(provider="cpu", threads=1, overlap=False).overlap is False
+    if HAVE_OPENVINO:
+        ov = Runtime(provider="openvino", threads=1)
+        assert not ov.overlap and (ov.backend.provider, ov.backend.precision) == (
+            "openvino",
+            "fp32",
+        )
+
+
+def _run(rt: Runtime, frames, calib) -> list[dict]:
+    state, out = rt.new_state(calib), []
+    for f in frames:
+        state, res = rt.step(state, f)
+        out.append(res)
+    return out
+
+
+@needs_openvino
+def test_bundled_model_gives_the_same_results_on_cpu_and_openvino(small_world):
+    """The trained model, not a random one: same track ids and boxes, forecasts and plans
+    within 1e-3 m, on the small world's first scene (OpenVINO fp32 vs onnxruntime's CPU
+    kernels; a wrong int64 selection key made every detection differ once)."""
+    frames, calib = scene_frames(small_world, 6)
+    a = _run(Runtime(provider="cpu", threads=1), frames, calib)
+    b = _run(Runtime(provider="openvino", threads=1), frames, calib)
+    assert sum(len(r["tracks"]) for r in a) > 0  # not vacuous
+    for ra, rb in zip(a, b, strict=True):
+        assert [t["id"] for t in ra["tracks"]] == [t["id"] for t in rb["tracks"]]
+        for ta, tb in zip(ra["tracks"], rb["tracks"], strict=True):
+            assert np.allclose(ta["center"], tb["center"], atol=1e-3)
+        for fa, fb in zip(ra["forecasts"], rb["forecasts"], strict=True):
+            ma, mb = fa["modes"], fb["modes"]
+            assert np.allclose(
+                [m["trajectory"] for m in ma], [m["trajectory"] for m in mb], atol=1e-3
+            )
+        assert np.allclose(ra["plan"]["trajectory"], rb["plan"]["trajectory"], atol=1e-3)
+        assert ra["occupancy"]["data"] == rb["occupancy"]["data"]
+
+
+@needs_openvino
+def test_bf16_runs_and_stays_close_to_fp32(small_world):
+    """bf16 is an opt-in approximation: it runs, and its plan stays within 0.5 m of fp32's."""
+    frames, calib = scene_frames(small_world, 3)
+    a = _run(Runtime(provider="openvino", threads=1), frames, calib)
+    b = _run(Runtime(provider="openvino", threads=1, precision="bf16"), frames, calib)
+    assert b[0]["model"] == a[0]["model"]
+    for ra, rb in zip(a, b, strict=True):
+        d = np.abs(np.asarray(ra["plan"]["trajectory"]) - np.asarray(rb["plan"]["trajectory"]))
+        assert d.max() < 0.5
+
+
+def test_auto_keeps_int8_and_simplified_exports_on_the_cpu_provider():
+    from service.providers import default_provider
+
+    assert default_provider({"precision": {"name": "int8"}}, "auto") == "cpu"
+    assert default_provider({"simplified": True}, None) == "cpu"
+    assert default_provider({"simplified": False}, "auto") == resolve_provider("auto")
+    assert default_provider({"precision": {"name": "int8"}}, "cpu") == "cpu"
+    if HAVE_OPENVINO:
+        assert default_provider({"precision": {"name": "int8"}}, "openvino") == "openvino"
+        with pytest.raises(ProviderError, match="use --provider cpu"):
+            default_provider({"simplified": True}, "openvino")
