@@ -49,6 +49,11 @@ def register(subparsers: Any) -> None:
         "--precision", choices=PRECISIONS, default="fp32", help="fp32, or bf16 with openvino"
     )
     p.add_argument(
+        "--bf16",
+        action="store_true",
+        help="also time the openvino provider with --precision bf16 (one graph after another)",
+    )
+    p.add_argument(
         "--no-cpu-provider",
         action="store_true",
         help="do not also time onnxruntime's CPU provider when --provider is another",

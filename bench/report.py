@@ -138,6 +138,39 @@ def markdown(report: dict[str, Any]) -> str:
             f"results against {prov}'s: plan max |difference| {_fmt(d.get('plan_max_abs_m'), 4)} m, "
             f"tracks {d.get(f'tracks_{prov}')} ({d.get('tracks_cpu')} on cpu).",
         ]
+    bf = report.get("onnxruntime_bf16")
+    if bf:
+        d = bf.get("versus_fp32") or {}
+        e = bf.get("end_to_end_ms") or {}
+        lines += [
+            "",
+            "### openvino bf16 (`uniad bench --bf16`)",
+            "",
+            "| module | bf16 p50 ms | fp32 p50 ms | torch eager p50 ms | bf16 over torch |",
+            "|---|---|---|---|---|",
+        ]
+        for name in [*(bf.get("modules_ms") or {}), "end_to_end"]:
+            b_ = (e if name == "end_to_end" else bf["modules_ms"][name]).get("p50")
+            f_ = (
+                ort.get("end_to_end_ms") if name == "end_to_end" else ort["modules_ms"].get(name)
+            ) or {}
+            t_ = (
+                tor.get("end_to_end_ms")
+                if name == "end_to_end"
+                else (tor.get("modules_ms") or {}).get(name)
+            ) or {}
+            tp = t_.get("p50")
+            lines.append(
+                f"| {name} | {_fmt(b_)} | {_fmt(f_.get('p50'))} | {_fmt(tp)} | "
+                f"{_fmt(tp / b_ if tp and b_ else None, 2)}x |"
+            )
+        lines += [
+            "",
+            f"bf16 against fp32 on the timed frames: plan max |difference| "
+            f"{_fmt(d.get('plan_max_abs_m'), 3)} m, tracks {d.get('tracks_bf16')} (fp32 "
+            f"{d.get('tracks_fp32')}), median distance from an fp32 track to the nearest bf16 "
+            f"track {_fmt(d.get('track_nearest_median_m'), 3)} m.",
+        ]
     lines += _int8_lines(report)
     svc = report.get("service") or {}
     if svc.get("runs"):

@@ -483,6 +483,26 @@ def run_bench(args: argparse.Namespace) -> int:
         report["onnxruntime_cpu"]["versus_" + provider] = compare_results(
             cpu_results, fp32_results, ("cpu", provider)
         )
+    report["onnxruntime_bf16"] = None
+    if getattr(args, "bf16", False):
+        # OpenVINO's bf16 precision hint on the same export and frames, one graph after another
+        resolve_provider("openvino")
+        bf16_results: list[dict[str, Any]] = []
+        report["onnxruntime_bf16"], _ = time_sequential_and_overlapped(
+            models_dir,
+            threads,
+            cal,
+            frames,
+            args.warmup,
+            "onnxruntime openvino bf16",
+            bf16_results,
+            False,
+            "openvino",
+            "bf16",
+        )
+        report["onnxruntime_bf16"]["versus_fp32"] = compare_results(
+            fp32_results, bf16_results, ("fp32", "bf16")
+        )
     if getattr(args, "int8", False):
         report.update(
             int8_bench(models_dir, tmp, cal, frames, args.warmup, threads, fp32_results, overlap)
@@ -520,9 +540,10 @@ def run_bench(args: argparse.Namespace) -> int:
             report["torch"]["end_to_end_ms"]["p50"],
         )
         report["speedup_onnxruntime_over_torch"] = round(t / o, 3) if o > 0 else None
-        if report.get("onnxruntime_cpu"):
-            c = report["onnxruntime_cpu"]["end_to_end_ms"]["p50"]
-            report["speedup_onnxruntime_cpu_over_torch"] = round(t / c, 3) if c > 0 else None
+        for key in ("cpu", "bf16"):
+            if report.get(f"onnxruntime_{key}"):
+                c = report[f"onnxruntime_{key}"]["end_to_end_ms"]["p50"]
+                report[f"speedup_onnxruntime_{key}_over_torch"] = round(t / c, 3) if c > 0 else None
         if overlap:
             o2, t2 = (
                 report["onnxruntime_overlapped"]["end_to_end_ms"]["p50"],

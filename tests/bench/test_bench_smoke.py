@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from service.providers import resolve_provider
+from service.providers import available_providers, resolve_provider
 from uniad.cli import main
 
 
@@ -37,6 +37,7 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
             "--service-frames",
             "2",
             "--int8",
+            *(["--bf16"] if "openvino" in available_providers() else []),
         ]
     )
     assert rc == 0
@@ -63,6 +64,11 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         assert c["end_to_end_ms"]["n"] == 2 and "bev_encoder" in c["modules_ms"]
         assert c[f"versus_{report['provider']}"]["plan_max_abs_m"] < 1e-2
         assert report["speedup_onnxruntime_cpu_over_torch"] > 0
+    if "openvino" in available_providers():  # --bf16: openvino's bf16 pass beside fp32
+        b = report["onnxruntime_bf16"]
+        assert b["end_to_end_ms"]["n"] == 2 and b["versus_fp32"]["plan_max_abs_m"] >= 0
+        assert report["speedup_onnxruntime_bf16_over_torch"] > 0
+        assert "### openvino bf16" in (out / "bench.md").read_text()
     # --int8: the quantized export timed in the same run, with its distance from fp32
     q = report["onnxruntime_int8"]
     assert q["end_to_end_ms"]["n"] == 2 and {"bev_encoder", "occ"} <= set(q["modules_ms"])
