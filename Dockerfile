@@ -9,7 +9,9 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
-# onnxruntime uses OpenMP (libgomp); opencv-python-headless needs no GUI libraries.
+# onnxruntime uses OpenMP (libgomp); on x86-64 pip installs onnxruntime-openvino (onnxruntime
+# with the OpenVINO execution provider, its libraries bundled); opencv-python-headless needs no
+# GUI libraries.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libgomp1 \
     && rm -rf /var/lib/apt/lists/*

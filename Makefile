@@ -11,6 +11,9 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
+	# onnxruntime-openvino (x86-64 Linux) and onnxruntime install the same module: drop a plain
+	# onnxruntime left by an older venv first (elsewhere pip puts it back from pyproject.toml)
+	$(VENV)/bin/pip uninstall -y -q onnxruntime 2>/dev/null || true
 	$(VENV)/bin/pip install -q -c requirements.lock -e ".[train,dev]"
 	touch $(STAMP)
 

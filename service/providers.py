@@ -13,7 +13,8 @@ Two providers, picked by name (``uniad serve|eval|bench --provider``, ``UNIAD_PR
 
 Precision: ``fp32`` everywhere; ``bf16`` only with ``openvino`` (OpenVINO's inference precision
 hint: matmuls and convolutions in bfloat16 on CPUs with AVX-512 BF16 / AMX, accumulating in
-fp32). bf16 changes the numbers (about 1e-2 relative); fp32 matches the CPU provider to ~1e-5.
+fp32). bf16 changes the numbers: on the trained nano it changed which tracks are born and moved
+plans by up to 2 m (docs/BENCHMARKS.md), so it is opt-in; fp32 matches the CPU provider to ~1e-5.
 """
 
 from __future__ import annotations

@@ -349,8 +349,16 @@ class Runtime:
 
     # --- streams -----------------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
-        """Manifest summary (``GET /v1/models``)."""
-        return manifest_summary(self.manifest)
+        """Manifest summary (``GET /v1/models``) and how this runtime runs it (``runtime``:
+        execution provider, precision, whether graphs overlap; provider None for a custom
+        backend)."""
+        out = manifest_summary(self.manifest)
+        out["runtime"] = {
+            "provider": getattr(self.backend, "provider", None),
+            "precision": getattr(self.backend, "precision", None),
+            "overlap": self.overlap,
+        }
+        return out
 
     def new_state(self, calibration: Mapping[str, Any] | None = None) -> StreamState:
         """A fresh stream; ``calibration`` maps the six cameras to CameraCalibration / dicts.

@@ -216,6 +216,16 @@ class GraphFilePublic(BaseModel):
     sha256: str
 
 
+class RuntimePublic(BaseModel):
+    """How the service runs the export (``GET /v1/models`` ``runtime``)."""
+
+    provider: str | None = Field(
+        default=None, description="onnxruntime execution provider: cpu or openvino"
+    )
+    precision: str | None = Field(default=None, description="fp32 or bf16")
+    overlap: bool = Field(description="independent graphs run side by side on a second thread")
+
+
 class ModelsPublic(BaseModel):
     """``GET /v1/models``: the summary of the served export's ``manifest.json``."""
 
@@ -230,6 +240,7 @@ class ModelsPublic(BaseModel):
     commands: list[str] | None = None
     grid: dict[str, Any] | None = None
     training: dict[str, Any] | None = None
+    runtime: RuntimePublic | None = None
 
 
 class HealthPublic(BaseModel):

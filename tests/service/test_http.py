@@ -124,6 +124,12 @@ def test_status_list_delete_and_models(live_service, service_scene) -> None:
         "bev_encoder", "track", "track_update", "map", "motion", "occ", "planner"
     }  # fmt: skip
     assert all(len(g["sha256"]) == 64 for g in models["graphs"].values())
+    rt = live_service.engine.runtime
+    assert models["runtime"] == {
+        "provider": rt.backend.provider,
+        "precision": "fp32",
+        "overlap": rt.overlap,
+    }
 
 
 def test_health_ready_and_metrics(live_service, service_scene) -> None:
