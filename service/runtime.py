@@ -149,7 +149,7 @@ class OnnxBackend:
     ) -> None:
         import onnxruntime as ort
 
-        self.provider = resolve_provider(provider)
+        self.provider = default_provider(manifest, provider)
         self.precision = check_precision(self.provider, precision)
         self.models_dir = Path(models_dir)
         self.sessions: dict[str, Any] = {}
