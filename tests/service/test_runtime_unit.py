@@ -343,3 +343,18 @@ def test_config_differences_names_the_keys_and_ignores_fields_one_side_lacks() -
     assert config_differences(a, b) == ["track.num_det_queries (96 vs 64)"]
     assert config_differences(a, a) == []
     assert config_differences({"track": {"query_init": "learned"}}, {"track": {}}) == []
+
+
+def test_normalize_image_matches_the_convention_in_place_or_not() -> None:
+    from service.preprocess import normalize_image
+    from uniad.conventions import IMAGE_MEAN_RGB, IMAGE_STD_RGB
+
+    img = np.random.default_rng(0).integers(0, 256, (9, 13, 3), dtype=np.uint8)
+    want = (img.astype(np.float64) - IMAGE_MEAN_RGB) / IMAGE_STD_RGB
+    want = want.transpose(2, 0, 1)
+    got = normalize_image(img)
+    assert got.shape == (3, 9, 13) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+    out = np.full((3, 9, 13), np.nan, np.float32)
+    assert normalize_image(img[:, :, :], out=out) is out
+    np.testing.assert_array_equal(out, got)
