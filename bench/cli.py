@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from service.providers import PRECISIONS, PROVIDER_CHOICES
+from service.providers import add_provider_arguments
 
 
 def register(subparsers: Any) -> None:
@@ -38,15 +38,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--warmup", type=int, default=3, help="warm-up frames (default 3)")
     p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--provider",
-        choices=PROVIDER_CHOICES,
-        default="auto",
-        help="onnxruntime execution provider (default auto, as uniad serve: openvino where "
-        "installed, else cpu); with another than cpu the CPU provider is timed too",
-    )
-    p.add_argument(
-        "--precision", choices=PRECISIONS, default="fp32", help="fp32, or bf16 with openvino"
+    add_provider_arguments(
+        p, note=", as uniad serve; with another than cpu the CPU provider is timed too"
     )
     p.add_argument(
         "--bf16",

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from service.providers import PRECISIONS, PROVIDER_CHOICES
+from service.providers import add_provider_arguments
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -24,13 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--max-scenes", type=int, default=None, help="only the first N scenes")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
-    p.add_argument(
-        "--provider",
-        choices=PROVIDER_CHOICES,
-        default="auto",
-        help="onnxruntime execution provider (default auto, as uniad serve)",
-    )
-    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="fp32 or bf16")
+    add_provider_arguments(p, note=", as uniad serve")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 

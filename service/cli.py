@@ -10,7 +10,7 @@ import argparse
 import logging
 import sys
 
-from service.providers import PRECISIONS, PROVIDER_CHOICES
+from service.providers import add_provider_arguments
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,12 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--zenoh-prefix", metavar="PREFIX", help="zenoh key prefix (default uniad)")
     p.add_argument("--no-zenoh", action="store_true", help="HTTP only")
     p.add_argument("--threads", type=int, help="onnxruntime threads per graph session")
-    p.add_argument(
-        "--provider",
-        choices=PROVIDER_CHOICES,
-        help="onnxruntime execution provider (default auto: openvino where installed, else cpu)",
-    )
-    p.add_argument("--precision", choices=PRECISIONS, help="fp32 (default), or bf16 with openvino")
+    add_provider_arguments(p, defaults=False)
     p.add_argument(
         "--max-concurrent-streams",
         type=int,

@@ -33,6 +33,27 @@ class ProviderError(ValueError):
     """An execution provider or precision that cannot be used here; the message says why."""
 
 
+def add_provider_arguments(parser: Any, defaults: bool = True, note: str = "") -> None:
+    """``--provider`` and ``--precision`` on an argparse parser (``uniad serve|eval|bench``).
+
+    ``defaults=False`` leaves both None when not given (``uniad serve``: the environment then
+    decides, ``UNIAD_PROVIDER`` / ``UNIAD_PRECISION``); ``note`` is appended to the help.
+    """
+    parser.add_argument(
+        "--provider",
+        choices=PROVIDER_CHOICES,
+        default="auto" if defaults else None,
+        help="onnxruntime execution provider (default auto: openvino where installed, else "
+        "cpu)" + note,
+    )
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="fp32" if defaults else None,
+        help="fp32 (default), or bf16 with openvino",
+    )
+
+
 def available_providers() -> list[str]:
     """The provider names this onnxruntime build offers, in ``PROVIDERS`` order."""
     import onnxruntime as ort

@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from service.providers import PRECISIONS, PROVIDER_CHOICES
@@ -121,20 +121,13 @@ class Settings(BaseSettings):
     def _endpoints(cls, v: list[str]) -> list[str]:
         return [check_endpoint(e) for e in v]
 
-    @field_validator("provider")
+    @field_validator("provider", "precision")
     @classmethod
-    def _provider(cls, v: str) -> str:
+    def _choice(cls, v: str, info: ValidationInfo) -> str:
         v = v.strip().lower()
-        if v not in PROVIDER_CHOICES:
-            raise ValueError(f"unknown provider {v!r}; choose one of {', '.join(PROVIDER_CHOICES)}")
-        return v
-
-    @field_validator("precision")
-    @classmethod
-    def _precision(cls, v: str) -> str:
-        v = v.strip().lower()
-        if v not in PRECISIONS:
-            raise ValueError(f"unknown precision {v!r}; choose one of {', '.join(PRECISIONS)}")
+        choices = PROVIDER_CHOICES if info.field_name == "provider" else PRECISIONS
+        if v not in choices:
+            raise ValueError(f"unknown {info.field_name} {v!r}; choose one of {', '.join(choices)}")
         return v
 
     @field_validator("zenoh_prefix")

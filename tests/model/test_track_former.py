@@ -201,9 +201,8 @@ def _heatmap_former() -> TrackFormer:
     return _track_former(1, query_init="bev_heatmap").eval()
 
 
-def test_bev_heatmap_queries_start_at_the_heatmap_peaks():
-    tf = _heatmap_former()
-    # a heatmap that reads feature channel 0 of each cell: plant 3 peaks on a low background
+def _heatmap_reads_channel_0(tf: TrackFormer, bias: float) -> None:
+    """Every class logit of a cell becomes relu(feature channel 0) + ``bias``."""
     with torch.no_grad():
         for m in tf.heatmap_branch:
             if isinstance(m, torch.nn.Linear):
@@ -211,7 +210,13 @@ def test_bev_heatmap_queries_start_at_the_heatmap_peaks():
                 m.bias.zero_()
         tf.heatmap_branch[0].weight[0, 0] = 1.0
         tf.heatmap_branch[2].weight[:, 0] = 1.0
-        tf.heatmap_branch[2].bias.fill_(-5.0)
+        tf.heatmap_branch[2].bias.fill_(bias)
+
+
+def test_bev_heatmap_queries_start_at_the_heatmap_peaks():
+    tf = _heatmap_former()
+    # plant 3 peaks on a low background
+    _heatmap_reads_channel_0(tf, bias=-5.0)
     bev = torch.zeros(1, 400, D)
     peaks = [(3, 4), (10, 15), (17, 2)]  # (row = y, col = x)
     for i, (r, c) in enumerate(peaks):
@@ -271,14 +276,7 @@ def test_bev_query_selection_ranks_like_the_reference_on_a_base_sized_grid():
     torch.manual_seed(0)
     h = w = 200
     tf = _track_former(1, query_init="bev_heatmap", bev_hw=(h, w), num_det_queries=300).eval()
-    with torch.no_grad():
-        for m in tf.heatmap_branch:
-            if isinstance(m, torch.nn.Linear):
-                m.weight.zero_()
-                m.bias.zero_()
-        tf.heatmap_branch[0].weight[0, 0] = 1.0
-        tf.heatmap_branch[2].weight[:, 0] = 1.0
-        tf.heatmap_branch[2].bias.fill_(-100.0)
+    _heatmap_reads_channel_0(tf, bias=-100.0)
     g = torch.Generator().manual_seed(1)
     bev = torch.zeros(1, h * w, D)
     bev[0, :, 0] = torch.rand(h * w, generator=g) * 200.0  # logits in [-100, 100]
