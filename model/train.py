@@ -190,8 +190,10 @@ def _plot_curves(log_path: Path, png_path: Path) -> None:
 def _warm_start(model: torch.nn.Module, path: Path) -> dict[str, list[str]]:
     """Load the tensors of checkpoint ``path`` whose name and shape match ``model``.
 
-    Prints what was loaded and what was left at its initialisation (new or resized tensors);
-    returns ``{"loaded": [...], "skipped": [...]}``.
+    A tensor that differs only in its first dimension (a query embedding of a config with more
+    or fewer queries) gets the rows both have; the rest of it keeps its initialisation. Prints
+    what was loaded, resized and left at its initialisation; returns ``{"loaded": [...],
+    "resized": [...], "skipped": [...]}``.
     """
     if not path.exists():
         raise SystemExit(f"uniad train: --init {path} does not exist (give a checkpoint .pt)")
@@ -199,13 +201,30 @@ def _warm_start(model: torch.nn.Module, path: Path) -> dict[str, list[str]]:
     state = blob.get("model", blob) if isinstance(blob, dict) else blob
     own = model.state_dict()
     loaded = [k for k, v in state.items() if k in own and own[k].shape == v.shape]
-    skipped = sorted(set(own) - set(loaded))
-    model.load_state_dict({k: state[k] for k in loaded}, strict=False)
+    resized = [
+        k
+        for k, v in state.items()
+        if k in own
+        and k not in loaded
+        and v.dim() == own[k].dim() >= 1
+        and v.shape[1:] == own[k].shape[1:]
+    ]
+    merged = {k: state[k] for k in loaded}
+    for k in resized:
+        t = own[k].clone()
+        n = min(t.shape[0], state[k].shape[0])
+        t[:n] = state[k][:n]
+        merged[k] = t
+    skipped = sorted(set(own) - set(loaded) - set(resized))
+    model.load_state_dict(merged, strict=False)
+    rs = ", ".join(f"{k} {tuple(state[k].shape)} -> {tuple(own[k].shape)}" for k in resized)
     print(
-        f"--init {path}: loaded {len(loaded)}/{len(own)} tensors; kept the initialisation of "
-        f"{len(skipped)}: {', '.join(skipped[:12])}{' ...' if len(skipped) > 12 else ''}"
+        f"--init {path}: loaded {len(loaded)}/{len(own)} tensors"
+        + (f"; the common rows of {len(resized)}: {rs}" if resized else "")
+        + f"; kept the initialisation of {len(skipped)}: "
+        f"{', '.join(skipped[:12])}{' ...' if len(skipped) > 12 else ''}"
     )
-    return {"loaded": loaded, "skipped": skipped}
+    return {"loaded": loaded, "resized": resized, "skipped": skipped}
 
 
 def run_training(args: argparse.Namespace) -> int:

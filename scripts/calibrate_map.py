@@ -1,18 +1,20 @@
-"""Pick the map's runtime thresholds on training-seed scenes and write them into a manifest.
+"""Pick the map's runtime thresholds on calibration scenes and write them into a manifest.
 
-The runtime turns MapFormer's outputs into the result's map masks with three numbers from the
+The runtime turns MapFormer's outputs into the result's map masks with numbers from the
 manifest's ``runtime`` block: ``map_query_score`` (a thing query is kept when its best class
 probability reaches it), ``map_mask_threshold`` (a kept thing's mask probability above which a
-cell is that class) and ``map_stuff_threshold`` (the same for the drivable-area stuff mask).
-The exporter writes 0.3 / 0.5 / 0.5. This script replays scenes through the runtime once,
-keeps MapFormer's raw outputs (the ``trace``) and the GT map masks, and scores every pair
-(query score, mask threshold) by the pooled IoU of ``metrics.map_iou``, as ``uniad eval``
-computes it; the pair with the best mean thing-class IoU and the best stuff threshold win.
+cell is that class), each one number or one per thing class, and ``map_stuff_threshold`` (the
+same for the drivable-area stuff mask). The exporter writes 0.3 / 0.5 / 0.5. This script
+replays scenes through the runtime once, keeps MapFormer's raw outputs (the ``trace``) and the
+GT map masks, and scores every pair (query score, mask threshold) by the pooled IoU of
+``metrics.map_iou``, as ``uniad eval`` computes it; each thing class gets its best pair, the
+stuff class its best threshold.
 
-Calibrate on scenes of the training seed (e.g. the ``val`` split of ``data/train2``), never on
-the held-out scenes the metrics are reported on.
+Calibrate on scenes that are not the held-out scenes the metrics are reported on: the training
+seed's ``val`` split, or scenes of a seed of their own (the shipped nano: ``data/calib``, seed
+5000, docs/TRAINING.md).
 
-    python scripts/calibrate_map.py --models models/uniad-nano --data data/train2 --split val --write
+    python scripts/calibrate_map.py --models models/uniad-nano --data data/calib --split all --write
 """
 
 from __future__ import annotations
@@ -36,8 +38,8 @@ from service.runtime import Frame, Runtime  # noqa: E402
 from uniad.conventions import MAP_CLASSES, MAP_THING_CLASSES  # noqa: E402
 from uniad.dataset import NuScenesDataset  # noqa: E402
 
-SCORES = [round(x, 2) for x in np.arange(0.10, 0.61, 0.05)]
-MASKS = [round(x, 2) for x in np.arange(0.20, 0.71, 0.05)]
+SCORES = [round(x, 2) for x in np.arange(0.10, 0.81, 0.05)]
+MASKS = [round(x, 2) for x in np.arange(0.10, 0.71, 0.05)]
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -84,8 +86,10 @@ def collect(
 
 
 def sweep(frames: list[dict[str, np.ndarray]]) -> dict[str, Any]:
-    """IoU per class (``metrics.map_iou.MapAccumulator``, as ``uniad eval``) for every
-    (query score, mask threshold); the stuff mask uses the same mask threshold."""
+    """IoU of every thing class (``metrics.map_iou.MapAccumulator``, as ``uniad eval``) for every
+    (query score, mask threshold), and of the stuff class for every mask threshold. A query
+    counts for the class of its best probability, so each class's IoU depends on its own pair
+    only and the classes are calibrated one by one."""
     nt = len(MAP_THING_CLASSES)
     acc = {(s, m): MapAccumulator() for s in SCORES for m in MASKS}
     for f in frames:
@@ -102,15 +106,30 @@ def sweep(frames: list[dict[str, np.ndarray]]) -> dict[str, Any]:
     ious = {k: [a.compute()["iou"][c] for c in MAP_CLASSES] for k, a in acc.items()}
     table = {k: v[:nt] for k, v in ious.items()}
     stuff = {m: ious[(SCORES[0], m)][nt] for m in MASKS}
-    best = max(table, key=lambda k: float(np.nanmean(table[k])))
-    best_stuff = max(stuff, key=lambda k: stuff[k])
+    best = [max(table, key=lambda k, c=c: _num(table[k][c])) for c in range(nt)]
+    best_stuff = max(stuff, key=lambda k: _num(stuff[k]))
     return {"table": table, "stuff": stuff, "best": best, "best_stuff": best_stuff}
+
+
+def _num(x: float) -> float:
+    return -1.0 if np.isnan(x) else float(x)
+
+
+def _nearest(table: dict, s: float, m: float) -> tuple[float, float]:
+    return min(table, key=lambda k: abs(k[0] - s) + abs(k[1] - m))
+
+
+def _class_values(value: Any, default: float) -> list[float]:
+    """A manifest threshold (a number or {class: number}) as one float per thing class."""
+    if isinstance(value, dict):
+        return [float(value.get(c, default)) for c in MAP_THING_CLASSES]
+    return [float(default if value is None else value)] * len(MAP_THING_CLASSES)
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--models", type=Path, default=ROOT / "models" / "uniad-nano")
-    p.add_argument("--data", type=Path, required=True, help="dataroot of training-seed scenes")
+    p.add_argument("--data", type=Path, required=True, help="dataroot of calibration scenes")
     p.add_argument("--split", default="val")
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
@@ -123,16 +142,18 @@ def main() -> int:
     mpath = args.models / MANIFEST_NAME
     manifest = json.loads(mpath.read_text())
     rt = manifest.setdefault("runtime", {})
-    cur = (float(rt.get("map_query_score", 0.3)), float(rt.get("map_mask_threshold", 0.5)))
-    cur = min(res["table"], key=lambda k: abs(k[0] - cur[0]) + abs(k[1] - cur[1]))
+    cur_s = _class_values(rt.get("map_query_score"), 0.3)
+    cur_m = _class_values(rt.get("map_mask_threshold"), 0.5)
     cur_stuff = min(res["stuff"], key=lambda k: abs(k - float(rt.get("map_stuff_threshold", 0.5))))
-    s, m = res["best"]
     print(f"{len(frames)} keyframes of {args.data} split {args.split}")
-    print("query score, mask threshold -> IoU " + " / ".join(names))
-    for k in (cur, res["best"]):
-        tag = "current" if k == cur else "best"
-        iou = " / ".join(f"{v:.3f}" for v in res["table"][k])
-        print(f"  {tag:8s} {k[0]:.2f}, {k[1]:.2f} -> {iou}")
+    print("class: current (query score, mask threshold) -> IoU | best -> IoU")
+    for c, name in enumerate(names):
+        cur = _nearest(res["table"], cur_s[c], cur_m[c])
+        best = res["best"][c]
+        print(
+            f"  {name:14s} {cur[0]:.2f}, {cur[1]:.2f} -> {res['table'][cur][c]:.3f} | "
+            f"{best[0]:.2f}, {best[1]:.2f} -> {res['table'][best][c]:.3f}"
+        )
     print(
         f"stuff ({MAP_CLASSES[-1]}) threshold: current {cur_stuff:.2f} -> "
         f"{res['stuff'][cur_stuff]:.3f}, best {res['best_stuff']:.2f} -> "
@@ -141,14 +162,14 @@ def main() -> int:
     if args.write:
         rt.update(
             {
-                "map_query_score": s,
-                "map_mask_threshold": m,
+                "map_query_score": {n: res["best"][c][0] for c, n in enumerate(names)},
+                "map_mask_threshold": {n: res["best"][c][1] for c, n in enumerate(names)},
                 "map_stuff_threshold": res["best_stuff"],
                 "map_calibration": {
                     "data": str(args.data),
                     "split": args.split,
                     "keyframes": len(frames),
-                    "iou_things": dict(zip(names, res["table"][res["best"]], strict=True)),
+                    "iou_things": {n: res["table"][res["best"][c]][c] for c, n in enumerate(names)},
                     "iou_stuff": res["stuff"][res["best_stuff"]],
                     "script": "scripts/calibrate_map.py",
                 },

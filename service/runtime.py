@@ -75,7 +75,14 @@ from service.validation import (
     encoded_image_size,
     parse_calibration,
 )
-from uniad.conventions import CAMERAS, COMMANDS, RESET_MAX_GAP_S, BEVGrid, decode_boxes
+from uniad.conventions import (
+    CAMERAS,
+    COMMANDS,
+    MAP_THING_CLASSES,
+    RESET_MAX_GAP_S,
+    BEVGrid,
+    decode_boxes,
+)
 from uniad.ego_motion import can_bus_vector, prev2curr
 from uniad.geometry import bev_cells_seen, transform
 from uniad.graph_spec import GRAPHS, graph_specs, symbols
@@ -314,13 +321,22 @@ class Runtime:
         # which map queries the result's map keeps (calibrated) and which motion attends (the
         # value the model was trained with): two settings, so calibrating the map output does
         # not change the forecasts
-        self.map_query_score = float(rt.get("map_query_score", MAP_QUERY_SCORE))
+        # per thing class (MAP_THING_CLASSES order): a number for every class or {class: number}
+        self.map_query_scores = _per_thing_class(
+            rt.get("map_query_score", MAP_QUERY_SCORE), "map_query_score", probability=False
+        )
         self.motion_map_score = float(rt.get("motion_map_score", MAP_QUERY_SCORE))
         thr = float(rt.get("occ_threshold", self.config["occ"]["mask_threshold"]))
         self.occ_logit_threshold = float(np.log(thr / (1.0 - thr)))
         # map mask probabilities above which a cell belongs to a thing / the stuff class
         # (manifest "runtime"; scripts/calibrate_map.py picks them on training-seed scenes)
-        self.map_mask_logit = _logit(float(rt.get("map_mask_threshold", 0.5)))
+        self.map_mask_logits = np.array(
+            [
+                _logit(p)
+                for p in _per_thing_class(rt.get("map_mask_threshold", 0.5), "map_mask_threshold")
+            ],
+            np.float32,
+        )
         self.map_stuff_logit = _logit(float(rt.get("map_stuff_threshold", 0.5)))
         self.optimizer_cfg: dict[str, Any] = dict(self.config.get("optimizer", {}))
         if backend is None:
@@ -514,7 +530,7 @@ class Runtime:
         map_probs = sigmoid(mp["map_cls_logits"][0])  # (M, MC)
         map_scores = map_probs.max(axis=1)
         map_labels = map_probs.argmax(axis=1)
-        map_keep = map_scores >= self.map_query_score
+        map_keep = map_scores >= self.map_query_scores[map_labels]
         map_attend = map_scores >= self.motion_map_score
 
         # --- motion, occupancy, planning --------------------------------------------------------
@@ -728,11 +744,40 @@ class Runtime:
         labels: np.ndarray,
         scores: np.ndarray,
     ) -> dict[str, Any]:
-        things = mp["map_thing_masks"][0][keep] > self.map_mask_logit
+        cut = self.map_mask_logits[labels[keep]][:, None, None]
+        things = mp["map_thing_masks"][0][keep] > cut
         stuff = mp["map_stuff_masks"][0] > self.map_stuff_logit
         return map_json(
             things, labels[keep], scores[keep], mp["map_boxes"][0][keep], stuff, self.grid
         )
+
+
+def _per_thing_class(value: Any, key: str, probability: bool = True) -> np.ndarray:
+    """A manifest ``runtime`` threshold as one float per ``MAP_THING_CLASSES`` entry.
+
+    ``value`` is a number (every thing class) or an object with one number per class name.
+    """
+    if isinstance(value, Mapping):
+        names = list(MAP_THING_CLASSES)
+        unknown = sorted(set(value) - set(names))
+        missing = [c for c in names if c not in value]
+        if unknown or missing:
+            raise ManifestError(
+                f"runtime.{key} must name every map thing class {names} exactly; "
+                f"unknown {unknown}, missing {missing}"
+            )
+        values = [value[c] for c in names]
+    else:
+        values = [value] * len(MAP_THING_CLASSES)
+    try:
+        out = np.array([float(v) for v in values], np.float32)
+    except (TypeError, ValueError):
+        raise ManifestError(
+            f"runtime.{key} must be a number or {{class: number}}, got {value!r}"
+        ) from None
+    if probability and not ((out > 0) & (out < 1)).all():
+        raise ManifestError(f"a mask threshold must be a probability in (0, 1), got {value!r}")
+    return out
 
 
 def _logit(p: float) -> float:

@@ -57,7 +57,7 @@ def test_resume_is_exact(small_world, tmp_path):
     assert any(not torch.equal(init[k], a[k]) for k in a if a[k].is_floating_point())
 
 
-def test_warm_start_loads_same_shape_tensors_and_names_the_rest(tmp_path, capsys):
+def test_warm_start_loads_same_shape_tensors_grows_query_sets_and_names_the_rest(tmp_path, capsys):
     import pytest
 
     from model.checkpoint import save_checkpoint
@@ -67,8 +67,8 @@ def test_warm_start_loads_same_shape_tensors_and_names_the_rest(tmp_path, capsys
 
     torch.manual_seed(0)
     old_cfg = nano()
-    old_cfg.track.num_det_queries = 64  # resized: query_embedding cannot be loaded
     old_cfg.track.query_init = "learned"  # no heatmap branch in the old model
+    old_cfg.map.num_thing_queries = nano().map.num_thing_queries - 8  # a smaller query set
     old = build_uniad(old_cfg)
     save_checkpoint(tmp_path / "old.pt", old, old_cfg)
     torch.manual_seed(1)
@@ -77,8 +77,12 @@ def test_warm_start_loads_same_shape_tensors_and_names_the_rest(tmp_path, capsys
     rep = _warm_start(new, tmp_path / "old.pt")
     state = new.state_dict()
     old_state = old.state_dict()
-    assert "track_head.query_embedding.weight" in rep["skipped"]
     assert any(k.startswith("track_head.heatmap_branch") for k in rep["skipped"])
+    key = "seg_head.query_embedding.weight"
+    assert rep["resized"] == [key], rep["resized"]
+    n = old_state[key].shape[0]
+    assert torch.equal(state[key][:n], old_state[key])  # the rows both have come from the old
+    assert torch.equal(state[key][n:], before[key][n:])  # the new rows keep their init
     for k in rep["loaded"]:
         assert torch.equal(state[k], old_state[k])
     for k in rep["skipped"]:

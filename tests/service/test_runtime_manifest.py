@@ -114,6 +114,42 @@ def test_map_mask_thresholds_come_from_the_manifest(model_copy: Path, small_worl
         cells(1.5, 0.5)
 
 
+def test_map_thresholds_can_be_given_per_thing_class(model_copy: Path, small_world) -> None:
+    from metrics.map_iou import decode_map
+    from tests.fixtures.models import scene_frames
+    from uniad.conventions import MAP_THING_CLASSES
+
+    frames, calib = scene_frames(small_world, 1)
+
+    def cells(**runtime: object) -> np.ndarray:  # loose defaults, then the given values
+        loose = {"map_query_score": 0.0, "map_mask_threshold": 0.01}
+        _edit_manifest(model_copy, lambda m: m["runtime"].update({**loose, **runtime}))
+        rt = Runtime(model_copy, threads=1)
+        _, res = rt.step(rt.new_state(calib), frames[0], include_map=True)
+        return decode_map(res["map"])[0]
+
+    lane, other = MAP_THING_CLASSES[0], list(MAP_THING_CLASSES[1:])
+    every = {c: 0.0 for c in MAP_THING_CLASSES}
+    base = cells()
+    same = cells(map_query_score=every, map_mask_threshold={c: 0.01 for c in MAP_THING_CLASSES})
+    np.testing.assert_array_equal(base, same)  # a dict of equal values = the number
+    assert base[0].any() and base[1:3].any()  # random weights, loose thresholds: cells of each
+    # a strict lane threshold (query score or mask) empties the lanes and leaves the others
+    for key, strict in (("map_query_score", 1.1), ("map_mask_threshold", 0.999999)):
+        loose = 0.0 if key == "map_query_score" else 0.01
+        got = cells(**{key: {lane: strict, **{c: loose for c in other}}})
+        assert not got[0].any(), key
+        np.testing.assert_array_equal(got[1:], base[1:])
+    with pytest.raises(ManifestError, match="missing \\['ped_crossing'\\]"):
+        cells(map_mask_threshold={c: 0.5 for c in MAP_THING_CLASSES[:2]})
+    with pytest.raises(ManifestError, match="unknown \\['lanes'\\]"):
+        cells(map_query_score={**every, "lanes": 0.5})
+    with pytest.raises(ManifestError, match="probability in"):
+        cells(map_mask_threshold={**{c: 0.5 for c in MAP_THING_CLASSES}, lane: 1.0})
+    with pytest.raises(ManifestError, match="a number or"):
+        cells(map_query_score="high")
+
+
 def test_split_threads_only_when_the_manifest_asks(model_copy: Path) -> None:
     _edit_manifest(model_copy, lambda m: m["runtime"].update(overlap_split_threads=False))
     assert set(Runtime(model_copy, threads=2, overlap=True).backend.graph_threads.values()) == {2}
