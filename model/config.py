@@ -245,7 +245,7 @@ def nano() -> UniADConfig:
             focal_alpha=0.5,
         ),
         map=MapConfig(
-            num_thing_queries=24,
+            num_thing_queries=64,
             location_layers=2,
             mask_layers=1,
             num_heads=4,

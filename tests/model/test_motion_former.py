@@ -151,8 +151,18 @@ def test_loss_gradients_reach_every_parameter() -> None:
     losses = motion_loss(out, gt, valid, matched)
     assert {"motion_cls", "motion_nll", "motion_fde", "motion_d0_cls"} <= set(losses)
     sum(losses.values()).backward()
+    # the mode classifier's last bias adds one constant to the K logits of an agent, which the
+    # softmax over modes cancels: its gradient is zero up to rounding (so is the official one's)
+    shift = {f"traj_cls_branches.{i}.6.bias" for i in range(len(head.traj_cls_branches))}
+    params = dict(head.named_parameters())
+    assert shift <= set(params)
+    for n in shift:
+        g = params[n].grad
+        assert g is None or g.abs().max() < 1e-5, (n, g)
     missing = [
-        n for n, p in head.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0
+        n
+        for n, p in params.items()
+        if n not in shift and (p.grad is None or not p.grad.abs().sum() > 0)
     ]
     assert not missing
 
