@@ -3,7 +3,8 @@
 The peaks are what the achieved GFLOP/s of each module is compared against. fp32 and bf16 are
 measured with torch's CPU matmul (oneDNN, AMX for bf16 where the CPU has it), int8 with an
 onnxruntime ``MatMulInteger`` graph (VNNI / AMX-int8 kernels where present) and fp32 with
-onnxruntime ``MatMul`` too, since onnxruntime is what the service runs.
+onnxruntime ``MatMul`` too, since onnxruntime is what the service runs: on the CPU provider and
+on the provider under test (OpenVINO: fp32 and its bf16 hint).
 """
 
 from __future__ import annotations
@@ -78,17 +79,43 @@ def _time_best(fn, repeats: int) -> float:
     return best
 
 
-def _one_graph_session(graph: Any, threads: int | None) -> Any:
-    """An onnxruntime CPU session over a one-node ``onnx.helper`` graph (opset 17)."""
+def _one_graph_session(
+    graph: Any, threads: int | None, provider: str = "cpu", precision: str = "fp32"
+) -> Any:
+    """An onnxruntime session over a small ``onnx.helper`` graph (opset 17) on ``provider``
+    (``service.providers``: "cpu" or "openvino", whose bf16 ``precision`` it honours)."""
     import onnxruntime as ort
     from onnx import helper
+
+    from service.providers import session_providers
 
     m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     m.ir_version = 8
     so = ort.SessionOptions()
     if threads:
         so.intra_op_num_threads = threads
-    return ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(
+        m.SerializeToString(), so, providers=session_providers(provider, threads, precision)
+    )
+
+
+def _with_relu(node: Any, out: str) -> list[Any]:
+    """``node`` then a Relu into ``out``: onnxruntime's OpenVINO provider leaves a graph of a
+    single node to the CPU provider, so the timed graphs get a second (cheap) node."""
+    from onnx import helper
+
+    node.output[0] = f"{out}_pre"
+    return [node, helper.make_node("Relu", [f"{out}_pre"], [out])]
+
+
+def _relu_first(node: Any, index: int = 0) -> list[Any]:
+    """A Relu on input ``index`` of ``node``, then ``node``: OpenVINO also leaves a GridSample
+    that reads a graph input directly to the CPU provider (a Relu after it is not enough)."""
+    from onnx import helper
+
+    src = node.input[index]
+    node.input[index] = f"{src}_relu"
+    return [helper.make_node("Relu", [src], [f"{src}_relu"]), node]
 
 
 def torch_matmul_peak(
@@ -109,9 +136,15 @@ def torch_matmul_peak(
 
 
 def ort_matmul_peak(
-    kind: str, n: int = 1024, threads: int | None = None, repeats: int = 5
+    kind: str,
+    n: int = 1024,
+    threads: int | None = None,
+    repeats: int = 5,
+    provider: str = "cpu",
+    precision: str = "fp32",
 ) -> float | None:
-    """GFLOP/s (int8: GOP/s) of an onnxruntime MatMul ("float32") or MatMulInteger ("int8")."""
+    """GFLOP/s (int8: GOP/s) of an onnxruntime MatMul ("float32") or MatMulInteger ("int8")
+    on ``provider`` (``precision`` "bf16": OpenVINO's bf16 inference hint on the fp32 graph)."""
     try:
         import onnx
         import onnxruntime  # noqa: F401 - None below when it is missing
@@ -127,13 +160,15 @@ def ort_matmul_peak(
         )
         a = np.random.randint(0, 255, (n, n), dtype=np.uint8)
         b = np.random.randint(-127, 127, (n, n), dtype=np.int8)
+        nodes = [helper.make_node(op, ["a", "b"], ["y"])]
     else:
         a_t = b_t = out_t = TensorProto.FLOAT
         op = "MatMul"
         a = np.random.randn(n, n).astype(np.float32)
         b = np.random.randn(n, n).astype(np.float32)
+        nodes = _with_relu(helper.make_node(op, ["a", "b"], ["y"]), "y")
     graph = helper.make_graph(
-        [helper.make_node(op, ["a", "b"], ["y"])],
+        nodes,
         "peak",
         [
             helper.make_tensor_value_info("a", a_t, [n, n]),
@@ -141,20 +176,34 @@ def ort_matmul_peak(
         ],
         [helper.make_tensor_value_info("y", out_t, [n, n])],
     )
-    sess = _one_graph_session(graph, threads)
+    sess = _one_graph_session(graph, threads, provider, precision)
     sec = _time_best(lambda: sess.run(None, {"a": a, "b": b}), repeats)
     del onnx
     return 2.0 * n**3 / sec / 1e9
 
 
-def measure_peaks(threads: int | None = None) -> dict[str, float | None]:
-    """Measured matmul peaks of this machine, GFLOP/s (int8 in GOP/s)."""
-    return {
+def measure_peaks(threads: int | None = None, provider: str = "cpu") -> dict[str, float | None]:
+    """Measured matmul peaks of this machine, GFLOP/s (int8 in GOP/s): torch, onnxruntime's CPU
+    provider and, when ``provider`` is another, that provider in fp32 and bf16."""
+    out = {
         "torch_fp32_gflops": _round(torch_matmul_peak("float32", threads=threads)),
         "torch_bf16_gflops": _round(torch_matmul_peak("bfloat16", threads=threads)),
         "ort_fp32_gflops": _round(ort_matmul_peak("float32", threads=threads)),
         "ort_int8_gops": _round(ort_matmul_peak("int8", threads=threads)),
     }
+    if provider != "cpu":
+        for prec in ("fp32", "bf16"):
+            out[f"ort_{provider}_{prec}_gflops"] = _round(
+                ort_matmul_peak("float32", threads=threads, provider=provider, precision=prec)
+            )
+    return out
+
+
+def fp32_peak(peaks: dict[str, float | None]) -> float | None:
+    """The highest fp32 matmul rate measured in ``peaks`` (any library): the machine's limit
+    that the latency floor of ``bench.report`` is computed at."""
+    vals = [v for k, v in peaks.items() if "fp32" in k and v]
+    return max(vals) if vals else None
 
 
 def _round(x: float | None) -> float | None:
@@ -165,10 +214,14 @@ def _round(x: float | None) -> float | None:
 GRID_SAMPLE_SHAPE = {"value": (8, 16, 50, 50), "grid": (8, 4, 2500, 2)}
 
 
-def grid_sample_ms(threads: int | None = None, repeats: int = 10) -> dict[str, float | None]:
+def grid_sample_ms(
+    threads: int | None = None, repeats: int = 10, provider: str = "cpu"
+) -> dict[str, float | None]:
     """Best-of time (ms) of one bilinear grid sample of ``GRID_SAMPLE_SHAPE``: torch
-    ``F.grid_sample`` and an onnxruntime ``GridSample`` graph; the deformable attention of
-    every graph is built on it, so it bounds what onnxruntime can gain over torch there."""
+    ``F.grid_sample`` and an onnxruntime ``GridSample`` graph on the CPU provider and, when
+    ``provider`` is another, on that one too (key ``onnxruntime_<provider>``); the deformable
+    attention of every graph is built on it, so it bounds what onnxruntime can gain over torch
+    there. The graph is Relu + GridSample (see ``_relu_first``)."""
     rng = np.random.default_rng(0)
     value = rng.standard_normal(GRID_SAMPLE_SHAPE["value"]).astype(np.float32)
     grid = (rng.random(GRID_SAMPLE_SHAPE["grid"]) * 2.0 - 1.0).astype(np.float32)
@@ -197,7 +250,7 @@ def grid_sample_ms(threads: int | None = None, repeats: int = 10) -> dict[str, f
         "GridSample", ["v", "g"], ["y"], mode="bilinear", padding_mode="zeros", align_corners=0
     )
     graph = helper.make_graph(
-        [node],
+        _relu_first(node),  # the values through a Relu: the sampling pattern is the same
         "grid_sample",
         [
             helper.make_tensor_value_info("v", TensorProto.FLOAT, list(value.shape)),
@@ -205,8 +258,10 @@ def grid_sample_ms(threads: int | None = None, repeats: int = 10) -> dict[str, f
         ],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, c, p, q])],
     )
-    sess = _one_graph_session(graph, threads)
-    out["onnxruntime"] = 1000.0 * _time_best(
-        lambda: sess.run(None, {"v": value, "g": grid}), repeats
+    runs = [("onnxruntime", "cpu")] + (
+        [(f"onnxruntime_{provider}", provider)] if provider != "cpu" else []
     )
+    for key, prov in runs:
+        sess = _one_graph_session(graph, threads, prov)
+        out[key] = 1000.0 * _time_best(lambda s=sess: s.run(None, {"v": value, "g": grid}), repeats)
     return {k: _round(v) if v is None else round(v, 2) for k, v in out.items()}

@@ -53,7 +53,13 @@ def markdown(report: dict[str, Any]) -> str:
             [
                 "One bilinear grid sample of the nano temporal self-attention (values "
                 "8 x 16 x 50 x 50, grid 8 x 4 x 2500): torch "
-                f"{_fmt(gs.get('torch'), 2)} ms, onnxruntime {_fmt(gs.get('onnxruntime'), 2)} ms.",
+                f"{_fmt(gs.get('torch'), 2)} ms, onnxruntime cpu {_fmt(gs.get('onnxruntime'), 2)} ms"
+                + "".join(
+                    f", onnxruntime {k.removeprefix('onnxruntime_')} {_fmt(v, 2)} ms"
+                    for k, v in gs.items()
+                    if k.startswith("onnxruntime_")
+                )
+                + ".",
                 "",
             ]
             if (gs := report.get("grid_sample_ms"))
@@ -65,11 +71,12 @@ def markdown(report: dict[str, Any]) -> str:
     prov = report.get("provider", "cpu")
     lines += [
         f"| module | GFLOPs | onnxruntime {prov} p50 / p90 / p99 ms | torch eager p50 / p90 / p99 ms "
-        f"| speed-up | ORT GFLOP/s | % of ORT fp32 peak |"
+        f"| speed-up | ORT GFLOP/s | % of {prov} fp32 peak |"
         + (" onnxruntime cpu p50 ms | cpu speed-up |" if cpu else ""),
         "|---|---|---|---|---|---|---|" + ("---|---|" if cpu else ""),
     ]
-    peak = report.get("peaks", {}).get("ort_fp32_gflops") or float("nan")
+    peaks = report.get("peaks", {})
+    peak = peaks.get(f"ort_{prov}_fp32_gflops") or peaks.get("ort_fp32_gflops") or float("nan")
     gfl = report.get("gflops", {})
     names = list((ort.get("modules_ms") or {}).keys()) or list((tor.get("modules_ms") or {}).keys())
     for name in [*names, "end_to_end"]:
@@ -129,6 +136,18 @@ def markdown(report: dict[str, Any]) -> str:
         f"sequential, {_fmt(report.get('speedup_onnxruntime_over_torch_overlapped'), 2)}x overlapped; "
         f"peak RSS {_fmt(report.get('peak_rss_mib'))} MiB.",
     ]
+    fl = report.get("fp32_floor") or fp32_floor(report)
+    if fl:
+        lines += [
+            "",
+            f"Floor at the machine's fp32 limit: every graph at {_fmt(fl['peak_gflops'])} GFLOP/s "
+            "(the highest fp32 matmul rate measured above) and the other stages at their measured "
+            f"onnxruntime p50 would take {_fmt(fl['end_to_end_ms'])} ms end to end (graphs "
+            f"{_fmt(fl['graphs_ms'])} ms); torch eager's p50 over that floor: "
+            f"{_fmt(fl.get('torch_over_floor'), 2)}x, the most any fp32 runtime could gain over "
+            f"this eager run on this machine; onnxruntime {prov} is "
+            f"{_fmt(fl.get('onnxruntime_over_floor'), 2)}x the floor.",
+        ]
     if cpu:
         d = cpu.get(f"versus_{prov}") or {}
         lines += [
@@ -189,6 +208,33 @@ def markdown(report: dict[str, Any]) -> str:
                 f"{_fmt(r.get('decode_ms_p50'))} | {_fmt(r.get('overhead_ms_p50'))} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def fp32_floor(report: dict[str, Any]) -> dict[str, float | None] | None:
+    """End-to-end latency if every graph ran at the best measured fp32 matmul rate and the
+    other stages (preprocessing, lifecycle, merge, optimizer, postprocessing) took their
+    measured onnxruntime p50; and torch eager's / onnxruntime's p50 over it. None without
+    FLOP counts, peaks or onnxruntime timings."""
+    from bench.machine import fp32_peak
+
+    peak = fp32_peak(report.get("peaks") or {})
+    mods = (report.get("onnxruntime") or {}).get("modules_ms") or {}
+    gfl = report.get("gflops") or {}
+    if not peak or not mods or not any(gfl.values()):
+        return None
+    graphs = sum(1000.0 * g / peak for g in gfl.values() if g)
+    rest = sum((v or {}).get("p50") or 0.0 for k, v in mods.items() if not gfl.get(k))
+    floor = graphs + rest
+    t = ((report.get("torch") or {}).get("end_to_end_ms") or {}).get("p50")
+    o = ((report.get("onnxruntime") or {}).get("end_to_end_ms") or {}).get("p50")
+    return {
+        "peak_gflops": peak,
+        "graphs_ms": round(graphs, 3),
+        "other_stages_ms": round(rest, 3),
+        "end_to_end_ms": round(floor, 3),
+        "torch_over_floor": round(t / floor, 3) if t else None,
+        "onnxruntime_over_floor": round(o / floor, 3) if o else None,
+    }
 
 
 def _cpu_cells(c: dict[str, Any] | None, t_p50: float) -> str:

@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bench.machine import cpu_info, grid_sample_ms, measure_peaks, peak_rss_mib
-from bench.report import chart, markdown, percentiles
+from bench.report import chart, fp32_floor, markdown, percentiles
 from uniad.conventions import CAMERAS, COMMANDS
 from uniad.geometry import matrix_to_quat
 
@@ -563,8 +563,9 @@ def run_bench(args: argparse.Namespace) -> int:
     report["peak_rss_mib"] = round(peak_rss_mib(), 1)
 
     print("matmul peaks ...")
-    report["peaks"] = measure_peaks(threads)
-    report["grid_sample_ms"] = grid_sample_ms(threads)
+    report["peaks"] = measure_peaks(threads, provider)
+    report["grid_sample_ms"] = grid_sample_ms(threads, provider=provider)
+    report["fp32_floor"] = fp32_floor(report)
 
     report["service"] = {}
     if not args.no_service:

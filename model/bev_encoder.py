@@ -110,7 +110,7 @@ class SpatialCrossAttention(nn.Module):
     ) -> Tensor:
         """Args:
             query: (B, Q, D) BEV queries (Q = H * W).
-            value: (B * 6, S, D) flattened camera features (camera-minor).
+            value: (B * 6, D, S) flattened camera features (camera-minor), channels first.
             query_pos: (B, Q, D).
             reference_points_cam: (B, 6, Q, Z, 2) pillar anchors in [0, 1] image coordinates.
             bev_mask: (B, 6, Q, Z) float, 1 where the anchor projects inside the camera.
@@ -136,7 +136,9 @@ class SpatialCrossAttention(nn.Module):
             )  # fmt: skip
         q = (query + query_pos)[:, None].expand(b, ncam, nq, d).reshape(b * ncam, nq, d)
         ref = reference_points_cam.reshape(b * ncam, nq, *reference_points_cam.shape[3:])
-        out = self.deformable_attention(q, value, ref, spatial_shapes).view(b, ncam, nq, d)
+        out = self.deformable_attention(q, value, ref, spatial_shapes, channels_first=True).view(
+            b, ncam, nq, d
+        )
         slots = (out * visible[..., None]).sum(1)  # (B, Q, D)
         return query + self.output_proj(slots / count)
 
@@ -174,7 +176,9 @@ class SpatialCrossAttention(nn.Module):
         cam_off = (torch.arange(b * ncam, device=qp.device) * nq).view(b, ncam, 1)
         rc = reference_points_cam.reshape(b * ncam * nq, z, 2)
         ref = rc[(idx + cam_off).reshape(-1)].view(b * ncam, k, z, 2)
-        out = self.deformable_attention(q, value, ref, spatial_shapes).view(b, ncam, k, d)
+        out = self.deformable_attention(q, value, ref, spatial_shapes, channels_first=True).view(
+            b, ncam, k, d
+        )
         # back to the queries without a scatter: query q is row rank(q) = (visible cumsum - 1)
         # of its camera's list when the camera sees it, else a zero row (index K)
         rank = visible.cumsum(-1) - 1.0
@@ -405,15 +409,17 @@ class BEVEncoder(nn.Module):
         return out.flatten(2).transpose(1, 2)
 
     def flatten_feats(self, feats: list[Tensor]) -> tuple[Tensor, SpatialShapes]:
-        """[(B, 6, D, h, w)] -> values (B * 6, S, D) with camera and level embeddings."""
+        """[(B, 6, D, h, w)] -> values (B * 6, D, S), channels first as the maps come, with
+        camera and level embeddings (the spatial cross-attention projects them channels
+        first: ``deformable_attention.project_channels_first``)."""
         flat, shapes = [], []
         for lvl, f in enumerate(feats):
             b, n, d, h, w = f.shape
-            x = f.flatten(3).transpose(2, 3)  # (B, 6, hw, D)
-            x = x + self.cams_embeds[None, :n, None, :] + self.level_embeds[None, None, lvl]
+            x = f.flatten(3)  # (B, 6, D, hw)
+            x = x + (self.cams_embeds[:n] + self.level_embeds[lvl])[None, :, :, None]
             flat.append(x)
             shapes.append((h, w))
-        value = torch.cat(flat, dim=2)
+        value = torch.cat(flat, dim=3)
         return value.reshape(value.shape[0] * value.shape[1], value.shape[2], -1), shapes
 
     def forward(

@@ -45,17 +45,29 @@ def offset_scale(
     return inv[None, :, None, :].expand(num_heads, -1, num_points, -1).reshape(-1)
 
 
+def project_channels_first(linear: nn.Linear, x_cf: Tensor) -> Tensor:
+    """``linear`` applied along the channels of a channels-first (N, D_in, S) tensor: (N, D_out,
+    S), the same weights as ``linear(x_cf.transpose(1, 2)).transpose(1, 2)`` without the two
+    transposes (a 1 x 1 ``Conv`` in ONNX). The deformable attention's value then goes into
+    ``grid_sample``'s (N, C, h, w) layout with a reshape only: OpenVINO's Transpose of a base
+    BEV-sized value (40000 x 256) took 40 ms, 145 ms for the six cameras' features."""
+    return F.conv1d(x_cf, linear.weight[:, :, None], linear.bias)
+
+
 def ms_deform_attn(
     value: Tensor,
     spatial_shapes: SpatialShapes,
     sampling_locations: Tensor,
     attention_weights: Tensor,
     logits: bool = False,
+    channels_first: bool = False,
 ) -> Tensor:
     """Deformable attention core.
 
     Args:
-        value: (B, S, nH, Dh) with S = sum(h * w) over ``spatial_shapes``, levels concatenated.
+        value: (B, S, nH, Dh) with S = sum(h * w) over ``spatial_shapes``, levels concatenated;
+            with ``channels_first`` (B, nH, Dh, S) (``project_channels_first``), which reaches
+            ``grid_sample``'s layout without a transpose.
         spatial_shapes: [(h, w)] per level (python ints: shapes are static for export).
         sampling_locations: (B, Q, nH, L, P, 2) in [0, 1], (x, y) order.
         attention_weights: (B, Q, nH, L, P), normalised over (L, P) by the caller, or, with
@@ -66,14 +78,17 @@ def ms_deform_attn(
     Returns:
         (B, Q, nH * Dh).
     """
-    b, _, nh, dh = value.shape
+    if channels_first:
+        b, nh, dh, ns = value.shape
+    else:
+        b, ns, nh, dh = value.shape
     _, q, _, nl, npnt, _ = sampling_locations.shape
     if nl != len(spatial_shapes):
         raise ValueError(f"sampling_locations has {nl} levels but spatial_shapes {spatial_shapes}")
     sizes = [h * w for h, w in spatial_shapes]
-    if sum(sizes) != value.shape[1]:
-        raise ValueError(f"value has {value.shape[1]} tokens, spatial_shapes sum to {sum(sizes)}")
-    value_list = value.split(sizes, dim=1)
+    if sum(sizes) != ns:
+        raise ValueError(f"value has {ns} tokens, spatial_shapes sum to {sum(sizes)}")
+    value_list = value.split(sizes, dim=3 if channels_first else 1)
     grids = 2.0 * sampling_locations - 1.0  # grid_sample coordinates in [-1, 1]
     # points-major layouts: the weighted sum over the P points then reduces a middle axis
     # with the Q queries contiguous (a vectorised add of rows), where a reduction over a last
@@ -84,10 +99,10 @@ def ms_deform_attn(
     if logits:
         w_ = torch.exp(w_ - w_.amax(dim=(2, 3), keepdim=True))
         w_ = w_ / w_.sum(dim=(2, 3), keepdim=True)
-    # (B, h*w, nH, Dh) -> (B*nH, Dh, h, w) per level
+    # (B, h*w, nH, Dh) -> (B*nH, Dh, h, w) per level (channels first: a reshape only)
     values = [
-        value_list[lvl].permute(0, 2, 3, 1).reshape(b * nh, dh, h, w)
-        for lvl, (h, w) in enumerate(spatial_shapes)
+        (v if channels_first else v.permute(0, 2, 3, 1)).reshape(b * nh, dh, h, w)
+        for v, (h, w) in zip(value_list, spatial_shapes, strict=True)
     ]
     chunks = []
     for q0 in range(0, q, QUERY_CHUNK):
@@ -272,13 +287,16 @@ class MultiScaleDeformableAttention(nn.Module):
         spatial_shapes: SpatialShapes,
         query_pos: Tensor | None = None,
         identity: Tensor | None = None,
+        channels_first: bool = False,
     ) -> Tensor:
         """Deformable attention with residual.
 
         Args:
             query: (B, Q, D).
             value: (B * num_queues, S, D), queue-major per batch element (for temporal
-                self-attention: [prev_bev_b0, queries_b0, prev_bev_b1, ...]).
+                self-attention: [prev_bev_b0, queries_b0, prev_bev_b1, ...]); with
+                ``channels_first`` (B, D, S) (one queue only): a value that several layers
+                share is transposed once by the caller, not once per layer here.
             reference_points: (B, Q, L, 2 | 4) in [0, 1] (L may be 1: broadcast to levels).
             spatial_shapes: [(h, w)] per level of ``value``; a single level with
                 ``num_levels > 1`` means every level samples that one map.
@@ -292,6 +310,9 @@ class MultiScaleDeformableAttention(nn.Module):
         if query_pos is not None:
             query = query + query_pos
         b, nq, d = query.shape
+        if channels_first and self.num_queues > 1:
+            raise ValueError("a channels-first value has one queue (temporal self-attention "
+                             "builds its query from the token-layout value)")  # fmt: skip
         if self.num_queues > 1:
             # the official TSA query: [value of queue 0 (previous BEV), query]
             q_in = torch.cat([value.view(b, self.num_queues, -1, d)[:, 0], query], dim=-1)
@@ -305,8 +326,14 @@ class MultiScaleDeformableAttention(nn.Module):
             # level samples that one map, i.e. L * P points on one level
             loc = loc.flatten(3, 4).unsqueeze(3)  # (N, Q, nH, 1, L * P, 2)
             wts = wts.flatten(3, 4).unsqueeze(3)
-        v = self.value_proj(value).view(b * self.num_queues, value.shape[1], self.num_heads, -1)
-        out = ms_deform_attn(v, spatial_shapes, loc, wts, logits=True)  # (B * queues, Q, D)
+        if channels_first:
+            v = project_channels_first(self.value_proj, value)
+            v = v.view(b, self.num_heads, -1, value.shape[2])
+        else:
+            v = self.value_proj(value).view(b * self.num_queues, value.shape[1], self.num_heads, -1)
+        out = ms_deform_attn(
+            v, spatial_shapes, loc, wts, logits=True, channels_first=channels_first
+        )
         out = out.view(b, self.num_queues, nq, d).mean(1)
         return identity + self.output_proj(out)
 
@@ -343,10 +370,16 @@ class MSDeformableAttention3D(nn.Module):
         )
 
     def forward(
-        self, query: Tensor, value: Tensor, reference_points: Tensor, spatial_shapes: SpatialShapes
+        self,
+        query: Tensor,
+        value: Tensor,
+        reference_points: Tensor,
+        spatial_shapes: SpatialShapes,
+        channels_first: bool = False,
     ) -> Tensor:
-        """Args: query (N, Q, D) with position added; value (N, S, D); reference_points
-        (N, Q, Z, 2) in [0, 1] (image coordinates of the pillar anchors). Returns (N, Q, D)."""
+        """Args: query (N, Q, D) with position added; value (N, S, D), or (N, D, S) with
+        ``channels_first``; reference_points (N, Q, Z, 2) in [0, 1] (image coordinates of the
+        pillar anchors). Returns (N, Q, D)."""
         n, nq, _ = query.shape
         nh, nl, npnt = self.num_heads, self.num_levels, self.num_points
         z = reference_points.shape[2]
@@ -359,5 +392,10 @@ class MSDeformableAttention3D(nn.Module):
         off = off.view(n, nq, nh, nl, npnt // z, z, 2)
         loc = reference_points[:, :, None, None, None, :, :] + off
         loc = loc.view(n, nq, nh, nl, npnt, 2)
-        v = self.value_proj(value).view(n, value.shape[1], nh, -1)
-        return ms_deform_attn(v, spatial_shapes, loc, wts, logits=True)
+        if channels_first:
+            v = project_channels_first(self.value_proj, value).view(n, nh, -1, value.shape[2])
+        else:
+            v = self.value_proj(value).view(n, value.shape[1], nh, -1)
+        return ms_deform_attn(
+            v, spatial_shapes, loc, wts, logits=True, channels_first=channels_first
+        )

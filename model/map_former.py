@@ -121,11 +121,14 @@ class DeformableDecoderLayer(nn.Module):
         self.ffns = nn.ModuleList([FFN(embed_dims=embed_dims, ffn_dim=ffn_dim)])
 
     def forward(
-        self, q: Tensor, pos: Tensor, memory: Tensor, ref: Tensor, hw: tuple[int, int]
+        self, q: Tensor, pos: Tensor, memory_cf: Tensor, ref: Tensor, hw: tuple[int, int]
     ) -> Tensor:
-        """q, pos (B, M, D); memory (B, HW, D); ref (B, M, 1, 2 | 4) -> (B, M, D)."""
+        """q, pos (B, M, D); memory_cf (B, D, HW), the encoded BEV channels first (one
+        transpose for every layer); ref (B, M, 1, 2 | 4) -> (B, M, D)."""
         q = self.norms[0](self.attentions[0](q, pos))
-        q = self.norms[1](self.attentions[1](q, memory, ref, [hw], query_pos=pos))
+        q = self.norms[1](
+            self.attentions[1](q, memory_cf, ref, [hw], query_pos=pos, channels_first=True)
+        )
         return self.norms[2](self.ffns[0](q))
 
 
@@ -417,8 +420,9 @@ class MapFormer(nn.Module):
         q = self.query_embedding.weight[None, :, d:].expand(b, -1, -1)
         reference = tr.reference_points(query_pos).sigmoid()  # (B, M, 2), refined to boxes
         cls_all, box_all = [], []
+        memory_cf = memory.transpose(1, 2)  # (B, D, HW)
         for lid, layer in enumerate(tr.decoder.layers):
-            q = layer(q, query_pos, memory, reference[:, :, None], hw)
+            q = layer(q, query_pos, memory_cf, reference[:, :, None], hw)
             tmp = self.reg_branches[lid](q)
             if reference.shape[-1] == 2:
                 tmp = torch.cat([tmp[..., :2] + inverse_sigmoid(reference), tmp[..., 2:]], -1)

@@ -32,7 +32,12 @@ from torch import Tensor, nn
 
 from model.anchors import MOTION_CLASS_GROUPS, class_to_group, default_anchors
 from model.config import UniADConfig
-from model.deformable_attention import init_deformable_projections, ms_deform_attn, offset_scale
+from model.deformable_attention import (
+    init_deformable_projections,
+    ms_deform_attn,
+    offset_scale,
+    project_channels_first,
+)
 from uniad.conventions import BEVGrid
 
 #: Added to the attention scores of masked keys (exp underflows to exactly 0 in float32).
@@ -304,15 +309,19 @@ class MotionDeformableAttention(nn.Module):
             self.num_points,
         )
 
-    def forward(self, query: Tensor, value: Tensor, query_pos: Tensor, goal_uv: Tensor) -> Tensor:
-        """query, query_pos (B, A, K, D); value (B, H*W, D) the BEV; goal_uv (B, A, K, 2) goal
-        points normalised to [0, 1] on the BEV grid. Returns query + attention, (B, A, K, D)."""
+    def forward(
+        self, query: Tensor, value_cf: Tensor, query_pos: Tensor, goal_uv: Tensor
+    ) -> Tensor:
+        """query, query_pos (B, A, K, D); value_cf (B, D, H*W) the BEV, channels first (one
+        transpose for every layer, ``deformable_attention.project_channels_first``); goal_uv
+        (B, A, K, 2) goal points normalised to [0, 1] on the BEV grid. Returns query +
+        attention, (B, A, K, D)."""
         b, a, k, d = query.shape
         nq = a * k
         nh, ns, npnt = self.num_heads, self.num_steps, self.num_points
         h, w = self.bev_hw
         q = (query + query_pos).reshape(b, nq, d)
-        v = self.value_proj(value).view(b, h * w, nh, d // nh)
+        v = project_channels_first(self.value_proj, value_cf).view(b, nh, d // nh, h * w)
         # offsets in BEV cells -> normalised: a multiply by a flat per-channel scale
         scale = offset_scale([(h, w)], nh * ns, npnt, q)
         off = (self.sampling_offsets(q) * scale).view(b, nq, nh, ns, npnt, 2)
@@ -321,7 +330,9 @@ class MotionDeformableAttention(nn.Module):
         # (B, Q, nh, ns, P, 2) -> (B, Q*ns, nh, 1 level, P, 2)
         loc = loc.permute(0, 1, 3, 2, 4, 5).reshape(b, nq * ns, nh, 1, npnt, 2)
         wts = wts.permute(0, 1, 3, 2, 4).reshape(b, nq * ns, nh, 1, npnt)
-        out = ms_deform_attn(v, [(h, w)], loc, wts, logits=True)  # (B, Q*ns, D)
+        out = ms_deform_attn(
+            v, [(h, w)], loc, wts, logits=True, channels_first=True
+        )  # (B, Q*ns, D)
         out = self.output_proj(out.view(b, nq, ns * d))
         return query + self.dropout(out.view(b, a, k, d))
 
@@ -351,8 +362,9 @@ class MotionBEVLayer(nn.Module):
         self.norms = nn.ModuleList([nn.LayerNorm(embed_dims), nn.LayerNorm(embed_dims)])
         self.ffns = nn.ModuleList([FFN(embed_dims, ffn_dim, dropout)])
 
-    def forward(self, query: Tensor, bev: Tensor, query_pos: Tensor, goal_uv: Tensor) -> Tensor:
-        x = self.norms[0](self.attentions[0](query, bev, query_pos, goal_uv))
+    def forward(self, query: Tensor, bev_cf: Tensor, query_pos: Tensor, goal_uv: Tensor) -> Tensor:
+        """bev_cf: the BEV channels first, (B, D, H*W)."""
+        x = self.norms[0](self.attentions[0](query, bev_cf, query_pos, goal_uv))
         return self.norms[1](self.ffns[0](x))
 
 
@@ -577,6 +589,7 @@ class MotionHead(nn.Module):
         static_intention = agent_level_embedding + scene_level_offset_embedding + learnable_embed
         query_embed = torch.zeros_like(static_intention)
         all_traj, all_logits, states = [], [], []
+        bev_cf = bev.transpose(1, 2)  # (B, D, HW): one transpose for every layer's value
         for lid in range(self.num_layers):
             dynamic = dec.dynamic_embed_fuser(
                 torch.cat(
@@ -598,7 +611,7 @@ class MotionHead(nn.Module):
             )
             goal_uv = self.norm_points(reference[..., -1, :] + centre4)  # (B, A, K, 2)
             bev_embed = dec.bev_interaction_layers[lid](
-                query_embed, bev, track_query_pos_bc, goal_uv
+                query_embed, bev_cf, track_query_pos_bc, goal_uv
             )
             query_embed = dec.out_query_fuser(
                 torch.cat(

@@ -120,16 +120,20 @@ class TrackDecoderLayer(nn.Module):
         query: Tensor,
         query_pos: Tensor,
         key_mask: Tensor,
-        bev: Tensor,
+        bev_cf: Tensor,
         bev_hw: tuple[int, int],
         ref_xy: Tensor,
     ) -> Tensor:
-        """query / query_pos (B, Q, D), key_mask (B, Q), bev (B, H*W, D), ref_xy (B, Q, 2)."""
+        """query / query_pos (B, Q, D), key_mask (B, Q), bev_cf (B, D, H*W) the BEV channels
+        first (``MultiScaleDeformableAttention(channels_first=True)``), ref_xy (B, Q, 2)."""
         qk = query + query_pos
         query = self.norm1(query + self.self_attn(qk, qk, query, key_mask))
         query = self.norm2(
-            self.cross_attn(query, bev, ref_xy[:, :, None, :], [bev_hw], query_pos=query_pos)
-        )
+            self.cross_attn(
+                query, bev_cf, ref_xy[:, :, None, :], [bev_hw], query_pos=query_pos,
+                channels_first=True,
+            )
+        )  # fmt: skip
         return self.norm3(query + self.ffn(query))
 
 
@@ -380,8 +384,9 @@ class TrackFormer(nn.Module):
         ref = ref_logit.sigmoid()
         aux: list[dict[str, Tensor]] = []
         cls = box = new_ref = past = query
+        bev_cf = bev.transpose(1, 2)  # (B, D, HW): one transpose for every layer's value
         for lid, layer in enumerate(self.layers):
-            query = layer(query, query_pos, key_mask, bev, self.bev_hw, ref[..., :2])
+            query = layer(query, query_pos, key_mask, bev_cf, self.bev_hw, ref[..., :2])
             cls = self.cls_branches[lid](query)  # (B, Nq + 1, C)
             if cls_prior is not None:
                 cls = cls + cls_prior

@@ -75,6 +75,16 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
     assert q["calibration_frames"] >= 1 and q["versus_fp32"]["plan_max_abs_m"] >= 0
     assert report["speedup_onnxruntime_int8_over_torch"] > 0
     assert set(report["gflops"]) >= {"bev_encoder", "track", "map", "motion", "occ", "planner"}
+    # the machine's limit: matmul peaks (on the provider under test too) and the fp32 floor
+    peaks, prov = report["peaks"], report["provider"]
+    assert peaks["torch_fp32_gflops"] > 0 and peaks["ort_fp32_gflops"] > 0
+    if prov != "cpu":
+        assert peaks[f"ort_{prov}_fp32_gflops"] > 0 and peaks[f"ort_{prov}_bf16_gflops"] > 0
+        assert report["grid_sample_ms"][f"onnxruntime_{prov}"] > 0
+    fl = report["fp32_floor"]
+    assert fl["peak_gflops"] == max(v for k, v in peaks.items() if "fp32" in k)
+    assert 0 < fl["end_to_end_ms"] < report["onnxruntime"]["end_to_end_ms"]["p50"]
+    assert fl["torch_over_floor"] > report["speedup_onnxruntime_over_torch"]
     runs = report["service"]["runs"]
     assert {(r["transport"], r["streams"]) for r in runs} == {
         ("http", 1),
@@ -85,4 +95,5 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
     assert all(r["lost"] == 0 and r["frames"] == 2 * r["streams"] for r in runs)
     md = (out / "bench.md").read_text()
     assert md.startswith("# uniad bench") and "### onnxruntime int8" in md
+    assert "Floor at the machine's fp32 limit" in md
     assert (out / "latency_breakdown.png").stat().st_size > 1000

@@ -123,3 +123,47 @@ def test_pillar_anchors_share_points():
     torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="multiple"):
         attn(q, value, torch.rand(1, 3, 3, 2), [(4, 5)])
+
+
+@pytest.mark.parametrize("shapes", [[(4, 6)], [(5, 7), (3, 2), (1, 1)]])
+def test_channels_first_value_gives_the_token_layout_result(shapes):
+    from model.deformable_attention import project_channels_first
+
+    value, loc, wts = _random_inputs(shapes)
+    tokens = ms_deform_attn(value, shapes, loc, wts, logits=True)
+    cf = ms_deform_attn(
+        value.permute(0, 2, 3, 1), shapes, loc, wts, logits=True, channels_first=True
+    )
+    torch.testing.assert_close(cf, tokens)
+    # the projection: nn.Linear's weights along the channels of (N, D, S)
+    lin = torch.nn.Linear(6, 4)
+    x = torch.randn(3, 10, 6)
+    torch.testing.assert_close(
+        project_channels_first(lin, x.transpose(1, 2)), lin(x).transpose(1, 2)
+    )
+
+
+def test_modules_take_a_channels_first_value():
+    torch.manual_seed(0)
+    b, q, d, shapes = 2, 7, 8, [(4, 5), (2, 3)]
+    s = sum(h * w for h, w in shapes)
+    query, value = torch.randn(b, q, d), torch.randn(b, s, d)
+    ref = torch.rand(b, q, len(shapes), 2)
+    attn = MultiScaleDeformableAttention(embed_dims=d, num_heads=2, num_levels=2, num_points=3)
+    with torch.no_grad():
+        attn.sampling_offsets.bias.normal_()  # spread the points: not all on the reference
+        a = attn(query, value, ref, shapes)
+        c = attn(query, value.transpose(1, 2), ref, shapes, channels_first=True)
+    torch.testing.assert_close(c, a)
+    tsa = MultiScaleDeformableAttention(
+        embed_dims=d, num_heads=2, num_levels=1, num_points=2, num_queues=2
+    )
+    with pytest.raises(ValueError, match="one queue"):
+        tsa(query, torch.randn(2 * b, d, 20), ref[:, :, :1], [(4, 5)], channels_first=True)
+    sca = MSDeformableAttention3D(embed_dims=d, num_heads=2, num_levels=2, num_points=4)
+    pillars = torch.rand(b, q, 2, 2)
+    with torch.no_grad():
+        sca.sampling_offsets.bias.normal_()
+        a = sca(query, value, pillars, shapes)
+        c = sca(query, value.transpose(1, 2), pillars, shapes, channels_first=True)
+    torch.testing.assert_close(c, a)
