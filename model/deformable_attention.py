@@ -50,7 +50,9 @@ def project_channels_first(linear: nn.Linear, x_cf: Tensor) -> Tensor:
     S), the same weights as ``linear(x_cf.transpose(1, 2)).transpose(1, 2)`` without the two
     transposes (a 1 x 1 ``Conv`` in ONNX). The deformable attention's value then goes into
     ``grid_sample``'s (N, C, h, w) layout with a reshape only: OpenVINO's Transpose of a base
-    BEV-sized value (40000 x 256) took 40 ms, 145 ms for the six cameras' features."""
+    BEV-sized value (40000 x 256) took 40 ms, 145 ms for the six cameras' features. Pass a
+    contiguous ``x_cf``: torch's convolution of a transposed view is twice as slow (base BEV:
+    106 against 53 ms)."""
     return F.conv1d(x_cf, linear.weight[:, :, None], linear.bias)
 
 

@@ -420,7 +420,7 @@ class MapFormer(nn.Module):
         q = self.query_embedding.weight[None, :, d:].expand(b, -1, -1)
         reference = tr.reference_points(query_pos).sigmoid()  # (B, M, 2), refined to boxes
         cls_all, box_all = [], []
-        memory_cf = memory.transpose(1, 2)  # (B, D, HW)
+        memory_cf = memory.transpose(1, 2).contiguous()  # (B, D, HW), once for every layer
         for lid, layer in enumerate(tr.decoder.layers):
             q = layer(q, query_pos, memory_cf, reference[:, :, None], hw)
             tmp = self.reg_branches[lid](q)

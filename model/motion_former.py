@@ -589,7 +589,7 @@ class MotionHead(nn.Module):
         static_intention = agent_level_embedding + scene_level_offset_embedding + learnable_embed
         query_embed = torch.zeros_like(static_intention)
         all_traj, all_logits, states = [], [], []
-        bev_cf = bev.transpose(1, 2)  # (B, D, HW): one transpose for every layer's value
+        bev_cf = bev.transpose(1, 2).contiguous()  # (B, D, HW): one transpose for every layer
         for lid in range(self.num_layers):
             dynamic = dec.dynamic_embed_fuser(
                 torch.cat(

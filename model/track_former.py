@@ -384,7 +384,7 @@ class TrackFormer(nn.Module):
         ref = ref_logit.sigmoid()
         aux: list[dict[str, Tensor]] = []
         cls = box = new_ref = past = query
-        bev_cf = bev.transpose(1, 2)  # (B, D, HW): one transpose for every layer's value
+        bev_cf = bev.transpose(1, 2).contiguous()  # (B, D, HW): one transpose for every layer
         for lid, layer in enumerate(self.layers):
             query = layer(query, query_pos, key_mask, bev_cf, self.bev_hw, ref[..., :2])
             cls = self.cls_branches[lid](query)  # (B, Nq + 1, C)
