@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 from metrics.evaluate import _calibration, _frame  # noqa: E402
 from metrics.map_iou import MapAccumulator  # noqa: E402
 from service.manifest import MANIFEST_NAME  # noqa: E402
-from service.runtime import Frame, Runtime  # noqa: E402
+from service.runtime import Frame, Runtime, per_thing_class  # noqa: E402
 from uniad.conventions import MAP_CLASSES, MAP_THING_CLASSES  # noqa: E402
 from uniad.dataset import NuScenesDataset  # noqa: E402
 
@@ -119,13 +119,6 @@ def _nearest(table: dict, s: float, m: float) -> tuple[float, float]:
     return min(table, key=lambda k: abs(k[0] - s) + abs(k[1] - m))
 
 
-def _class_values(value: Any, default: float) -> list[float]:
-    """A manifest threshold (a number or {class: number}) as one float per thing class."""
-    if isinstance(value, dict):
-        return [float(value.get(c, default)) for c in MAP_THING_CLASSES]
-    return [float(default if value is None else value)] * len(MAP_THING_CLASSES)
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--models", type=Path, default=ROOT / "models" / "uniad-nano")
@@ -142,8 +135,8 @@ def main() -> int:
     mpath = args.models / MANIFEST_NAME
     manifest = json.loads(mpath.read_text())
     rt = manifest.setdefault("runtime", {})
-    cur_s = _class_values(rt.get("map_query_score"), 0.3)
-    cur_m = _class_values(rt.get("map_mask_threshold"), 0.5)
+    cur_s = per_thing_class(rt.get("map_query_score", 0.3), "map_query_score", probability=False)
+    cur_m = per_thing_class(rt.get("map_mask_threshold", 0.5), "map_mask_threshold")
     cur_stuff = min(res["stuff"], key=lambda k: abs(k - float(rt.get("map_stuff_threshold", 0.5))))
     print(f"{len(frames)} keyframes of {args.data} split {args.split}")
     print("class: current (query score, mask threshold) -> IoU | best -> IoU")

@@ -322,7 +322,7 @@ class Runtime:
         # value the model was trained with): two settings, so calibrating the map output does
         # not change the forecasts
         # per thing class (MAP_THING_CLASSES order): a number for every class or {class: number}
-        self.map_query_scores = _per_thing_class(
+        self.map_query_scores = per_thing_class(
             rt.get("map_query_score", MAP_QUERY_SCORE), "map_query_score", probability=False
         )
         self.motion_map_score = float(rt.get("motion_map_score", MAP_QUERY_SCORE))
@@ -333,7 +333,7 @@ class Runtime:
         self.map_mask_logits = np.array(
             [
                 _logit(p)
-                for p in _per_thing_class(rt.get("map_mask_threshold", 0.5), "map_mask_threshold")
+                for p in per_thing_class(rt.get("map_mask_threshold", 0.5), "map_mask_threshold")
             ],
             np.float32,
         )
@@ -752,7 +752,7 @@ class Runtime:
         )
 
 
-def _per_thing_class(value: Any, key: str, probability: bool = True) -> np.ndarray:
+def per_thing_class(value: Any, key: str, probability: bool = True) -> np.ndarray:
     """A manifest ``runtime`` threshold as one float per ``MAP_THING_CLASSES`` entry.
 
     ``value`` is a number (every thing class) or an object with one number per class name.
