@@ -53,6 +53,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch eager comparison")
     p.add_argument(
+        "--no-paired",
+        action="store_true",
+        help="skip the paired pass (onnxruntime and torch eager frame by frame, alternating; "
+        "both runtimes are alive at once)",
+    )
+    p.add_argument(
         "--no-overlap",
         action="store_true",
         help="time the graphs one after another only (halves the time of a large config)",

@@ -136,6 +136,18 @@ def markdown(report: dict[str, Any]) -> str:
         f"sequential, {_fmt(report.get('speedup_onnxruntime_over_torch_overlapped'), 2)}x overlapped; "
         f"peak RSS {_fmt(report.get('peak_rss_mib'))} MiB.",
     ]
+    pr = report.get("paired")
+    if pr:
+        o, t = pr["onnxruntime_end_to_end_ms"], pr["torch_end_to_end_ms"]
+        lines += [
+            "",
+            "Paired pass (the same frames again, onnxruntime and torch eager alternating frame by "
+            "frame, so both see the same state of the shared host): onnxruntime p50 / p90 / p99 "
+            f"{_fmt(o['p50'])} / {_fmt(o['p90'])} / {_fmt(o['p99'])} ms, torch eager "
+            f"{_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p99'])} ms: "
+            f"{_fmt(pr['speedup_onnxruntime_over_torch'], 2)}x (median of the per-frame ratios "
+            f"{_fmt(pr['median_frame_speedup'], 2)}x).",
+        ]
     fl = report.get("fp32_floor") or fp32_floor(report)
     if fl:
         lines += [

@@ -14,6 +14,7 @@ import argparse
 import gc
 import json
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -126,6 +127,33 @@ def time_runtime(
         "end_to_end_ms": percentiles(e2e),
         "modules_ms": {k: percentiles(v) for k, v in stages.items()},
         "tracks_per_frame": {"min": min(tracks, default=0), "max": max(tracks, default=0)},
+    }
+
+
+def time_paired(
+    rt_a: Any, rt_b: Any, cal: dict[str, Any], frames: list[Any], warmup: int, desc: str
+) -> dict[str, Any]:
+    """Step two runtimes through the same frames alternately (a then b on even frames, b then
+    a on odd ones), each with its own stream state: the two end-to-end times of a frame are
+    measured seconds apart, so a drift of the shared host's speed during the run reaches both
+    sides alike. Returns both sides' percentiles, the ratio of their p50s (b over a) and the
+    median of the per-frame ratios."""
+    states = [rt_a.new_state(cal), rt_b.new_state(cal)]
+    rts = (rt_a, rt_b)
+    times: tuple[list[float], list[float]] = ([], [])
+    for i, fr in enumerate(tqdm(frames, desc=desc, unit="frame", leave=False)):
+        for j in (0, 1) if i % 2 == 0 else (1, 0):
+            t0 = time.perf_counter()
+            states[j], _ = rts[j].step(states[j], fr)
+            if i >= warmup:
+                times[j].append((time.perf_counter() - t0) * 1000.0)
+    a, b = percentiles(times[0]), percentiles(times[1])
+    ratios = [tb / ta for ta, tb in zip(times[0], times[1], strict=True) if ta > 0]
+    return {
+        "a_end_to_end_ms": a,
+        "b_end_to_end_ms": b,
+        "ratio_of_p50": round(b["p50"] / a["p50"], 3) if a["p50"] and b["p50"] else None,
+        "median_frame_ratio": round(statistics.median(ratios), 3) if ratios else None,
     }
 
 
@@ -527,6 +555,20 @@ def run_bench(args: argparse.Namespace) -> int:
         trt = Runtime(models_dir, threads=threads, backend=backend, overlap=False)
         print(f"torch eager ({threads} threads) ...")
         report["torch"] = time_runtime(trt, cal, frames, args.warmup, "torch")
+        report["paired"] = None
+        if not getattr(args, "no_paired", False):
+            # the sequential fp32 onnxruntime pass again, frame by frame alternating with torch
+            ort_rt = Runtime(models_dir, threads=threads, overlap=False, provider=provider)
+            paired = time_paired(ort_rt, trt, cal, frames, args.warmup, "paired")
+            ort_rt.close()
+            del ort_rt
+            gc.collect()
+            report["paired"] = {
+                "onnxruntime_end_to_end_ms": paired["a_end_to_end_ms"],
+                "torch_end_to_end_ms": paired["b_end_to_end_ms"],
+                "speedup_onnxruntime_over_torch": paired["ratio_of_p50"],
+                "median_frame_speedup": paired["median_frame_ratio"],
+            }
         trt.overlap = True
         report["torch_overlapped"] = (
             time_runtime(trt, cal, frames, args.warmup, "torch, overlapped") if overlap else None

@@ -102,7 +102,7 @@ class SpatialCrossAttention(nn.Module):
     def forward(
         self,
         query: Tensor,
-        value: Tensor,
+        value: list[Tensor],
         query_pos: Tensor,
         reference_points_cam: Tensor,
         bev_mask: Tensor,
@@ -110,7 +110,7 @@ class SpatialCrossAttention(nn.Module):
     ) -> Tensor:
         """Args:
             query: (B, Q, D) BEV queries (Q = H * W).
-            value: (B * 6, D, S) flattened camera features (camera-minor), channels first.
+            value: per level (B * 6, D, h * w) camera features (camera-minor), channels first.
             query_pos: (B, Q, D).
             reference_points_cam: (B, 6, Q, Z, 2) pillar anchors in [0, 1] image coordinates.
             bev_mask: (B, 6, Q, Z) float, 1 where the anchor projects inside the camera.
@@ -145,7 +145,7 @@ class SpatialCrossAttention(nn.Module):
     def _rebatched(
         self,
         qp: Tensor,
-        value: Tensor,
+        value: list[Tensor],
         reference_points_cam: Tensor,
         visible: Tensor,
         spatial_shapes: SpatialShapes,
@@ -236,7 +236,7 @@ class BEVFormerLayer(nn.Module):
         bev_pos: Tensor,
         ref_2d: Tensor,
         bev_hw: tuple[int, int],
-        feats: Tensor,
+        feats: list[Tensor],
         reference_points_cam: Tensor,
         bev_mask: Tensor,
         spatial_shapes: SpatialShapes,
@@ -408,19 +408,20 @@ class BEVEncoder(nn.Module):
         out = F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return out.flatten(2).transpose(1, 2)
 
-    def flatten_feats(self, feats: list[Tensor]) -> tuple[Tensor, SpatialShapes]:
-        """[(B, 6, D, h, w)] -> values (B * 6, D, S), channels first as the maps come, with
-        camera and level embeddings (the spatial cross-attention projects them channels
-        first: ``deformable_attention.project_channels_first``)."""
+    def flatten_feats(self, feats: list[Tensor]) -> tuple[list[Tensor], SpatialShapes]:
+        """[(B, 6, D, h, w)] -> one value per level, (B * 6, D, h * w), channels first as the
+        maps come, with camera and level embeddings (the spatial cross-attention projects them
+        channels first, ``deformable_attention.project_channels_first``, level by level: no
+        concatenation here and no split in every layer, which OpenVINO ran as reference-code
+        Concat / VariadicSplit nodes, 0.6 s of the base BEV encoder)."""
         flat, shapes = [], []
         for lvl, f in enumerate(feats):
             b, n, d, h, w = f.shape
             x = f.flatten(3)  # (B, 6, D, hw)
             x = x + (self.cams_embeds[:n] + self.level_embeds[lvl])[None, :, :, None]
-            flat.append(x)
+            flat.append(x.reshape(b * n, d, h * w))
             shapes.append((h, w))
-        value = torch.cat(flat, dim=3)
-        return value.reshape(value.shape[0] * value.shape[1], value.shape[2], -1), shapes
+        return flat, shapes
 
     def forward(
         self,

@@ -45,42 +45,72 @@ def offset_scale(
     return inv[None, :, None, :].expand(num_heads, -1, num_points, -1).reshape(-1)
 
 
-def project_channels_first(linear: nn.Linear, x_cf: Tensor) -> Tensor:
-    """``linear`` applied along the channels of a channels-first (N, D_in, S) tensor: (N, D_out,
-    S), the same weights as ``linear(x_cf.transpose(1, 2)).transpose(1, 2)`` without the two
-    transposes (a 1 x 1 ``Conv`` in ONNX). The deformable attention's value then goes into
-    ``grid_sample``'s (N, C, h, w) layout with a reshape only: OpenVINO's Transpose of a base
-    BEV-sized value (40000 x 256) took 40 ms, 145 ms for the six cameras' features. Pass a
-    contiguous ``x_cf``: torch's convolution of a transposed view is twice as slow (base BEV:
-    106 against 53 ms)."""
-    return F.conv1d(x_cf, linear.weight[:, :, None], linear.bias)
+def project_channels_first(linear: nn.Linear, x: Tensor, tokens: bool = False) -> Tensor:
+    """``linear`` applied along the channels, with a channels-first (N, D_out, S) result.
+
+    ``x`` is channels first (N, D_in, S), or with ``tokens`` token-major (N, S, D_in). Either
+    way it is one batched product ``W @ x`` (``W @ x^T`` for tokens): OpenVINO folds the
+    transpose of a token-major input into its MatMul, where a Transpose node of a base
+    BEV-sized value (40000 x 256) took 40 ms and of the six cameras' features 145 ms, and
+    torch's ``baddbmm`` reads the transposed view in place (``torch.matmul`` of a 2-D weight
+    and a 3-D input copies it: 29 against 41 ms on the base BEV; a 1 x 1 ``conv1d`` 51 ms). The
+    deformable attention's value then reaches ``grid_sample``'s (N, C, h, w) layout with a
+    reshape only. Same weights as ``linear(x).transpose(1, 2)``."""
+    x_cf = x.transpose(1, 2) if tokens else x
+    w = linear.weight.expand(x_cf.shape[0], -1, -1)  # (N, D_out, D_in), no copy
+    if linear.bias is None:
+        return torch.bmm(w, x_cf)
+    return torch.baddbmm(linear.bias[None, :, None], w, x_cf)
+
+
+def linear_from_channels_first(linear: nn.Linear, x_cf: Tensor) -> Tensor:
+    """``linear`` of a channels-first (N, D_in, S) tensor, token-major out: (N, S, D_out).
+
+    The transpose goes into the product (OpenVINO: a MatMul with a transposed input, no
+    Transpose node; torch: ``baddbmm`` of the transposed view)."""
+    x = x_cf.transpose(1, 2)
+    w = linear.weight.t().expand(x.shape[0], -1, -1)  # (N, D_in, D_out)
+    if linear.bias is None:
+        return torch.bmm(x, w)
+    return torch.baddbmm(linear.bias[None, None, :], x, w)
 
 
 def ms_deform_attn(
-    value: Tensor,
+    value: Tensor | list[Tensor],
     spatial_shapes: SpatialShapes,
     sampling_locations: Tensor,
     attention_weights: Tensor,
     logits: bool = False,
     channels_first: bool = False,
+    out_channels_first: bool = False,
+    weights_channels_first: bool = False,
 ) -> Tensor:
     """Deformable attention core.
 
     Args:
         value: (B, S, nH, Dh) with S = sum(h * w) over ``spatial_shapes``, levels concatenated;
             with ``channels_first`` (B, nH, Dh, S) (``project_channels_first``), which reaches
-            ``grid_sample``'s layout without a transpose.
+            ``grid_sample``'s layout without a transpose, or a list of one (B, nH, Dh, h * w)
+            per level (no split).
         spatial_shapes: [(h, w)] per level (python ints: shapes are static for export).
         sampling_locations: (B, Q, nH, L, P, 2) in [0, 1], (x, y) order.
         attention_weights: (B, Q, nH, L, P), normalised over (L, P) by the caller, or, with
             ``logits=True``, their logits: the softmax over (L, P) is then taken here in the
             points-major layout (a reduction over middle axes, which onnxruntime vectorises;
-            its Softmax over a last axis of 4 to 16 is slow).
+            its Softmax over a last axis of 4 to 16 is slow). With ``weights_channels_first``
+            (B, nH, L, P, Q) (``MultiScaleDeformableAttention.weight_logits``), the layout the
+            sum over points takes, so no transpose of a (Q, nH * L * P) tensor.
 
     Returns:
-        (B, Q, nH * Dh).
+        (B, Q, nH * Dh), or with ``out_channels_first`` (B, nH * Dh, Q) (the layout the heads
+        are summed in: no transpose).
     """
-    if channels_first:
+    if isinstance(value, list):
+        if not channels_first:
+            raise ValueError("a list of per-level values must be channels first")
+        b, nh, dh = value[0].shape[:3]
+        ns = sum(v.shape[3] for v in value)
+    elif channels_first:
         b, nh, dh, ns = value.shape
     else:
         b, ns, nh, dh = value.shape
@@ -90,14 +120,23 @@ def ms_deform_attn(
     sizes = [h * w for h, w in spatial_shapes]
     if sum(sizes) != ns:
         raise ValueError(f"value has {ns} tokens, spatial_shapes sum to {sum(sizes)}")
-    value_list = value.split(sizes, dim=3 if channels_first else 1)
+    if isinstance(value, list):
+        if [v.shape[3] for v in value] != sizes:
+            raise ValueError(f"per-level values of {[v.shape[3] for v in value]} tokens, "
+                             f"spatial_shapes {spatial_shapes}")  # fmt: skip
+        value_list = list(value)
+    else:
+        value_list = list(value.split(sizes, dim=3 if channels_first else 1))
     grids = 2.0 * sampling_locations - 1.0  # grid_sample coordinates in [-1, 1]
     # points-major layouts: the weighted sum over the P points then reduces a middle axis
     # with the Q queries contiguous (a vectorised add of rows), where a reduction over a last
     # axis of 4 to 16 points is slow in onnxruntime (measured: the spatial cross-attention's
     # ReduceSum was 5.6 of the nano BEV encoder's 52 ms)
     # (B, Q, nH, L, P) -> (B*nH, 1, L, P, Q)
-    w_ = attention_weights.permute(0, 2, 3, 4, 1).reshape(b * nh, 1, nl, npnt, q)
+    if weights_channels_first:
+        w_ = attention_weights.reshape(b * nh, 1, nl, npnt, q)
+    else:
+        w_ = attention_weights.permute(0, 2, 3, 4, 1).reshape(b * nh, 1, nl, npnt, q)
     if logits:
         w_ = torch.exp(w_ - w_.amax(dim=(2, 3), keepdim=True))
         w_ = w_ / w_.sum(dim=(2, 3), keepdim=True)
@@ -124,7 +163,8 @@ def ms_deform_attn(
         assert acc is not None
         chunks.append(acc)
     out = chunks[0] if len(chunks) == 1 else torch.cat(chunks, dim=2)  # (B*nH, Dh, Q)
-    return out.view(b, nh * dh, q).transpose(1, 2).contiguous()
+    out = out.view(b, nh * dh, q)
+    return out if out_channels_first else out.transpose(1, 2).contiguous()
 
 
 def ms_deform_attn_naive(
@@ -248,38 +288,60 @@ class MultiScaleDeformableAttention(nn.Module):
         spatial_shapes: SpatialShapes,
         normalise: bool = True,
     ) -> tuple[Tensor, Tensor]:
-        """Sampling locations and weights for every queue.
+        """Sampling locations and weights for every queue, token-major.
 
         Args:
             query: (B, Q, num_queues * D) with position already added.
             reference_points: (B, Q, L, 2) or (B, Q, L, 4), normalised.
-            normalise: softmax the weights over (L, P); False returns the logits (for
-                ``ms_deform_attn(..., logits=True)``).
+            normalise: softmax the weights over (L, P); False returns the logits.
 
         Returns:
             locations (B * num_queues, Q, nH, L, P, 2) and weights (B * num_queues, Q, nH, L, P),
             queue-major inside each batch element (b0q0, b0q1, ...), as the official layout.
+            (``forward`` takes the weights channels first instead: ``weight_logits``.)
         """
         b, nq, _ = query.shape
         nh, nl, npnt, nqu = self.num_heads, self.num_levels, self.num_points, self.num_queues
-        off = self.sampling_offsets(query).view(b, nq, nh, nqu, nl, npnt, 2)
         wts = self.attention_weights(query).view(b, nq, nh, nqu, nl * npnt)
         if normalise:
             wts = wts.softmax(-1)
         wts = wts.view(b, nq, nh, nqu, nl, npnt)
+        wts = wts.permute(0, 3, 1, 2, 4, 5).reshape(b * nqu, nq, nh, nl, npnt)
+        return self.locations(query, reference_points, spatial_shapes), wts
+
+    def weight_logits(self, query: Tensor) -> Tensor:
+        """query (B, Q, num_queues * D) -> attention-weight logits channels first, (B *
+        num_queues, nH, L, P, Q) (queue-major per batch element): one product with the
+        transpose folded in, already in the layout of the sum over points."""
+        b, nq, _ = query.shape
+        nh, nl, npnt, nqu = self.num_heads, self.num_levels, self.num_points, self.num_queues
+        w = project_channels_first(self.attention_weights, query, tokens=True)
+        w = w.view(b, nh, nqu, nl, npnt, nq)  # output channels (nH, queues, L, P)
+        if nqu > 1:
+            w = w.transpose(1, 2)  # (B, queues, nH, L, P, Q)
+        return w.reshape(b * nqu, nh, nl, npnt, nq)
+
+    def locations(
+        self, query: Tensor, reference_points: Tensor, spatial_shapes: SpatialShapes
+    ) -> Tensor:
+        """Sampling locations (B * num_queues, Q, nH, L, P, 2) in [0, 1] (see ``sampling``).
+
+        Token-major: a channels-first offset projection would save OpenVINO the per-level
+        transpose to ``grid_sample``'s layout, but its MatMul ran slower than the token-major
+        FullyConnected by as much (measured on the base BEV encoder)."""
+        b, nq, _ = query.shape
+        nh, nl, npnt, nqu = self.num_heads, self.num_levels, self.num_points, self.num_queues
+        off = self.sampling_offsets(query).view(b, nq, nh, nqu, nl, npnt, 2)
         # (B, Q, nH, queues, ...) -> (B * queues, Q, nH, ...)
         off = off.permute(0, 3, 1, 2, 4, 5, 6).reshape(b * nqu, nq, nh, nl, npnt, 2)
-        wts = wts.permute(0, 3, 1, 2, 4, 5).reshape(b * nqu, nq, nh, nl, npnt)
         ref = reference_points.repeat_interleave(nqu, dim=0) if nqu > 1 else reference_points
         if ref.shape[-1] == 2:
             # off / (w, h) of its level, as a multiply by a flat per-channel scale
             scale = offset_scale(spatial_shapes, nh, npnt, query).view(nh, nl, npnt, 2)
-            loc = ref[:, :, None, :, None, :] + off * scale
-        elif ref.shape[-1] == 4:
-            loc = ref[:, :, None, :, None, :2] + off / npnt * ref[:, :, None, :, None, 2:] * 0.5
-        else:
-            raise ValueError(f"reference_points must end in 2 or 4, got {tuple(ref.shape)}")
-        return loc, wts
+            return ref[:, :, None, :, None, :] + off * scale
+        if ref.shape[-1] == 4:
+            return ref[:, :, None, :, None, :2] + off / npnt * ref[:, :, None, :, None, 2:] * 0.5
+        raise ValueError(f"reference_points must end in 2 or 4, got {tuple(ref.shape)}")
 
     def forward(
         self,
@@ -322,22 +384,31 @@ class MultiScaleDeformableAttention(nn.Module):
             q_in = query
         shared = len(spatial_shapes) == 1 and self.num_levels > 1
         shapes = spatial_shapes * self.num_levels if shared else spatial_shapes
-        loc, wts = self.sampling(q_in, reference_points, shapes, normalise=False)
+        loc = self.locations(q_in, reference_points, shapes)
+        wts = self.weight_logits(q_in)  # (N, nH, L, P, Q)
         if shared:
             # the official map head's attention has L = 4 levels on a single BEV level: every
             # level samples that one map, i.e. L * P points on one level
             loc = loc.flatten(3, 4).unsqueeze(3)  # (N, Q, nH, 1, L * P, 2)
-            wts = wts.flatten(3, 4).unsqueeze(3)
-        if channels_first:
-            v = project_channels_first(self.value_proj, value)
-            v = v.view(b, self.num_heads, -1, value.shape[2])
-        else:
-            v = self.value_proj(value).view(b * self.num_queues, value.shape[1], self.num_heads, -1)
+            wts = wts.flatten(2, 3).unsqueeze(2)  # (N, nH, 1, L * P, Q)
+        # the value goes channels first in one matrix product (``project_channels_first``),
+        # the heads' sum comes out channels first, and the output projection reads it with
+        # the transpose folded in: no Transpose node of a (S, D) or (Q, D) tensor
+        v = project_channels_first(self.value_proj, value, tokens=not channels_first)
+        v = v.view(v.shape[0], self.num_heads, -1, v.shape[2])  # (B * queues, nH, Dh, S)
         out = ms_deform_attn(
-            v, spatial_shapes, loc, wts, logits=True, channels_first=channels_first
-        )
-        out = out.view(b, self.num_queues, nq, d).mean(1)
-        return identity + self.output_proj(out)
+            v,
+            spatial_shapes,
+            loc,
+            wts,
+            logits=True,
+            channels_first=True,
+            out_channels_first=True,
+            weights_channels_first=True,
+        )  # (B * queues, D, Q)
+        if self.num_queues > 1:
+            out = out.view(b, self.num_queues, d, nq).mean(1)
+        return identity + linear_from_channels_first(self.output_proj, out)
 
 
 class MSDeformableAttention3D(nn.Module):
@@ -374,30 +445,46 @@ class MSDeformableAttention3D(nn.Module):
     def forward(
         self,
         query: Tensor,
-        value: Tensor,
+        value: Tensor | list[Tensor],
         reference_points: Tensor,
         spatial_shapes: SpatialShapes,
         channels_first: bool = False,
     ) -> Tensor:
         """Args: query (N, Q, D) with position added; value (N, S, D), or (N, D, S) with
-        ``channels_first``; reference_points (N, Q, Z, 2) in [0, 1] (image coordinates of the
-        pillar anchors). Returns (N, Q, D)."""
+        ``channels_first``, or with ``channels_first`` a list of one (N, D, h * w) per level
+        (projected level by level, no split); reference_points (N, Q, Z, 2) in [0, 1] (image
+        coordinates of the pillar anchors). Returns (N, Q, D)."""
         n, nq, _ = query.shape
         nh, nl, npnt = self.num_heads, self.num_levels, self.num_points
         z = reference_points.shape[2]
         if npnt % z:
             raise ValueError(f"num_points {npnt} must be a multiple of the {z} pillar anchors")
         # offsets in pixels -> normalised image coordinates: one multiply by a flat per-channel
-        # scale (a broadcast over size-1 axes of a 7-D tensor is slow in onnxruntime)
+        # scale; the anchors are added with the (P / Z, Z, xy) channels as (groups, Z * 2): a
+        # 4-D broadcast (the 7-D one over interleaved size-1 axes took OpenVINO 70 ms per base
+        # layer, 1.6x this form)
         off = self.sampling_offsets(query) * offset_scale(spatial_shapes, nh, npnt, query)
-        wts = self.attention_weights(query).view(n, nq, nh, nl, npnt)  # logits
-        off = off.view(n, nq, nh, nl, npnt // z, z, 2)
-        loc = reference_points[:, :, None, None, None, :, :] + off
-        loc = loc.view(n, nq, nh, nl, npnt, 2)
-        if channels_first:
+        off = off.view(n, nq, nh * nl * (npnt // z), z * 2)
+        loc = (off + reference_points.reshape(n, nq, 1, z * 2)).view(n, nq, nh, nl, npnt, 2)
+        # logits channels first, (N, nH, L, P, Q): no transpose (as weight_logits)
+        wts = project_channels_first(self.attention_weights, query, tokens=True)
+        wts = wts.view(n, nh, nl, npnt, nq)
+        v: Tensor | list[Tensor]
+        if isinstance(value, list):
+            v = [
+                project_channels_first(self.value_proj, x).view(n, nh, -1, x.shape[2])
+                for x in value
+            ]
+        elif channels_first:
             v = project_channels_first(self.value_proj, value).view(n, nh, -1, value.shape[2])
         else:
             v = self.value_proj(value).view(n, value.shape[1], nh, -1)
         return ms_deform_attn(
-            v, spatial_shapes, loc, wts, logits=True, channels_first=channels_first
+            v,
+            spatial_shapes,
+            loc,
+            wts,
+            logits=True,
+            channels_first=channels_first,
+            weights_channels_first=True,
         )

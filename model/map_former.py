@@ -30,7 +30,7 @@ from torch import Tensor, nn
 
 from model.bev_encoder import FFN
 from model.config import UniADConfig
-from model.deformable_attention import MultiScaleDeformableAttention
+from model.deformable_attention import MultiScaleDeformableAttention, project_channels_first
 
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
@@ -226,20 +226,57 @@ class MaskAttention(nn.Module):
         nn.init.constant_(self.linear[0].bias, -2.0)
 
     def forward(
-        self, query: Tensor, key: Tensor, value: Tensor | None = None
-    ) -> tuple[Tensor | None, Tensor]:
-        """query (B, N, D), key/value (B, L, D) -> (updated (B, N, D) or None, mask (B, N, L))."""
+        self,
+        query: Tensor,
+        memory: Tensor,
+        memory_cf: Tensor,
+        with_value: bool = True,
+        with_mask: bool = True,
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """query (B, N, D); memory (B, L, D) the keys and values, memory_cf (B, D, L) the same
+        channels first -> (updated (B, N, D) or None, mask (B, N, L)).
+
+        Two exact forms of the same products (the layout is the runtime's business, not the
+        math's): with many queries the keys are projected channels first, so q.k needs no
+        transpose of an (L, D) tensor (OpenVINO's took 40 ms on the base BEV); with few
+        queries (nH * N < D, the stuff head's one query) the projections fold into the query
+        and the attention result: q.(W_k m + b_k) = (W_k^T q).m + q.b_k, and
+        sum_l p (W_v m_l + b_v) = W_v (sum_l p m_l) + b_v, which costs nH * N * D * L instead of
+        the L * D * D of projecting the whole BEV.
+        """
         b, n, c = query.shape
-        nh = self.num_heads
-        q = self.q(query).view(b, n, nh, c // nh).transpose(1, 2)  # (B, nH, N, Ch)
-        k = self.k(key).view(b, -1, nh, c // nh).transpose(1, 2)  # (B, nH, L, Ch)
-        attn = (q @ k.transpose(-2, -1)) * self.scale  # (B, nH, N, L)
-        mask = self.linear(self.linear_l1(attn.permute(0, 2, 3, 1))).squeeze(-1)  # (B, N, L)
-        if value is None or not hasattr(self, "v"):
+        nh, ch = self.num_heads, c // self.num_heads
+        fold = nh * n < c
+        # the scale on q (N x D numbers), not on the (nH, N, L) logits
+        q = (self.q(query) * self.scale).view(b, n, nh, ch).transpose(1, 2)  # (B, nH, N, Ch)
+        if fold:
+            qk = (q @ self.k.weight.view(nh, ch, c)).reshape(b, nh * n, c)  # W_k^T q per head
+            qb = (q * self.k.bias.view(nh, 1, ch)).sum(-1).reshape(b, nh * n, 1)
+            attn = (qk @ memory_cf + qb).view(b, nh, n, -1)  # (B, nH, N, L)
+        else:
+            k = project_channels_first(self.k, memory_cf).view(b, nh, ch, -1)  # (B, nH, Ch, L)
+            attn = q @ k  # (B, nH, N, L)
+        mask = None
+        if with_mask:
+            # the heads' mix, channels first: (nH, nH) and (1, nH) products over N * L logits
+            flat = attn.reshape(b, nh, -1)  # (B, nH, N * L)
+            mix = torch.relu(project_channels_first(self.linear_l1[0], flat))
+            mask = project_channels_first(self.linear[0], mix).view(b, n, -1)  # (B, N, L)
+        if not with_value or not hasattr(self, "v"):
             return None, mask
-        v = self.v(value).view(b, -1, nh, c // nh).transpose(1, 2)
-        x = (attn.softmax(-1) @ v).transpose(1, 2).reshape(b, n, c)
-        return self.proj(x), mask
+        p = attn.softmax(-1)
+        if fold:
+            # the attention-weighted BEV, (B, D, nH * N) -> (B, nH, N, D); from the
+            # channels-first memory (OpenVINO ran the token-major product as a slow fused
+            # softmax-matmul: 22 ms for a 8 x 40000 x 256 product on the base BEV)
+            pm = (memory_cf @ p.reshape(b, nh * n, -1).transpose(1, 2)).transpose(1, 2)
+            pm = pm.reshape(b, nh, n, c)
+            wv = self.v.weight.view(nh, ch, c).transpose(1, 2)  # (nH, D, Ch)
+            x = pm @ wv + self.v.bias.view(nh, 1, ch)  # (B, nH, N, Ch)
+        else:
+            v = self.v(memory).view(b, -1, nh, ch).transpose(1, 2)  # (B, nH, L, Ch)
+            x = p @ v
+        return self.proj(x.transpose(1, 2).reshape(b, n, c)), mask
 
 
 class MaskBlock(nn.Module):
@@ -256,10 +293,13 @@ class MaskBlock(nn.Module):
             self.self_attention = SelfAttention(dim, num_heads)
             self.norm3 = nn.LayerNorm(dim, eps=1e-6)
 
-    def forward(self, query: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, query: Tensor, memory: Tensor, memory_cf: Tensor, with_mask: bool = True
+    ) -> tuple[Tensor, Tensor | None]:
+        """The block's mask is the deep supervision of training; ``with_mask=False`` skips it."""
         if self.has_self_attn:
             query = self.norm3(query + self.self_attention(query))
-        x, mask = self.attn(query, memory, memory)
+        x, mask = self.attn(query, memory, memory_cf, with_mask=with_mask)
         assert x is not None
         query = self.head_norm1(query + x)
         query = self.head_norm2(query + self.mlp(query))
@@ -269,8 +309,9 @@ class MaskBlock(nn.Module):
 class MaskHead(nn.Module):
     """Official ``SegMaskHead``: ``blocks`` then ``attnen`` (the final mask).
 
-    Forward: query (B, N, D), query_pos (B, N, D) or None, memory (B, L, D) ->
-    (final mask logits (B, N, L), per-block masks [(B, N, L)], per-block queries [(B, N, D)]).
+    Forward: query (B, N, D), query_pos (B, N, D) or None, memory (B, L, D), memory_cf the
+    same (B, D, L) -> (final mask logits (B, N, L), per-block masks [(B, N, L)] (training
+    only: empty in eval mode, where nothing reads them), per-block queries [(B, N, D)]).
     """
 
     def __init__(self, *, dim: int, num_heads: int, num_layers: int, self_attn: bool) -> None:
@@ -279,15 +320,24 @@ class MaskHead(nn.Module):
         self.attnen = MaskAttention(dim, num_heads, with_value=False)
 
     def forward(
-        self, query: Tensor, query_pos: Tensor | None, memory: Tensor
+        self, query: Tensor, query_pos: Tensor | None, memory: Tensor, memory_cf: Tensor
     ) -> tuple[Tensor, list[Tensor], list[Tensor]]:
         masks, queries = [], []
         for block in self.blocks:
             # the official block input is query + pos (the position stays in the residual)
-            query, mask = block(query if query_pos is None else query + query_pos, memory)
-            masks.append(mask)
+            query, mask = block(
+                query if query_pos is None else query + query_pos,
+                memory,
+                memory_cf,
+                with_mask=self.training,
+            )
+            if mask is not None:
+                masks.append(mask)
             queries.append(query)
-        _, final = self.attnen(query if query_pos is None else query + query_pos, memory)
+        _, final = self.attnen(
+            query if query_pos is None else query + query_pos, memory, memory_cf, False
+        )
+        assert final is not None
         return final, masks, queries
 
 
@@ -433,10 +483,10 @@ class MapFormer(nn.Module):
             box_all.append(boxes)
             reference = boxes.detach()
 
-        thing_final, thing_masks, thing_queries = self.things_mask_head(q, None, memory)
+        thing_final, thing_masks, thing_queries = self.things_mask_head(q, None, memory, memory_cf)
         sq = self.stuff_query.weight[None, :, :d].expand(b, -1, -1)
         spos = self.stuff_query.weight[None, :, d:].expand(b, -1, -1)
-        stuff_final, stuff_masks, stuff_queries = self.stuff_mask_head(sq, spos, memory)
+        stuff_final, stuff_masks, stuff_queries = self.stuff_mask_head(sq, spos, memory, memory_cf)
         out: dict[str, Tensor | list[dict[str, Tensor]]] = {
             "map_queries": q,
             "map_cls_logits": cls_all[-1],

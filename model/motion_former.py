@@ -126,10 +126,22 @@ class MultiheadAttention(nn.Module):
             self.in_proj_weight[2 * d :],
         )
         bq, bk, bv = self.in_proj_bias[:d], self.in_proj_bias[d : 2 * d], self.in_proj_bias[2 * d :]
-        q = F.linear(query, wq, bq).view(b, nq, h, d // h).transpose(1, 2)  # (B, h, Q, dh)
-        k = F.linear(key, wk, bk).view(b, ns, h, d // h).transpose(1, 2)  # (B, h, S, dh)
-        v = F.linear(value, wv, bv).view(b, ns, h, d // h).transpose(1, 2)
-        scores = torch.matmul(q, k.transpose(-1, -2)) * (1.0 / math.sqrt(d // h))  # (B,h,Q,S)
+        dh = d // h
+        q = F.linear(query, wq, bq).view(b, nq, h, dh).transpose(1, 2)  # (B, h, Q, dh)
+        q = q * (1.0 / math.sqrt(dh))
+        # few queries against many keys (the planner's one query on the BEV: h * Q < D < S):
+        # the key and value projections fold into the query and the result instead of
+        # projecting every key, q.(W_k k + b_k) = (W_k^T q).k + q.b_k and sum_s p (W_v v_s +
+        # b_v) = W_v (sum_s p v_s) + b_v sum_s p; the same products, h * Q * D * S instead of
+        # S * D * D multiply-adds (short key sets keep the plain form: fewer, larger ops)
+        fold = h * nq < d < ns
+        if fold:
+            qk = (q @ wk.view(h, dh, d)).reshape(b, h * nq, d)  # (B, h*Q, D)
+            qb = (q * bk.view(h, 1, dh)).sum(-1).reshape(b, h * nq, 1)
+            scores = (qk @ key.transpose(1, 2) + qb).view(b, h, nq, ns)  # (B, h, Q, S)
+        else:
+            k = F.linear(key, wk, bk).view(b, ns, h, dh).transpose(1, 2)  # (B, h, S, dh)
+            scores = torch.matmul(q, k.transpose(-1, -2))  # (B, h, Q, S)
         allowed = None
         if key_mask is not None:
             allowed = key_mask.to(scores.dtype)[:, None, None, :]
@@ -140,7 +152,16 @@ class MultiheadAttention(nn.Module):
             weights = torch.softmax(scores - (1.0 - allowed) * MASK_NEG, dim=-1) * allowed
         else:
             weights = torch.softmax(scores, dim=-1)
-        out = torch.matmul(self.dropout(weights), v)  # (B, h, Q, dh)
+        weights = self.dropout(weights)
+        if fold:
+            # (D, S) @ (S, h*Q): the weighted sum of the values, as one plain product
+            flat = weights.reshape(b, h * nq, ns)
+            pv = (value.transpose(1, 2) @ flat.transpose(1, 2)).transpose(1, 2)  # (B, h*Q, D)
+            out = pv.reshape(b, h, nq, d) @ wv.view(h, dh, d).transpose(1, 2)  # (B, h, Q, dh)
+            out = out + bv.view(h, 1, dh) * flat.sum(-1).view(b, h, nq, 1)
+        else:
+            v = F.linear(value, wv, bv).view(b, ns, h, dh).transpose(1, 2)
+            out = torch.matmul(weights, v)  # (B, h, Q, dh)
         return self.out_proj(out.transpose(1, 2).reshape(b, nq, d))
 
 

@@ -57,6 +57,10 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         assert set(e2e) >= {"p50", "p90", "p99"} and e2e["n"] == 2
         assert {"bev_encoder", "track", "planner"} <= set(report[backend]["modules_ms"])
     assert report["speedup_onnxruntime_over_torch"] > 0
+    # the paired pass: both runtimes on the same frames, alternating
+    pr = report["paired"]
+    assert pr["onnxruntime_end_to_end_ms"]["n"] == 2 and pr["torch_end_to_end_ms"]["n"] == 2
+    assert pr["speedup_onnxruntime_over_torch"] > 0 and pr["median_frame_speedup"] > 0
     # the provider uniad serve would pick; with openvino the CPU provider is timed beside it
     assert report["provider"] == resolve_provider("auto") and report["precision"] == "fp32"
     if report["provider"] != "cpu":

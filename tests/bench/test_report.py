@@ -55,3 +55,43 @@ def test_no_floor_without_flop_counts_or_peaks() -> None:
     r["peaks"] = {}
     assert fp32_floor(r) is None
     assert "Floor at" not in markdown(r)
+
+
+def test_paired_pass_alternates_the_runtimes_and_keeps_their_states(monkeypatch) -> None:
+    import bench.runner as runner
+
+    clock = [0.0]
+    calls: list[tuple[str, int]] = []
+
+    class _Rt:
+        def __init__(self, name: str, seconds: float) -> None:
+            self.name, self.seconds = name, seconds
+
+        def new_state(self, cal: dict) -> int:
+            return 0
+
+        def step(self, state: int, frame: int) -> tuple[int, dict]:
+            calls.append((self.name, state))
+            clock[0] += self.seconds * (1 + frame)  # later frames are slower on both sides
+            return state + 1, {}
+
+    monkeypatch.setattr(runner.time, "perf_counter", lambda: clock[0])
+    out = runner.time_paired(_Rt("a", 0.01), _Rt("b", 0.03), {}, [0, 1, 2, 3], 1, "test")
+    assert [n for n, _ in calls] == ["a", "b", "b", "a", "a", "b", "b", "a"]
+    # each runtime steps its own stream: its state counts its own frames only
+    assert [s for n, s in calls if n == "a"] == [0, 1, 2, 3]
+    assert out["a_end_to_end_ms"]["n"] == 3 and out["b_end_to_end_ms"]["n"] == 3
+    assert out["ratio_of_p50"] == pytest.approx(3.0)
+    assert out["median_frame_ratio"] == pytest.approx(3.0)
+    md = markdown(
+        {
+            **_report(),
+            "paired": {
+                "onnxruntime_end_to_end_ms": out["a_end_to_end_ms"],
+                "torch_end_to_end_ms": out["b_end_to_end_ms"],
+                "speedup_onnxruntime_over_torch": out["ratio_of_p50"],
+                "median_frame_speedup": out["median_frame_ratio"],
+            },
+        }
+    )
+    assert "Paired pass" in md and "3.00x" in md

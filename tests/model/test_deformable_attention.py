@@ -166,4 +166,70 @@ def test_modules_take_a_channels_first_value():
         sca.sampling_offsets.bias.normal_()
         a = sca(query, value, pillars, shapes)
         c = sca(query, value.transpose(1, 2), pillars, shapes, channels_first=True)
+        levels = list(value.transpose(1, 2).split([h * w for h, w in shapes], dim=2))
+        per_level = sca(query, levels, pillars, shapes, channels_first=True)
     torch.testing.assert_close(c, a)
+    torch.testing.assert_close(per_level, a)
+    with pytest.raises(ValueError, match="channels first"):
+        ms_deform_attn(levels, shapes, torch.rand(b, q, 2, 2, 4, 2), torch.rand(b, q, 2, 2, 4))
+
+
+def test_projections_with_the_transpose_folded_in():
+    from model.deformable_attention import linear_from_channels_first, project_channels_first
+
+    torch.manual_seed(4)
+    lin = torch.nn.Linear(6, 4)
+    x = torch.randn(3, 10, 6)  # (N, S, D) token-major
+    expected = lin(x).transpose(1, 2)  # (N, D_out, S)
+    torch.testing.assert_close(project_channels_first(lin, x, tokens=True), expected)
+    torch.testing.assert_close(
+        project_channels_first(lin, x.transpose(1, 2).contiguous()), expected
+    )
+    torch.testing.assert_close(linear_from_channels_first(lin, x.transpose(1, 2)), lin(x))
+    nobias = torch.nn.Linear(6, 4, bias=False)
+    torch.testing.assert_close(
+        project_channels_first(nobias, x, tokens=True), nobias(x).transpose(1, 2)
+    )
+
+
+def test_channels_first_weights_give_the_token_layout_result():
+    shapes = [(5, 7), (3, 2)]
+    value, loc, wts = _random_inputs(shapes)  # wts (B, Q, nH, L, P)
+    tokens = ms_deform_attn(value, shapes, loc, wts, logits=True)
+    cf = ms_deform_attn(
+        value, shapes, loc, wts.permute(0, 2, 3, 4, 1), logits=True, weights_channels_first=True
+    )
+    torch.testing.assert_close(cf, tokens)
+    out_cf = ms_deform_attn(value, shapes, loc, wts, logits=True, out_channels_first=True)
+    torch.testing.assert_close(out_cf, tokens.transpose(1, 2))
+
+
+def test_weight_logits_are_the_sampling_weights_channels_first():
+    torch.manual_seed(5)
+    b, q, d = 2, 5, 8
+    for queues in (1, 2):
+        attn = MultiScaleDeformableAttention(
+            embed_dims=d, num_heads=2, num_levels=3, num_points=2, num_queues=queues
+        )
+        for p in attn.parameters():
+            torch.nn.init.normal_(p, std=0.3)
+        query = torch.randn(b, q, queues * d)
+        _, wts = attn.sampling(query, torch.rand(b, q, 3, 2), [(2, 2)] * 3, normalise=False)
+        # (B * queues, Q, nH, L, P) -> (B * queues, nH, L, P, Q)
+        torch.testing.assert_close(attn.weight_logits(query), wts.permute(0, 2, 3, 4, 1))
+
+
+def test_temporal_queues_with_a_batch_keep_each_element_apart():
+    torch.manual_seed(6)
+    attn = MultiScaleDeformableAttention(
+        embed_dims=8, num_heads=2, num_levels=1, num_points=2, num_queues=2
+    )
+    for p in attn.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    b, q = 2, 12
+    query, prev, ref = torch.randn(b, q, 8), torch.randn(b, q, 8), torch.rand(b, q, 1, 2)
+    value = torch.stack([prev, query], 1).reshape(2 * b, q, 8)  # queue-major per element
+    batched = attn(query, value, ref, [(3, 4)])
+    for i in range(b):
+        one = attn(query[i : i + 1], value[2 * i : 2 * i + 2], ref[i : i + 1], [(3, 4)])
+        torch.testing.assert_close(batched[i : i + 1], one, atol=1e-5, rtol=1e-5)

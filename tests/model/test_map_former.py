@@ -166,3 +166,37 @@ def test_loss_terms_are_finite_with_no_things_and_reject_wrong_sizes(model):
     sum(losses.values()).backward()
     with pytest.raises(ValueError, match="mask grid"):
         map_loss(out, torch.tensor([0]), torch.ones(1, 10, 10, dtype=torch.bool), stuff)
+
+
+def _official_mask_attention(att, query, memory):
+    """The official ``Attention`` of the mask decoder, written out: project the keys and
+    values, per-head scaled q.k, heads mixed by linear_l1 / linear into the mask."""
+    b, n, c = query.shape
+    nh = att.num_heads
+    q = att.q(query).view(b, n, nh, c // nh).permute(0, 2, 1, 3)
+    k = att.k(memory).view(b, -1, nh, c // nh).permute(0, 2, 1, 3)
+    attn = (q @ k.transpose(-2, -1)) * att.scale
+    mask = att.linear(att.linear_l1(attn.permute(0, 2, 3, 1))).squeeze(-1)
+    v = att.v(memory).view(b, -1, nh, c // nh).permute(0, 2, 1, 3)
+    x = (attn.softmax(-1) @ v).transpose(1, 2).reshape(b, n, c)
+    return att.proj(x), mask
+
+
+@pytest.mark.parametrize("queries", [1, 3, 8])  # 4 heads x N < 16 dims: the folded form
+def test_mask_attention_equals_the_official_math(queries):
+    from model.map_former import MaskAttention
+
+    torch.manual_seed(queries)
+    att = MaskAttention(16, 4)
+    for p in att.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    query, memory = torch.randn(2, queries, 16), torch.randn(2, 30, 16)
+    with torch.no_grad():
+        x, mask = att(query, memory, memory.transpose(1, 2).contiguous())
+        ex, emask = _official_mask_attention(att, query, memory)
+        _, only_mask = att(query, memory, memory.transpose(1, 2), with_value=False)
+        no_mask = att(query, memory, memory.transpose(1, 2), with_mask=False)[1]
+    torch.testing.assert_close(x, ex, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(mask, emask, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(only_mask, emask, atol=1e-5, rtol=1e-4)
+    assert no_mask is None

@@ -227,6 +227,26 @@ def test_masked_attention_matches_torch() -> None:
     torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("queries", [1, 3])  # 4 heads x Q < 32 dims < 40 keys: the folded form
+def test_few_queries_on_many_keys_fold_the_projections_exactly(queries: int) -> None:
+    torch.manual_seed(queries)
+    ours = MultiheadAttention(32, 4).eval()
+    ref = torch.nn.MultiheadAttention(32, 4, batch_first=True).eval()
+    with torch.no_grad():
+        ours.in_proj_bias.normal_()  # the folded bias terms must count
+        ref.load_state_dict(ours.state_dict())
+        q, k, v = torch.randn(2, queries, 32), torch.randn(2, 40, 32), torch.randn(2, 40, 32)
+        mask = torch.ones(2, 40)
+        mask[0, 30:] = 0
+        torch.testing.assert_close(ours(q, k, v), ref(q, k, v)[0], atol=1e-5, rtol=1e-5)
+        a = ours(q, k, v, key_mask=mask)
+        b = ref(q, k, v, key_padding_mask=mask < 0.5)[0]
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+        # every key masked: zero attention output (out_proj's bias only), never NaN
+        none = ours(q, k, v, key_mask=torch.zeros(2, 40))
+        torch.testing.assert_close(none, ours.out_proj.bias.expand_as(none))
+
+
 class _Graph(torch.nn.Module):
     def __init__(self, head: torch.nn.Module, names: list[str]) -> None:
         super().__init__()
