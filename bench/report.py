@@ -139,14 +139,18 @@ def markdown(report: dict[str, Any]) -> str:
     pr = report.get("paired")
     if pr:
         o, t = pr["onnxruntime_end_to_end_ms"], pr["torch_end_to_end_ms"]
+        o1 = (report.get("onnxruntime") or {}).get("end_to_end_ms", {}).get("p50")
+        t1 = (report.get("torch") or {}).get("end_to_end_ms", {}).get("p50")
         lines += [
             "",
-            "Paired pass (the same frames again, onnxruntime and torch eager alternating frame by "
-            "frame, so both see the same state of the shared host): onnxruntime p50 / p90 / p99 "
+            "Paired pass (a drift check: the same frames again, onnxruntime and torch eager "
+            "alternating frame by frame, both runtimes alive): onnxruntime p50 / p90 / p99 "
             f"{_fmt(o['p50'])} / {_fmt(o['p90'])} / {_fmt(o['p99'])} ms, torch eager "
             f"{_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p99'])} ms: "
             f"{_fmt(pr['speedup_onnxruntime_over_torch'], 2)}x (median of the per-frame ratios "
-            f"{_fmt(pr['median_frame_speedup'], 2)}x).",
+            f"{_fmt(pr['median_frame_speedup'], 2)}x); against their own passes above "
+            f"({_fmt(o1)} and {_fmt(t1)} ms) each side is "
+            f"{_fmt(_pct(o['p50'], o1))} % and {_fmt(_pct(t['p50'], t1))} % slower (negative: faster).",
         ]
     fl = report.get("fp32_floor") or fp32_floor(report)
     if fl:
@@ -220,6 +224,11 @@ def markdown(report: dict[str, Any]) -> str:
                 f"{_fmt(r.get('decode_ms_p50'))} | {_fmt(r.get('overhead_ms_p50'))} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _pct(x: float | None, ref: float | None) -> float | None:
+    """How much slower x is than ref, in percent (None when either is missing)."""
+    return None if not x or not ref else 100.0 * (x / ref - 1.0)
 
 
 def fp32_floor(report: dict[str, Any]) -> dict[str, float | None] | None:

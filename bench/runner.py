@@ -131,18 +131,27 @@ def time_runtime(
 
 
 def time_paired(
-    rt_a: Any, rt_b: Any, cal: dict[str, Any], frames: list[Any], warmup: int, desc: str
+    rt_a: Any,
+    rt_b: Any,
+    cal: dict[str, Any],
+    frames: list[Any],
+    warmup: int,
+    desc: str,
+    pause_s: float = 0.2,
 ) -> dict[str, Any]:
     """Step two runtimes through the same frames alternately (a then b on even frames, b then
     a on odd ones), each with its own stream state: the two end-to-end times of a frame are
     measured seconds apart, so a drift of the shared host's speed during the run reaches both
-    sides alike. Returns both sides' percentiles, the ratio of their p50s (b over a) and the
-    median of the per-frame ratios."""
+    sides alike. ``pause_s`` before every step lets the other side's worker threads go idle
+    (OpenMP and TBB workers spin for a while after a parallel region). Returns both sides'
+    percentiles, the ratio of their p50s (b over a) and the median of the per-frame ratios."""
     states = [rt_a.new_state(cal), rt_b.new_state(cal)]
     rts = (rt_a, rt_b)
     times: tuple[list[float], list[float]] = ([], [])
     for i, fr in enumerate(tqdm(frames, desc=desc, unit="frame", leave=False)):
         for j in (0, 1) if i % 2 == 0 else (1, 0):
+            if pause_s > 0:
+                time.sleep(pause_s)
             t0 = time.perf_counter()
             states[j], _ = rts[j].step(states[j], fr)
             if i >= warmup:

@@ -76,6 +76,7 @@ def test_paired_pass_alternates_the_runtimes_and_keeps_their_states(monkeypatch)
             return state + 1, {}
 
     monkeypatch.setattr(runner.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(runner.time, "sleep", lambda s: None)
     out = runner.time_paired(_Rt("a", 0.01), _Rt("b", 0.03), {}, [0, 1, 2, 3], 1, "test")
     assert [n for n, _ in calls] == ["a", "b", "b", "a", "a", "b", "b", "a"]
     # each runtime steps its own stream: its state counts its own frames only
@@ -95,3 +96,6 @@ def test_paired_pass_alternates_the_runtimes_and_keeps_their_states(monkeypatch)
         }
     )
     assert "Paired pass" in md and "3.00x" in md
+    # the paired figures against the separate passes' (26 and 52 ms in _report)
+    a50, b50 = out["a_end_to_end_ms"]["p50"], out["b_end_to_end_ms"]["p50"]
+    assert f"{100 * (a50 / 26.0 - 1):.1f} % and {100 * (b50 / 52.0 - 1):.1f} % slower" in md
