@@ -63,7 +63,8 @@ import torch
 from torch.utils.data import Dataset
 
 from model.config import UniADConfig
-from uniad.conventions import IMAGE_MEAN_RGB, IMAGE_STD_RGB, BEVGrid
+from service.preprocess import normalize_image
+from uniad.conventions import BEVGrid
 from uniad.dataset import DatasetError, NuScenesDataset
 
 #: Bump when the cached arrays change meaning; old cache folders are then ignored.
@@ -71,14 +72,16 @@ CACHE_VERSION = 1
 
 Frame = dict[str, Any]
 
-_MEAN = np.asarray(IMAGE_MEAN_RGB, dtype=np.float32).reshape(1, 3, 1, 1)
-_STD = np.asarray(IMAGE_STD_RGB, dtype=np.float32).reshape(1, 3, 1, 1)
-
 
 def normalize_images(images: np.ndarray) -> torch.Tensor:
-    """(6, H, W, 3) uint8 RGB -> (6, 3, H, W) float32 normalised with IMAGE_MEAN_RGB / STD."""
-    x = images.astype(np.float32).transpose(0, 3, 1, 2)  # (6, 3, H, W)
-    return torch.from_numpy((x - _MEAN) / _STD)
+    """(6, H, W, 3) uint8 RGB -> (6, 3, H, W) float32 normalised with IMAGE_MEAN_RGB / STD, by
+    the runtime's own ``service.preprocess.normalize_image`` (one normalisation for training
+    and serving)."""
+    n, h, w, _ = images.shape
+    out = np.empty((n, 3, h, w), np.float32)
+    for i in range(n):
+        normalize_image(images[i], out=out[i])
+    return torch.from_numpy(out)
 
 
 def clip_indices(num_clips: int, epoch: int, seed: int) -> list[int]:
