@@ -125,7 +125,14 @@ class ZenohClient:
         if self.mode == "infer":
             return json.loads(self._query("infer", payload, _OCTET))
         ts = int(meta["timestamp"])
-        self.session.put(self._key("frame"), payload, encoding=_OCTET)
+        # BLOCK: zenoh's default for puts (DROP) loses a frame when the transmission queue is
+        # full, and a result would never come
+        self.session.put(
+            self._key("frame"),
+            payload,
+            encoding=_OCTET,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         deadline = time.monotonic() + self.timeout_s
         while True:
             left = deadline - time.monotonic()

@@ -412,8 +412,8 @@ class BEVEncoder(nn.Module):
         """[(B, 6, D, h, w)] -> one value per level, (B * 6, D, h * w), channels first as the
         maps come, with camera and level embeddings (the spatial cross-attention projects them
         channels first, ``deformable_attention.project_channels_first``, level by level: no
-        concatenation here and no split in every layer, which OpenVINO ran as reference-code
-        Concat / VariadicSplit nodes, 0.6 s of the base BEV encoder)."""
+        concatenation here and no split in every layer, which OpenVINO runs as reference-code
+        nodes: its Concat + VariadicSplit time in the base BEV encoder went 0.61 -> 0.40 s)."""
         flat, shapes = [], []
         for lvl, f in enumerate(feats):
             b, n, d, h, w = f.shape

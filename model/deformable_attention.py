@@ -462,7 +462,7 @@ class MSDeformableAttention3D(nn.Module):
         # offsets in pixels -> normalised image coordinates: one multiply by a flat per-channel
         # scale; the anchors are added with the (P / Z, Z, xy) channels as (groups, Z * 2): a
         # 4-D broadcast (the 7-D one over interleaved size-1 axes took OpenVINO 70 ms per base
-        # layer, 1.6x this form)
+        # layer; on the same shapes alone, 132 against 85 ms for this form)
         off = self.sampling_offsets(query) * offset_scale(spatial_shapes, nh, npnt, query)
         off = off.view(n, nq, nh * nl * (npnt // z), z * 2)
         loc = (off + reference_points.reshape(n, nq, 1, z * 2)).view(n, nq, nh, nl, npnt, 2)

@@ -234,7 +234,8 @@ class MaskAttention(nn.Module):
         with_mask: bool = True,
     ) -> tuple[Tensor | None, Tensor | None]:
         """query (B, N, D); memory (B, L, D) the keys and values, memory_cf (B, D, L) the same
-        channels first -> (updated (B, N, D) or None, mask (B, N, L)).
+        channels first -> (updated (B, N, D), None with ``with_value=False``; mask (B, N, L),
+        None with ``with_mask=False``).
 
         Two exact forms of the same products (the layout is the runtime's business, not the
         math's): with many queries the keys are projected channels first, so q.k needs no

@@ -121,7 +121,14 @@ class ZenohServer:
         if self.session is None:
             return
         try:
-            self.session.put(key(self.prefix, stream_id, "result"), _body(obj), encoding=_JSON)
+            # BLOCK, not zenoh's default DROP for puts: under load a full transmission queue
+            # would drop the result silently, and every accepted frame gets an answer
+            self.session.put(
+                key(self.prefix, stream_id, "result"),
+                _body(obj),
+                encoding=_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
         except Exception:  # session closed during shutdown
             log.warning("could not publish on %s", key(self.prefix, stream_id, "result"))
 

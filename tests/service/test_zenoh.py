@@ -95,7 +95,12 @@ def test_plain_calibration_put_and_frame_put_publish_results(
     raw_session.put("uniad/raw/calibration", json.dumps(calibration_json(calibration)))
     assert _wait_registered(raw_session, "raw")["frames_processed"] == 0
     for fr in frames[:3]:
-        raw_session.put("uniad/raw/frame", encode_frame(fr.images, fr.meta))
+        # as docs/SERVICE.md asks of clients: BLOCK, not zenoh's default DROP for puts
+        raw_session.put(
+            "uniad/raw/frame",
+            encode_frame(fr.images, fr.meta),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
     got = [q.get(timeout=60) for _ in range(3)]
     sub.undeclare()
     assert [strip_timing(r) for r in got] == [strip_timing(r) for r in reference_results[:3]]
