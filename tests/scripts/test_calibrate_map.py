@@ -2,25 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]
 
-
-def _script():
-    spec = importlib.util.spec_from_file_location(
-        "calibrate_map", ROOT / "scripts" / "calibrate_map.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_sweep_picks_a_pair_per_class_and_a_stuff_threshold() -> None:
-    cm = _script()
+def test_sweep_picks_a_pair_per_class_and_a_stuff_threshold(load_script) -> None:
+    cm = load_script("calibrate_map")
     h = w = 8
     gt = np.zeros((4, h, w), bool)
     gt[0, 2] = True  # a lane row

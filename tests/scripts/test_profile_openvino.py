@@ -5,28 +5,16 @@ from __future__ import annotations
 
 import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location(
-        "profile_openvino", ROOT / "scripts" / "profile_openvino.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
 
 def test_record_saves_each_graphs_inputs_and_profile_needs_openvino(
-    nano_export, small_world, tmp_path, capsys
+    nano_export, small_world, tmp_path, capsys, load_script
 ) -> None:
     models, _ = nano_export
-    po = _script()
+    po = load_script("profile_openvino")
     out = tmp_path / "inputs"
     assert po.main(["record", "--models", str(models), "--data", str(small_world), "--out",
                     str(out), "--frames", "2"]) == 0  # fmt: skip
