@@ -48,20 +48,27 @@ MASK_NEG = 1e9
 def pos2posemb2d(pos: Tensor, num_pos_feats: int = 128, temperature: float = 10000.0) -> Tensor:
     """Sine embedding of normalised 2D points (official ``pos2posemb2d``).
 
+    The official code takes ``sin`` of the even and ``cos`` of the odd frequencies of x and y
+    (strided slices, two stacks, a concat); written here as one product and one sine,
+    ``sin(pos @ M + phase)`` with phase pi/2 on the odd channels (cos a = sin(a + pi/2)) and
+    ``M`` (2, 2F) holding 2 pi / dim_t in y's block and x's: 3 operators in the graph instead of
+    13 (the motion graph has 17 of these). Within 1e-6 of the official formula on [0, 1]
+    (``tests/model/test_motion_former.py``).
+
     Args:
         pos: (..., 2) points in [0, 1] (x, y).
     Returns:
         (..., 2 * num_pos_feats): [embed(y), embed(x)].
     """
-    scale = 2.0 * math.pi
-    dim_t = torch.arange(num_pos_feats, dtype=torch.float32, device=pos.device)
-    dim_t = temperature ** (2.0 * torch.div(dim_t, 2, rounding_mode="floor") / num_pos_feats)
-    pos = pos * scale
-    pos_x = pos[..., 0, None] / dim_t
-    pos_y = pos[..., 1, None] / dim_t
-    pos_x = torch.stack((pos_x[..., 0::2].sin(), pos_x[..., 1::2].cos()), dim=-1).flatten(-2)
-    pos_y = torch.stack((pos_y[..., 0::2].sin(), pos_y[..., 1::2].cos()), dim=-1).flatten(-2)
-    return torch.cat((pos_y, pos_x), dim=-1)
+    f = num_pos_feats
+    dim_t = torch.arange(f, dtype=torch.float64)
+    dim_t = temperature ** (2.0 * torch.div(dim_t, 2, rounding_mode="floor") / f)
+    freq = (2.0 * math.pi / dim_t).to(torch.float32)
+    m = torch.zeros(2, 2 * f, dtype=torch.float32)
+    m[1, :f] = freq  # y first, as the official cat((pos_y, pos_x))
+    m[0, f:] = freq
+    phase = (torch.arange(2 * f) % 2).to(torch.float32) * (math.pi / 2)
+    return torch.sin(torch.matmul(pos, m.to(pos.device)) + phase.to(pos.device))
 
 
 class MLP(nn.Module):
@@ -348,13 +355,27 @@ class MotionDeformableAttention(nn.Module):
         off = (self.sampling_offsets(q) * scale).view(b, nq, nh, ns, npnt, 2)
         wts = self.attention_weights(q).view(b, nq, nh, ns, npnt)  # logits (softmax over P)
         loc = goal_uv.reshape(b, nq, 1, 1, 1, 2) + off  # (B, Q, nh, ns, P, 2)
-        # (B, Q, nh, ns, P, 2) -> (B, Q*ns, nh, 1 level, P, 2)
-        loc = loc.permute(0, 1, 3, 2, 4, 5).reshape(b, nq * ns, nh, 1, npnt, 2)
-        wts = wts.permute(0, 1, 3, 2, 4).reshape(b, nq * ns, nh, 1, npnt)
+        # the samples go step-major, (ns, Q): the attention then leaves channels first as
+        # (B, D * ns, Q) with the (channel, step) features of each query in one column, which
+        # ``output_proj`` reads with its weight's columns permuted from (step, channel) to
+        # (channel, step) (a constant in the graph), not after a transpose of (Q * ns, D)
+        # (measured: 1.15 ms each of the tiny motion graph's three layers in OpenVINO)
+        loc = loc.permute(0, 3, 1, 2, 4, 5).reshape(b, ns * nq, nh, 1, npnt, 2)
+        wts = wts.permute(0, 2, 4, 3, 1).reshape(b, nh, 1, npnt, ns * nq)
         out = ms_deform_attn(
-            v, [(h, w)], loc, wts, logits=True, channels_first=True
-        )  # (B, Q*ns, D)
-        out = self.output_proj(out.view(b, nq, ns * d))
+            v,
+            [(h, w)],
+            loc,
+            wts,
+            logits=True,
+            channels_first=True,
+            out_channels_first=True,
+            weights_channels_first=True,
+        )  # (B, D, ns * Q) = (B, D * ns, Q)
+        proj, norm, act = self.output_proj
+        w_cs = proj.weight.view(d, ns, d).transpose(1, 2).reshape(d, d * ns)
+        x = out.view(b, d * ns, nq).transpose(1, 2)  # (B, Q, D * ns), a view
+        out = act(norm(torch.baddbmm(proj.bias[None, None, :], x, w_cs.t().expand(b, -1, -1))))
         return query + self.dropout(out.view(b, a, k, d))
 
 

@@ -2,20 +2,25 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
 
 from model.config import base, nano
+from model.deformable_attention import ms_deform_attn_naive
 from model.losses.motion_loss import bivariate_gaussian_nll, motion_loss
 from model.motion_former import (
     COPIED_FROM_OFFICIAL,
     OURS_ONLY_PREDICTION,
     UNMAPPED_OFFICIAL_PREDICTION,
+    MotionDeformableAttention,
     MultiheadAttention,
     build_motion_head,
     official_name_map_prediction,
+    pos2posemb2d,
 )
 from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
@@ -211,6 +216,59 @@ def test_loss_rejects_wrong_shapes() -> None:
             torch.ones(2, T),
             torch.ones(2),
         )
+
+
+def official_pos2posemb2d(pos: torch.Tensor, f: int, temperature: float = 10000.0) -> torch.Tensor:
+    """The official ``pos2posemb2d`` (UniAD ``models/utils/functional.py``), written out."""
+    scale = 2 * math.pi
+    pos = pos * scale
+    dim_t = torch.arange(f, dtype=torch.float32)
+    dim_t = temperature ** (2 * (dim_t // 2) / f)
+    pos_x = pos[..., 0, None] / dim_t
+    pos_y = pos[..., 1, None] / dim_t
+    pos_x = torch.stack((pos_x[..., 0::2].sin(), pos_x[..., 1::2].cos()), dim=-1).flatten(-2)
+    pos_y = torch.stack((pos_y[..., 0::2].sin(), pos_y[..., 1::2].cos()), dim=-1).flatten(-2)
+    return torch.cat((pos_y, pos_x), dim=-1)
+
+
+@pytest.mark.parametrize("feats", [16, 128])
+def test_pos2posemb2d_matches_the_official_sine_embedding(feats: int) -> None:
+    torch.manual_seed(feats)
+    pos = torch.rand(3, 7, 5, 2) * 1.2 - 0.1  # a little outside [0, 1] too
+    ours = pos2posemb2d(pos, feats)
+    assert ours.shape == (3, 7, 5, 2 * feats)
+    torch.testing.assert_close(ours, official_pos2posemb2d(pos, feats), atol=2e-6, rtol=0)
+    # the channels are [y | x]: moving x leaves the first half alone
+    moved = pos2posemb2d(pos + torch.tensor([0.3, 0.0]), feats)
+    torch.testing.assert_close(moved[..., :feats], ours[..., :feats], atol=0, rtol=0)
+    assert not torch.allclose(moved[..., feats:], ours[..., feats:])
+
+
+def test_motion_deformable_attention_matches_the_official_layout() -> None:
+    """Step-major samples and the permuted ``output_proj`` columns against the official order:
+    samples (query, step), concatenated per query, Linear(ns * D, D), with the python-loop
+    bilinear reference ``ms_deform_attn_naive``."""
+    torch.manual_seed(3)
+    b, a, k, d, nh, ns, npnt, (h, w) = 1, 3, 2, 16, 2, 3, 4, (5, 6)
+    att = MotionDeformableAttention(d, nh, npnt, ns, (h, w), 0.0).eval()
+    for p_ in att.parameters():  # the default init zeroes the weight logits
+        torch.nn.init.normal_(p_, std=0.3)
+    query, pos = torch.randn(b, a, k, d), torch.randn(b, a, k, d)
+    bev = torch.randn(b, h * w, d)
+    goal = torch.rand(b, a, k, 2)
+    with torch.no_grad():
+        ours = att(query, bev.transpose(1, 2), pos, goal)
+        nq = a * k
+        q = (query + pos).reshape(b, nq, d)
+        v = att.value_proj(bev).view(b, h * w, nh, d // nh)
+        off = att.sampling_offsets(q).view(b, nq, nh, ns, npnt, 2) / torch.tensor([w, h])
+        wts = att.attention_weights(q).view(b, nq, nh, ns, npnt).softmax(-1)
+        loc = goal.reshape(b, nq, 1, 1, 1, 2) + off
+        loc = loc.permute(0, 1, 3, 2, 4, 5).reshape(b, nq * ns, nh, 1, npnt, 2)
+        wts = wts.permute(0, 1, 3, 2, 4).reshape(b, nq * ns, nh, 1, npnt)
+        sampled = ms_deform_attn_naive(v, [(h, w)], loc, wts)  # (B, Q * ns, D)
+        ref = query + att.output_proj(sampled.view(b, nq, ns * d)).view(b, a, k, d)
+    torch.testing.assert_close(ours, ref, atol=1e-5, rtol=0)
 
 
 def test_masked_attention_matches_torch() -> None:
