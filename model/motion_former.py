@@ -23,6 +23,7 @@ metres.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -60,15 +61,23 @@ def pos2posemb2d(pos: Tensor, num_pos_feats: int = 128, temperature: float = 100
     Returns:
         (..., 2 * num_pos_feats): [embed(y), embed(x)].
     """
-    f = num_pos_feats
-    dim_t = torch.arange(f, dtype=torch.float64)
-    dim_t = temperature ** (2.0 * torch.div(dim_t, 2, rounding_mode="floor") / f)
-    freq = (2.0 * math.pi / dim_t).to(torch.float32)
-    m = torch.zeros(2, 2 * f, dtype=torch.float32)
-    m[1, :f] = freq  # y first, as the official cat((pos_y, pos_x))
-    m[0, f:] = freq
-    phase = (torch.arange(2 * f) % 2).to(torch.float32) * (math.pi / 2)
+    m, phase = _posemb_constants(num_pos_feats, float(temperature))
     return torch.sin(torch.matmul(pos, m.to(pos.device)) + phase.to(pos.device))
+
+
+@functools.lru_cache(maxsize=8)
+def _posemb_constants(f: int, temperature: float) -> tuple[Tensor, Tensor]:
+    """``pos2posemb2d``'s (2, 2F) frequencies and (2F,) phases (constants of the graph), made
+    outside inference mode so that a training step may save them for backward."""
+    with torch.inference_mode(False), torch.no_grad():
+        dim_t = torch.arange(f, dtype=torch.float64)
+        dim_t = temperature ** (2.0 * torch.div(dim_t, 2, rounding_mode="floor") / f)
+        freq = (2.0 * math.pi / dim_t).to(torch.float32)
+        m = torch.zeros(2, 2 * f, dtype=torch.float32)
+        m[1, :f] = freq  # y first, as the official cat((pos_y, pos_x))
+        m[0, f:] = freq
+        phase = (torch.arange(2 * f) % 2).to(torch.float32) * (math.pi / 2)
+    return m, phase
 
 
 class MLP(nn.Module):
@@ -355,27 +364,17 @@ class MotionDeformableAttention(nn.Module):
         off = (self.sampling_offsets(q) * scale).view(b, nq, nh, ns, npnt, 2)
         wts = self.attention_weights(q).view(b, nq, nh, ns, npnt)  # logits (softmax over P)
         loc = goal_uv.reshape(b, nq, 1, 1, 1, 2) + off  # (B, Q, nh, ns, P, 2)
-        # the samples go step-major, (ns, Q): the attention then leaves channels first as
-        # (B, D * ns, Q) with the (channel, step) features of each query in one column, which
-        # ``output_proj`` reads with its weight's columns permuted from (step, channel) to
-        # (channel, step) (a constant in the graph), not after a transpose of (Q * ns, D)
-        # (measured: 1.15 ms each of the tiny motion graph's three layers in OpenVINO)
-        loc = loc.permute(0, 3, 1, 2, 4, 5).reshape(b, ns * nq, nh, 1, npnt, 2)
-        wts = wts.permute(0, 2, 4, 3, 1).reshape(b, nh, 1, npnt, ns * nq)
+        # (B, Q, nh, ns, P, 2) -> (B, Q*ns, nh, 1 level, P, 2)
+        loc = loc.permute(0, 1, 3, 2, 4, 5).reshape(b, nq * ns, nh, 1, npnt, 2)
+        wts = wts.permute(0, 1, 3, 2, 4).reshape(b, nq * ns, nh, 1, npnt)
         out = ms_deform_attn(
-            v,
-            [(h, w)],
-            loc,
-            wts,
-            logits=True,
-            channels_first=True,
-            out_channels_first=True,
-            weights_channels_first=True,
-        )  # (B, D, ns * Q) = (B, D * ns, Q)
-        proj, norm, act = self.output_proj
-        w_cs = proj.weight.view(d, ns, d).transpose(1, 2).reshape(d, d * ns)
-        x = out.view(b, d * ns, nq).transpose(1, 2)  # (B, Q, D * ns), a view
-        out = act(norm(torch.baddbmm(proj.bias[None, None, :], x, w_cs.t().expand(b, -1, -1))))
+            v, [(h, w)], loc, wts, logits=True, channels_first=True
+        )  # (B, Q*ns, D)
+        # (Q * ns, D) -> (Q, ns * D) for the Linear, as official. Measured on the tiny motion
+        # graph (OpenVINO), this transpose (1.2 ms) plus the Linear (3.9 ms) beat the
+        # alternatives of step-major samples: the Linear's input transposed in the graph
+        # (5.3 + 4.1 ms) or a channels-first product with permuted weight columns (5.8 ms)
+        out = self.output_proj(out.view(b, nq, ns * d))
         return query + self.dropout(out.view(b, a, k, d))
 
 
