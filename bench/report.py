@@ -130,7 +130,9 @@ def markdown(report: dict[str, Any]) -> str:
             "overlapped way."
             if report.get("served_overlapped", True)
             else f"graphs one after another on the {prov} provider (the end_to_end row)."
-        ),
+        )
+        + " Both sides freeze the heap after the warm-up (`gc.freeze`, as `uniad serve` does "
+        "once loaded), so no full garbage collection lands in a timed frame.",
         "",
         f"onnxruntime over torch eager (end to end p50): {_fmt(report.get('speedup_onnxruntime_over_torch'), 2)}x "
         f"sequential, {_fmt(report.get('speedup_onnxruntime_over_torch_overlapped'), 2)}x overlapped; "

@@ -105,12 +105,17 @@ def time_runtime(
     results: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Step a stream through ``frames``; percentiles of every timing stage after ``warmup``
-    (``results``, when given, receives each timed frame's result)."""
+    (``results``, when given, receives each timed frame's result). The heap is frozen after
+    the warm-up (``service.runtime.freeze_heap``, as ``uniad serve`` does once loaded)."""
+    from service.runtime import freeze_heap
+
     state = rt.new_state(cal)
     stages: dict[str, list[float]] = {}
     e2e: list[float] = []
     tracks: list[int] = []
     for i, fr in enumerate(tqdm(frames, desc=desc, unit="frame", leave=False)):
+        if i == warmup:
+            freeze_heap()  # as `uniad serve` after loading: no full-collection pauses
         t0 = time.perf_counter()
         state, res = rt.step(state, fr)
         wall = (time.perf_counter() - t0) * 1000.0
@@ -145,10 +150,14 @@ def time_paired(
     sides alike. ``pause_s`` before every step lets the other side's worker threads go idle
     (OpenMP and TBB workers spin for a while after a parallel region). Returns both sides'
     percentiles, the ratio of their p50s (b over a) and the median of the per-frame ratios."""
+    from service.runtime import freeze_heap
+
     states = [rt_a.new_state(cal), rt_b.new_state(cal)]
     rts = (rt_a, rt_b)
     times: tuple[list[float], list[float]] = ([], [])
     for i, fr in enumerate(tqdm(frames, desc=desc, unit="frame", leave=False)):
+        if i == warmup:
+            freeze_heap()
         for j in (0, 1) if i % 2 == 0 else (1, 0):
             if pause_s > 0:
                 time.sleep(pause_s)

@@ -221,7 +221,7 @@ class Engine:
 
     def _load(self) -> None:
         try:
-            from service.runtime import Runtime
+            from service.runtime import Runtime, freeze_heap
 
             self._runtime = Runtime(
                 models_dir=self.settings.models_dir,
@@ -230,11 +230,13 @@ class Engine:
                 precision=self.settings.precision,
             )
             backend = self._runtime.backend
+            frozen = freeze_heap()  # no 20 ms full-collection pauses in the frames (runtime.py)
             log.info(
-                "models loaded from %s (onnxruntime %s provider, %s)",
+                "models loaded from %s (onnxruntime %s provider, %s); %d objects frozen",
                 self.settings.models_dir or "the bundled model",
                 getattr(backend, "provider", "?"),
                 getattr(backend, "precision", "?"),
+                frozen,
             )
         except Exception as e:  # surfaced by /readyz and every request
             self._load_error = f"{type(e).__name__}: {e}"

@@ -29,6 +29,7 @@ One step (docs/DESIGN.md "Task graphs"; docs/RUNTIME.md for the rules):
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -116,6 +117,19 @@ class Backend(Protocol):
 #: Graphs that run beside another one with ``overlap``: ``map`` beside ``track`` and
 #: ``track_update``, ``planner`` beside ``occ`` (which runs on alone after the short planner).
 SIDE_BY_SIDE = ("track", "track_update", "map", "planner")
+
+
+def freeze_heap() -> int:
+    """Collect garbage, then move every object alive now into the cyclic collector's permanent
+    generation (``gc.freeze``); returns how many. Called once the models are loaded (``uniad
+    serve``) and after the benchmark's warm-up (both backends): a full collection walks every
+    tracked object, and with the runtime's ~110 000 of them it paused a frame by 20 ms (measured
+    on nano: one such pause in 80 frames, the p99 57 ms against a p50 of 43; frozen: 0.1 ms,
+    p99 46). Objects made later are collected as usual; frozen ones are still freed by
+    reference counting."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def overlap_threads(threads: int) -> dict[str, int]:

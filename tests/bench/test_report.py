@@ -99,3 +99,30 @@ def test_paired_pass_alternates_the_runtimes_and_keeps_their_states(monkeypatch)
     # the paired figures against the separate passes' (26 and 52 ms in _report)
     a50, b50 = out["a_end_to_end_ms"]["p50"], out["b_end_to_end_ms"]["p50"]
     assert f"{100 * (a50 / 26.0 - 1):.1f} % and {100 * (b50 / 52.0 - 1):.1f} % slower" in md
+
+
+def test_the_heap_is_frozen_after_the_warm_up_on_both_timed_paths() -> None:
+    import gc
+
+    import bench.runner as runner
+
+    seen: list[int] = []
+
+    class _Rt:
+        def new_state(self, cal: dict) -> int:
+            return 0
+
+        def step(self, state: int, frame: int) -> tuple[int, dict]:
+            seen.append(gc.get_freeze_count())
+            return state + 1, {}
+
+    try:
+        gc.unfreeze()
+        runner.time_runtime(_Rt(), {}, [0, 1, 2, 3], 2, "test")
+        assert seen[:2] == [0, 0] and min(seen[2:]) > 0  # warm-up frames unfrozen, timed frozen
+        gc.unfreeze()
+        seen.clear()
+        runner.time_paired(_Rt(), _Rt(), {}, [0, 1, 2], 1, "test", pause_s=0)
+        assert seen[:2] == [0, 0] and min(seen[2:]) > 0
+    finally:
+        gc.unfreeze()

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import gc
+
 import cv2
 import numpy as np
 import pytest
 
 from service.result import rle_decode, rle_encode
+from service.runtime import freeze_heap
 from service.stream_state import StateError, StreamState
 from service.tracker import compensate_refs, output_mask, push_memory, sigmoid, update_tracks
 from service.validation import FrameError, decode_image, parse_calibration
@@ -358,3 +361,19 @@ def test_normalize_image_matches_the_convention_in_place_or_not() -> None:
     out = np.full((3, 9, 13), np.nan, np.float32)
     assert normalize_image(img[:, :, :], out=out) is out
     np.testing.assert_array_equal(out, got)
+
+
+def test_freeze_heap_moves_live_objects_out_of_the_collections() -> None:
+    cycle: list = []
+    cycle.append(cycle)  # a reference cycle: tracked by the cyclic collector
+    try:
+        gc.unfreeze()
+        assert any(o is cycle for o in gc.get_objects())
+        n = freeze_heap()
+        assert n == gc.get_freeze_count() > 0
+        assert not any(o is cycle for o in gc.get_objects())  # in the permanent generation
+        later: list = []
+        later.append(later)
+        assert any(o is later for o in gc.get_objects())  # objects made later: collected as usual
+    finally:
+        gc.unfreeze()
