@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from model.attention_fold import folded_scores, folded_values
 from model.bev_encoder import FFN
 from model.config import UniADConfig
 from model.deformable_attention import MultiScaleDeformableAttention, project_channels_first
@@ -251,9 +252,7 @@ class MaskAttention(nn.Module):
         # the scale on q (N x D numbers), not on the (nH, N, L) logits
         q = (self.q(query) * self.scale).view(b, n, nh, ch).transpose(1, 2)  # (B, nH, N, Ch)
         if fold:
-            qk = (q @ self.k.weight.view(nh, ch, c)).reshape(b, nh * n, c)  # W_k^T q per head
-            qb = (q * self.k.bias.view(nh, 1, ch)).sum(-1).reshape(b, nh * n, 1)
-            attn = (qk @ memory_cf + qb).view(b, nh, n, -1)  # (B, nH, N, L)
+            attn = folded_scores(q, self.k.weight, self.k.bias, memory_cf)  # (B, nH, N, L)
         else:
             k = project_channels_first(self.k, memory_cf).view(b, nh, ch, -1)  # (B, nH, Ch, L)
             attn = q @ k  # (B, nH, N, L)
@@ -267,13 +266,10 @@ class MaskAttention(nn.Module):
             return None, mask
         p = attn.softmax(-1)
         if fold:
-            # the attention-weighted BEV, (B, D, nH * N) -> (B, nH, N, D); from the
-            # channels-first memory (OpenVINO ran the token-major product as a slow fused
-            # softmax-matmul: 22 ms for a 8 x 40000 x 256 product on the base BEV)
-            pm = (memory_cf @ p.reshape(b, nh * n, -1).transpose(1, 2)).transpose(1, 2)
-            pm = pm.reshape(b, nh, n, c)
-            wv = self.v.weight.view(nh, ch, c).transpose(1, 2)  # (nH, D, Ch)
-            x = pm @ wv + self.v.bias.view(nh, 1, ch)  # (B, nH, N, Ch)
+            # the attention-weighted BEV from the channels-first memory (OpenVINO ran the
+            # token-major product as a slow fused softmax-matmul: 22 ms for a 8 x 40000 x 256
+            # product on the base BEV)
+            x = folded_values(p, memory_cf, self.v.weight, self.v.bias, rows_sum_to_one=True)
         else:
             v = self.v(memory).view(b, -1, nh, ch).transpose(1, 2)  # (B, nH, L, Ch)
             x = p @ v

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.anchors import MOTION_CLASS_GROUPS, class_to_group, default_anchors
+from model.attention_fold import folded_scores, folded_values
 from model.config import UniADConfig
 from model.deformable_attention import (
     init_deformable_projections,
@@ -146,15 +147,11 @@ class MultiheadAttention(nn.Module):
         q = F.linear(query, wq, bq).view(b, nq, h, dh).transpose(1, 2)  # (B, h, Q, dh)
         q = q * (1.0 / math.sqrt(dh))
         # few queries against many keys (the planner's one query on the BEV: h * Q < D < S):
-        # the key and value projections fold into the query and the result instead of
-        # projecting every key, q.(W_k k + b_k) = (W_k^T q).k + q.b_k and sum_s p (W_v v_s +
-        # b_v) = W_v (sum_s p v_s) + b_v sum_s p; the same products, h * Q * D * S instead of
-        # S * D * D multiply-adds (short key sets keep the plain form: fewer, larger ops)
+        # the key and value projections fold into the query and the result
+        # (``model.attention_fold``; short key sets keep the plain form: fewer, larger ops)
         fold = h * nq < d < ns
         if fold:
-            qk = (q @ wk.view(h, dh, d)).reshape(b, h * nq, d)  # (B, h*Q, D)
-            qb = (q * bk.view(h, 1, dh)).sum(-1).reshape(b, h * nq, 1)
-            scores = (qk @ key.transpose(1, 2) + qb).view(b, h, nq, ns)  # (B, h, Q, S)
+            scores = folded_scores(q, wk, bk, key.transpose(1, 2))  # (B, h, Q, S)
         else:
             k = F.linear(key, wk, bk).view(b, ns, h, dh).transpose(1, 2)  # (B, h, S, dh)
             scores = torch.matmul(q, k.transpose(-1, -2))  # (B, h, Q, S)
@@ -169,12 +166,8 @@ class MultiheadAttention(nn.Module):
         else:
             weights = torch.softmax(scores, dim=-1)
         weights = self.dropout(weights)
-        if fold:
-            # (D, S) @ (S, h*Q): the weighted sum of the values, as one plain product
-            flat = weights.reshape(b, h * nq, ns)
-            pv = (value.transpose(1, 2) @ flat.transpose(1, 2)).transpose(1, 2)  # (B, h*Q, D)
-            out = pv.reshape(b, h, nq, d) @ wv.view(h, dh, d).transpose(1, 2)  # (B, h, Q, dh)
-            out = out + bv.view(h, 1, dh) * flat.sum(-1).view(b, h, nq, 1)
+        if fold:  # masked rows may sum to less than one
+            out = folded_values(weights, value.transpose(1, 2), wv, bv, rows_sum_to_one=False)
         else:
             v = F.linear(value, wv, bv).view(b, ns, h, dh).transpose(1, 2)
             out = torch.matmul(weights, v)  # (B, h, Q, dh)
