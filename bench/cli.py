@@ -33,8 +33,15 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--data", metavar="DIR", help="nuScenes-format dataroot (default: generate one scene)"
     )
-    p.add_argument("--scene", metavar="NAME", help="scene of --data (default: the first)")
-    p.add_argument("--frames", type=int, default=20, help="timed frames (default 20)")
+    p.add_argument("--scene", metavar="NAME", help="first scene of --data (default: the first)")
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=20,
+        help="timed frames (default 20); past the scene's keyframes the stream goes on into the "
+        "next scenes of --data (a scene change resets it, as in a served stream), so that p99 "
+        "rests on more than a scene's worth of frames",
+    )
     p.add_argument("--warmup", type=int, default=3, help="warm-up frames (default 3)")
     p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
     p.add_argument("--seed", type=int, default=0)

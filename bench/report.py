@@ -34,6 +34,16 @@ def _fmt(x: Any, nd: int = 1) -> str:
     return str(x)
 
 
+def _scenes_text(report: dict[str, Any]) -> str:
+    """ "scene `A`", or for a stream that went on into more scenes "scenes `A`, `B` (one stream:
+    a scene change resets it)"."""
+    scenes = report.get("scenes") or [report.get("scene")]
+    if len(scenes) == 1:
+        return f"scene `{scenes[0]}`"
+    names = ", ".join(f"`{s}`" for s in scenes)
+    return f"scenes {names} (one stream: a scene change resets it, as served)"
+
+
 def markdown(report: dict[str, Any]) -> str:
     """The report as markdown: machine, per-module and end-to-end tables, service path."""
     m = report["machine"]
@@ -43,8 +53,9 @@ def markdown(report: dict[str, Any]) -> str:
         f"Machine: {m.get('cpu')} ({m.get('logical_cores')} logical cores, {m.get('memory_gib')} GiB, "
         f"ISA {', '.join(m.get('isa', []))}); threads {report.get('threads')}; onnxruntime "
         f"execution provider `{report.get('provider', 'cpu')}`, {report.get('precision', 'fp32')}; "
-        f"{report.get('frames')} timed frames after {report.get('warmup')} warm-up frames of scene "
-        f"`{report.get('scene')}`.",
+        f"{report.get('frames')} timed frames after {report.get('warmup')} warm-up frames of "
+        + _scenes_text(report)
+        + ".",
         "",
         "Matmul peaks measured on this machine: "
         + ", ".join(f"{k} {_fmt(v)}" for k, v in report.get("peaks", {}).items()),

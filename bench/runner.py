@@ -66,34 +66,67 @@ def open_scene(
     return ds, name
 
 
-def runtime_frames(ds: Any, scene: str, n: int) -> tuple[dict[str, Any], list[Any]]:
-    """(calibration, [service.runtime.Frame]) of the first ``n`` keyframes of a scene."""
+def _rig(s: Any) -> dict[str, Any]:
+    """A sample's camera rig in the runtime's calibration format."""
+    return {
+        cam: {
+            "intrinsic": np.asarray(s.intrinsics[i]).tolist(),
+            "translation": np.asarray(s.sensor2ego[i][:3, 3]).tolist(),
+            "rotation": matrix_to_quat(np.asarray(s.sensor2ego[i][:3, :3])).tolist(),
+        }
+        for i, cam in enumerate(CAMERAS)
+    }
+
+
+def runtime_frames(
+    ds: Any, scene: str, n: int, continue_scenes: bool = False
+) -> tuple[dict[str, Any], list[Any]]:
+    """(calibration, [service.runtime.Frame]) of the first ``n`` keyframes of a scene.
+
+    With ``continue_scenes``, a scene with fewer than ``n`` keyframes is followed by the next
+    scenes of the dataroot (in order, wrapping around) as one stream, the way a served stream
+    goes on: a scene change resets it (``Frame.scene``; ``reset`` where the same scene follows
+    itself), and a scene whose rig differs sends it inline (``Frame.calibration``).
+    """
     from service.runtime import Frame
 
-    tokens = ds.scene_samples(scene)[:n]
-    frames, cal = [], None
-    for t in tokens:
-        s = ds.load(t)
-        if cal is None:
-            cal = {
-                cam: {
-                    "intrinsic": np.asarray(s.intrinsics[i]).tolist(),
-                    "translation": np.asarray(s.sensor2ego[i][:3, 3]).tolist(),
-                    "rotation": matrix_to_quat(np.asarray(s.sensor2ego[i][:3, :3])).tolist(),
-                }
-                for i, cam in enumerate(CAMERAS)
-            }
-        frames.append(
-            Frame(
-                images={cam: s.images[i] for i, cam in enumerate(CAMERAS)},
-                timestamp_us=int(s.timestamp_us),
-                command=COMMANDS[int(s.command)],
-                ego_translation=np.asarray(s.ego2global[:3, 3]),
-                ego_rotation=matrix_to_quat(np.asarray(s.ego2global[:3, :3])),
-                scene=scene,
+    names = ds.scene_names()
+    order = [scene]
+    if continue_scenes:
+        i = names.index(scene)
+        order += [names[(i + k) % len(names)] for k in range(1, len(names))] or [scene]
+    frames: list[Any] = []
+    cal: dict[str, Any] | None = None
+    current: dict[str, Any] | None = None
+    k = 0
+    while len(frames) < n:
+        name = order[k % len(order)]
+        tokens = ds.scene_samples(name)[: n - len(frames)]
+        if not tokens:
+            break
+        for j, t in enumerate(tokens):
+            s = ds.load(t)
+            rig = _rig(s) if j == 0 else current
+            if cal is None:
+                cal = current = rig
+            first = j == 0 and bool(frames)
+            frames.append(
+                Frame(
+                    images={cam: s.images[i] for i, cam in enumerate(CAMERAS)},
+                    timestamp_us=int(s.timestamp_us),
+                    command=COMMANDS[int(s.command)],
+                    ego_translation=np.asarray(s.ego2global[:3, 3]),
+                    ego_rotation=matrix_to_quat(np.asarray(s.ego2global[:3, :3])),
+                    scene=name,
+                    reset=first and frames[-1].scene == name,
+                    calibration=rig if first and rig != current else None,
+                )
             )
-        )
-    return cal, frames
+            current = rig
+        k += 1
+        if not continue_scenes:
+            break
+    return cal or {}, frames
 
 
 def time_runtime(
@@ -105,8 +138,9 @@ def time_runtime(
     results: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Step a stream through ``frames``; percentiles of every timing stage after ``warmup``
-    (``results``, when given, receives each timed frame's result). The heap is frozen after
-    the warm-up (``service.runtime.freeze_heap``, as ``uniad serve`` does once loaded)."""
+    (``results``, when given, receives each timed frame's ``result_digest``). The heap is
+    frozen after the warm-up (``service.runtime.freeze_heap``, as ``uniad serve`` does once
+    loaded)."""
     from service.runtime import freeze_heap
 
     state = rt.new_state(cal)
@@ -123,7 +157,7 @@ def time_runtime(
             continue
         e2e.append(wall)
         if results is not None:
-            results.append(res)
+            results.append(result_digest(res))
         tracks.append(len(res.get("tracks") or []))
         for k, v in (res.get("timing_ms") or {}).items():
             if k != "total":
@@ -348,23 +382,32 @@ def service_bench(
 
 
 # --- the command -----------------------------------------------------------------------------
+def result_digest(res: dict[str, Any]) -> dict[str, np.ndarray]:
+    """What ``compare_results`` reads of a runtime result, as arrays: the plan (Tp, 2) and the
+    track centres (N, 2). Kept for every timed frame instead of the result itself, whose
+    lists and dicts the garbage collector would walk on every full collection of the run
+    (measured: a 12.5 ms postprocess p99 over 117 nano frames with whole results kept)."""
+    tracks = res.get("tracks") or []
+    return {
+        "plan": np.asarray(res["plan"]["trajectory"], dtype=float).reshape(-1, 2),
+        "centers": np.asarray([t["center"][:2] for t in tracks], dtype=float).reshape(-1, 2),
+    }
+
+
 def compare_results(
     a: list[dict[str, Any]],
     b: list[dict[str, Any]],
     names: tuple[str, str] = ("fp32", "int8"),
 ) -> dict[str, Any]:
-    """How far results ``b`` are from ``a`` (same frames): the plan, and for each track of
-    ``a`` the distance to the nearest track of ``b`` in the same frame (ids may differ);
-    ``names`` label the track counts (``tracks_<name>``)."""
+    """How far results ``b`` are from ``a`` (``result_digest`` of the same frames): the plan,
+    and for each track of ``a`` the distance to the nearest track of ``b`` in the same frame
+    (ids may differ); ``names`` label the track counts (``tracks_<name>``)."""
     plan = 0.0
     na = nb = 0
     nearest: list[float] = []
     for ra, rb in zip(a, b, strict=True):
-        pa = np.asarray(ra["plan"]["trajectory"], dtype=float)
-        pb = np.asarray(rb["plan"]["trajectory"], dtype=float)
-        plan = max(plan, float(np.abs(pa - pb).max()))
-        ca = np.asarray([t["center"][:2] for t in ra.get("tracks") or []], dtype=float)
-        cb = np.asarray([t["center"][:2] for t in rb.get("tracks") or []], dtype=float)
+        plan = max(plan, float(np.abs(ra["plan"] - rb["plan"]).max()))
+        ca, cb = ra["centers"], rb["centers"]
         na, nb = na + len(ca), nb + len(cb)
         if len(ca) and len(cb):
             d = np.linalg.norm(ca[:, None, :] - cb[None, :, :], axis=-1).min(1)
@@ -493,8 +536,9 @@ def run_bench(args: argparse.Namespace) -> int:
     hi, wi = model_config["image_size_hw"]
     n = args.warmup + args.frames
     ds, scene = open_scene(args.data, args.scene, n, (int(wi), int(hi)), args.seed, tmp)
-    report.update({"scene": scene, "frames": args.frames, "warmup": args.warmup})
-    cal, frames = runtime_frames(ds, scene, n)
+    cal, frames = runtime_frames(ds, scene, n, continue_scenes=True)
+    scenes = list(dict.fromkeys(f.scene for f in frames))
+    report.update({"scene": scene, "scenes": scenes, "frames": args.frames, "warmup": args.warmup})
     if len(frames) <= args.warmup:
         raise SystemExit(
             f"uniad bench: scene {scene!r} has {len(frames)} keyframes, need > {args.warmup}"

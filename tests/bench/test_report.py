@@ -126,3 +126,79 @@ def test_the_heap_is_frozen_after_the_warm_up_on_both_timed_paths() -> None:
         assert seen[:2] == [0, 0] and min(seen[2:]) > 0
     finally:
         gc.unfreeze()
+
+
+class _Sample:
+    def __init__(self, scene: int, k: int, rig: float) -> None:
+        import numpy as np
+
+        self.intrinsics = [np.eye(3) * rig for _ in range(6)]
+        self.sensor2ego = [np.eye(4) for _ in range(6)]
+        self.images = [np.zeros((2, 2, 3), np.uint8) for _ in range(6)]
+        self.timestamp_us = 1_000_000 * k  # every scene starts at the same time
+        self.command = 2
+        self.ego2global = np.eye(4)
+
+
+class _Dataset:
+    """Scenes of 3 keyframes; scene ``s1`` has another rig."""
+
+    def __init__(self, names: list[str]) -> None:
+        self.names = names
+
+    def scene_names(self) -> list[str]:
+        return list(self.names)
+
+    def scene_samples(self, name: str) -> list[tuple[str, int]]:
+        return [(name, k) for k in range(3)]
+
+    def load(self, token: tuple[str, int]) -> _Sample:
+        name, k = token
+        return _Sample(self.names.index(name), k, 2.0 if name == "s1" else 1.0)
+
+
+def test_frames_go_on_into_the_next_scenes_as_one_stream() -> None:
+    from bench.runner import runtime_frames
+
+    ds = _Dataset(["s0", "s1", "s2"])
+    cal, frames = runtime_frames(ds, "s1", 8, continue_scenes=True)
+    assert [f.scene for f in frames] == ["s1"] * 3 + ["s2"] * 3 + ["s0"] * 2
+    assert cal["CAM_FRONT"]["intrinsic"][0][0] == 2.0  # the first scene's rig
+    assert not any(f.reset for f in frames)  # scene changes reset the stream by themselves
+    # the rig changes at s2 (inline, once), not again at s0 (the same as s2's)
+    inline = [i for i, f in enumerate(frames) if f.calibration is not None]
+    assert inline == [3] and frames[3].calibration["CAM_FRONT"]["intrinsic"][0][0] == 1.0
+    # without continuing: the scene's keyframes only
+    assert len(runtime_frames(ds, "s1", 8)[1]) == 3
+    # one scene: it follows itself, so the repeat asks for a reset (time goes back)
+    _, again = runtime_frames(_Dataset(["s0"]), "s0", 5, continue_scenes=True)
+    assert [f.reset for f in again] == [False, False, False, True, False]
+
+
+def test_the_report_names_every_scene_of_the_stream() -> None:
+    r = _report()
+    r["scenes"] = ["scene-0000", "scene-0001"]
+    md = markdown(r)
+    assert "scenes `scene-0000`, `scene-0001` (one stream" in md
+    r["scenes"] = ["scene-0000"]
+    assert "of scene `scene-0000`." in markdown(r)
+
+
+def test_results_are_kept_as_digests_and_compared() -> None:
+    import numpy as np
+
+    from bench.runner import compare_results, result_digest
+
+    def res(plan_y: float, centers: list[list[float]]) -> dict:
+        tracks = [{"center": [x, y, 0.5], "id": i} for i, (x, y) in enumerate(centers)]
+        return {"plan": {"trajectory": [[1.0, plan_y], [2.0, plan_y]]}, "tracks": tracks}
+
+    a = [result_digest(res(0.0, [[0, 0], [10, 0]])), result_digest(res(0.0, []))]
+    b = [result_digest(res(0.5, [[0, 1]])), result_digest(res(-0.25, [[3, 4]]))]
+    assert a[0]["plan"].shape == (2, 2) and a[1]["centers"].shape == (0, 2)
+    assert all(isinstance(v, np.ndarray) for d in a + b for v in d.values())
+    out = compare_results(a, b, ("x", "y"))
+    assert out["plan_max_abs_m"] == 0.5
+    assert (out["tracks_x"], out["tracks_y"]) == (2, 2)
+    # frame 0: a's tracks are 1 m and about 10.05 m from b's one; frame 1: a has none
+    assert out["track_nearest_median_m"] == pytest.approx((1.0 + np.hypot(10, 1)) / 2, abs=1e-4)
