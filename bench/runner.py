@@ -91,25 +91,23 @@ def runtime_frames(
     from service.runtime import Frame
 
     names = ds.scene_names()
-    order = [scene]
-    if continue_scenes:
-        i = names.index(scene)
-        order += [names[(i + k) % len(names)] for k in range(1, len(names))] or [scene]
+    i0 = names.index(scene)
+    order = names[i0:] + names[:i0] if continue_scenes else [scene]
     frames: list[Any] = []
-    cal: dict[str, Any] | None = None
-    current: dict[str, Any] | None = None
-    k = 0
-    while len(frames) < n:
+    cal: dict[str, Any] = {}  # the stream's first rig
+    rig_now: dict[str, Any] = {}  # the rig the stream has at this point
+    passes = -(-n // max(1, min(len(ds.scene_samples(x)) for x in order)))  # enough to wrap
+    for k in range(len(order) * passes if continue_scenes else 1):
         name = order[k % len(order)]
         tokens = ds.scene_samples(name)[: n - len(frames)]
-        if not tokens:
-            break
+        if not tokens:  # done, or a scene without keyframes
+            continue
+        rig = _rig(ds.load(tokens[0]))  # one rig per scene
+        follows = bool(frames)  # this scene follows another part of the stream
+        cal = cal or rig
         for j, t in enumerate(tokens):
             s = ds.load(t)
-            rig = _rig(s) if j == 0 else current
-            if cal is None:
-                cal = current = rig
-            first = j == 0 and bool(frames)
+            start = follows and j == 0
             frames.append(
                 Frame(
                     images={cam: s.images[i] for i, cam in enumerate(CAMERAS)},
@@ -118,15 +116,12 @@ def runtime_frames(
                     ego_translation=np.asarray(s.ego2global[:3, 3]),
                     ego_rotation=matrix_to_quat(np.asarray(s.ego2global[:3, :3])),
                     scene=name,
-                    reset=first and frames[-1].scene == name,
-                    calibration=rig if first and rig != current else None,
+                    reset=start and frames[-1].scene == name,
+                    calibration=rig if start and rig != rig_now else None,
                 )
             )
-            current = rig
-        k += 1
-        if not continue_scenes:
-            break
-    return cal or {}, frames
+        rig_now = rig
+    return cal, frames
 
 
 def time_runtime(

@@ -54,7 +54,7 @@ def pos2posemb2d(pos: Tensor, num_pos_feats: int = 128, temperature: float = 100
     (strided slices, two stacks, a concat); written here as one product and one sine,
     ``sin(pos @ M + phase)`` with phase pi/2 on the odd channels (cos a = sin(a + pi/2)) and
     ``M`` (2, 2F) holding 2 pi / dim_t in y's block and x's: 3 operators in the graph instead of
-    13 (the motion graph has 17 of these). Within 1e-6 of the official formula on [0, 1]
+    13 (the motion graph has 17 of these). Within 2e-6 of the official formula on [0, 1]
     (``tests/model/test_motion_former.py``).
 
     Args:
