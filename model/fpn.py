@@ -36,7 +36,9 @@ class FPN(nn.Module):
     Args:
         in_channels: channels of the backbone maps (finest first).
         out_channels: D of every output level.
-        num_outs: output levels (>= len(in_channels)).
+        num_outs: output levels. Fewer than the inputs keeps the ``num_outs`` finest: every
+            input still feeds them through the top-down path, the coarser outputs get no
+            3x3 conv (nano: C3 + C4 -> P3 only, stride 8 with C4's context).
         relu_before_extra_convs: apply ReLU before each extra conv (the official config does).
 
     Forward: list of (N, C_i, h_i, w_i) -> list of ``num_outs`` maps (N, D, h, w), finest first.
@@ -51,12 +53,15 @@ class FPN(nn.Module):
         relu_before_extra_convs: bool = True,
     ) -> None:
         super().__init__()
-        if num_outs < len(in_channels):
-            raise ValueError(f"num_outs {num_outs} is smaller than the {len(in_channels)} inputs")
+        if num_outs < 1:
+            raise ValueError(f"num_outs must be >= 1, got {num_outs}")
         self.num_ins, self.num_outs = len(in_channels), num_outs
         self.relu_before_extra_convs = relu_before_extra_convs
         self.lateral_convs = nn.ModuleList(ConvModule(c, out_channels, 1) for c in in_channels)
-        convs = [ConvModule(out_channels, out_channels, 3, padding=1) for _ in in_channels]
+        convs = [
+            ConvModule(out_channels, out_channels, 3, padding=1)
+            for _ in range(min(num_outs, self.num_ins))
+        ]
         convs += [
             ConvModule(out_channels, out_channels, 3, 2, 1) for _ in range(num_outs - self.num_ins)
         ]
@@ -74,7 +79,7 @@ class FPN(nn.Module):
             laterals[i - 1] = laterals[i - 1] + F.interpolate(
                 laterals[i], size=laterals[i - 1].shape[-2:], mode="nearest"
             )
-        outs = [self.fpn_convs[i](laterals[i]) for i in range(self.num_ins)]
+        outs = [self.fpn_convs[i](laterals[i]) for i in range(min(self.num_outs, self.num_ins))]
         for i in range(self.num_ins, self.num_outs):
             x = outs[-1].relu() if self.relu_before_extra_convs else outs[-1]
             outs.append(self.fpn_convs[i](x))

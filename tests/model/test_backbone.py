@@ -79,7 +79,16 @@ def test_fpn_levels_with_extra_output_conv():
     feats2 = [feats[0], feats[1], feats[2] + 1]
     assert not torch.allclose(fpn(feats2)[0], outs[0])
     with pytest.raises(ValueError, match="num_outs"):
-        FPN(in_channels=[16, 32], out_channels=8, num_outs=1)
+        FPN(in_channels=[16, 32], out_channels=8, num_outs=0)
+
+
+def test_fpn_with_fewer_outputs_than_inputs_keeps_the_finest_with_top_down_context():
+    fpn = FPN(in_channels=[16, 32], out_channels=8, num_outs=1)
+    assert len(fpn.lateral_convs) == 2 and len(fpn.fpn_convs) == 1  # no unused 3x3 conv
+    feats = [torch.randn(1, 16, 8, 14), torch.randn(1, 32, 4, 7)]
+    (out,) = fpn(feats)
+    assert tuple(out.shape) == (1, 8, 8, 14)
+    assert not torch.allclose(fpn([feats[0], feats[1] + 1])[0], out)
 
 
 def test_nano_image_stack_shapes():
