@@ -51,7 +51,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--bf16",
         action="store_true",
-        help="also time the openvino provider with --precision bf16 (one graph after another)",
+        help="also time the openvino provider with --precision bf16 (one graph after another) and "
+        "torch eager under bf16 autocast",
     )
     p.add_argument(
         "--no-cpu-provider",

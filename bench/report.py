@@ -34,6 +34,24 @@ def _fmt(x: Any, nd: int = 1) -> str:
     return str(x)
 
 
+def _stage(section: dict[str, Any] | None, name: str) -> dict[str, Any]:
+    """A pass's percentiles of one stage (``"end_to_end"`` or a module); {} where absent."""
+    section = section or {}
+    if name == "end_to_end":
+        return section.get("end_to_end_ms") or {}
+    return (section.get("modules_ms") or {}).get(name) or {}
+
+
+#: how the markdown names the passes ``bench.runner.best_versus_best`` picks from
+#: (``onnxruntime``: the provider under test, named from the report)
+_PASS_NAMES = {
+    "onnxruntime_cpu": "onnxruntime cpu fp32",
+    "onnxruntime_bf16": "onnxruntime openvino bf16",
+    "torch": "torch eager fp32",
+    "torch_bf16": "torch eager bf16 autocast",
+}
+
+
 def _scenes_text(report: dict[str, Any]) -> str:
     """ "scene `A`", or for a stream that went on into more scenes "scenes `A`, `B` (one stream:
     a scene change resets it)"."""
@@ -194,23 +212,20 @@ def markdown(report: dict[str, Any]) -> str:
             "",
             "### openvino bf16 (`uniad bench --bf16`)",
             "",
-            "| module | bf16 p50 ms | fp32 p50 ms | torch eager p50 ms | bf16 over torch |",
-            "|---|---|---|---|---|",
+            "| module | bf16 p50 ms | fp32 p50 ms | torch eager p50 ms | bf16 over torch "
+            "| torch eager bf16 p50 ms | bf16 over torch bf16 |",
+            "|---|---|---|---|---|---|---|",
         ]
+        tb = report.get("torch_bf16") or {}
         for name in [*(bf.get("modules_ms") or {}), "end_to_end"]:
             b_ = (e if name == "end_to_end" else bf["modules_ms"][name]).get("p50")
-            f_ = (
-                ort.get("end_to_end_ms") if name == "end_to_end" else ort["modules_ms"].get(name)
-            ) or {}
-            t_ = (
-                tor.get("end_to_end_ms")
-                if name == "end_to_end"
-                else (tor.get("modules_ms") or {}).get(name)
-            ) or {}
-            tp = t_.get("p50")
+            f_ = _stage(ort, name)
+            tp = _stage(tor, name).get("p50")
+            tbp = _stage(tb, name).get("p50")
             lines.append(
                 f"| {name} | {_fmt(b_)} | {_fmt(f_.get('p50'))} | {_fmt(tp)} | "
-                f"{_fmt(tp / b_ if tp and b_ else None, 2)}x |"
+                f"{_fmt(tp / b_ if tp and b_ else None, 2)}x | {_fmt(tbp)} | "
+                f"{_fmt(tbp / b_ if tbp and b_ else None, 2)}x |"
             )
         lines += [
             "",
@@ -219,6 +234,33 @@ def markdown(report: dict[str, Any]) -> str:
             f"{d.get('tracks_fp32')}), median distance from an fp32 track to the nearest bf16 "
             f"track {_fmt(d.get('track_nearest_median_m'), 3)} m.",
         ]
+        if tb:
+            dt = tb.get("versus_fp32") or {}
+            lines += [
+                "",
+                'torch eager bf16 is the same modules under `torch.autocast("cpu", '
+                "dtype=torch.bfloat16)` (matmuls and convolutions in bf16); against torch fp32: "
+                f"plan max |difference| {_fmt(dt.get('plan_max_abs_m'), 3)} m, tracks "
+                f"{dt.get('tracks_bf16')} (fp32 {dt.get('tracks_fp32')}).",
+            ]
+    bvb = report.get("best_versus_best")
+    if bvb:
+        main_pass = f"onnxruntime {prov} {report.get('precision', 'fp32')}"
+        lines += [
+            "",
+            "Each side at its fastest pass of this run: "
+            f"{_PASS_NAMES.get(bvb['onnxruntime'], main_pass)} "
+            f"{_fmt(bvb['onnxruntime_ms'])} ms against {_PASS_NAMES.get(bvb['torch'])} "
+            f"{_fmt(bvb['torch_ms'])} ms end to end (p50): {_fmt(bvb['speedup'], 2)}x"
+            + "".join(
+                f"; {_PASS_NAMES[k]}'s results against fp32: plan max |difference| "
+                f"{_fmt(d.get('plan_max_abs_m'), 3)} m, tracks {d.get('tracks_bf16')} (fp32 "
+                f"{d.get('tracks_fp32')})"
+                for k in dict.fromkeys((bvb["onnxruntime"], bvb["torch"]))
+                if (d := (report.get(k) or {}).get("versus_fp32"))
+            )
+            + ".",
+        ]
     lines += _int8_lines(report)
     svc = report.get("service") or {}
     if svc.get("runs"):
@@ -226,7 +268,8 @@ def markdown(report: dict[str, Any]) -> str:
             "",
             "## Service path",
             "",
-            "| transport | images | streams | frames | lost | p50 / p90 / p99 ms | throughput fps | decode ms p50 | transport+JSON ms p50 |",
+            "| transport | images | streams | frames | lost | p50 / p90 / p99 ms | throughput fps "
+            "| decode ms p50 | decode+transport+JSON ms p50 |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in svc["runs"]:
@@ -236,6 +279,12 @@ def markdown(report: dict[str, Any]) -> str:
                 f"{_fmt(lat['p50'])} / {_fmt(lat['p90'])} / {_fmt(lat['p99'])} | {_fmt(r['throughput_fps'], 2)} | "
                 f"{_fmt(r.get('decode_ms_p50'))} | {_fmt(r.get('overhead_ms_p50'))} |"
             )
+        lines += [
+            "",
+            "decode+transport+JSON: the client's latency less the server's compute (its total "
+            "less the image decode) and the queue wait; the decode column is the part of it "
+            "spent decoding the six images.",
+        ]
     return "\n".join(lines) + "\n"
 
 

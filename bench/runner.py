@@ -415,6 +415,38 @@ def compare_results(
     }
 
 
+#: the passes ``best_versus_best`` chooses from: one graph after another, fp32 or bf16 (int8 has
+#: no eager counterpart here, and the overlapped rows are not what uniad serve runs on openvino)
+_BEST_CANDIDATES = {
+    "onnxruntime": ("onnxruntime", "onnxruntime_cpu", "onnxruntime_bf16"),
+    "torch": ("torch", "torch_bf16"),
+}
+
+
+def best_versus_best(report: dict[str, Any]) -> dict[str, Any] | None:
+    """Each side at its fastest pass of this run (what a user who picks the fastest setting of
+    each gets): ``{"onnxruntime": key, "torch": key, "onnxruntime_ms", "torch_ms", "speedup"}``
+    from the end-to-end p50s, or None without a torch pass."""
+    best: dict[str, tuple[str, float]] = {}
+    for side, keys in _BEST_CANDIDATES.items():
+        timed = [
+            (k, float(report[k]["end_to_end_ms"]["p50"]))
+            for k in keys
+            if (report.get(k) or {}).get("end_to_end_ms")
+        ]
+        if not timed:
+            return None
+        best[side] = min(timed, key=lambda kv: kv[1])
+    (ok, oms), (tk, tms) = best["onnxruntime"], best["torch"]
+    return {
+        "onnxruntime": ok,
+        "torch": tk,
+        "onnxruntime_ms": oms,
+        "torch_ms": tms,
+        "speedup": round(tms / oms, 3) if oms > 0 else None,
+    }
+
+
 def time_sequential_and_overlapped(
     models_dir: Path,
     threads: int,
@@ -611,7 +643,8 @@ def run_bench(args: argparse.Namespace) -> int:
             cfg_obj = cfg
         trt = Runtime(models_dir, threads=threads, backend=backend, overlap=False)
         print(f"torch eager ({threads} threads) ...")
-        report["torch"] = time_runtime(trt, cal, frames, args.warmup, "torch")
+        torch_results: list[dict[str, Any]] = []
+        report["torch"] = time_runtime(trt, cal, frames, args.warmup, "torch", torch_results)
         report["paired"] = None
         if not getattr(args, "no_paired", False):
             # the sequential fp32 onnxruntime pass again, frame by frame alternating with torch
@@ -631,6 +664,21 @@ def run_bench(args: argparse.Namespace) -> int:
             time_runtime(trt, cal, frames, args.warmup, "torch, overlapped") if overlap else None
         )
         trt.close()
+        report["torch_bf16"] = None
+        if getattr(args, "bf16", False):
+            # the eager counterpart of the bf16 hint: the same modules under CPU autocast
+            tb = Runtime(
+                models_dir, threads=threads, backend=backend.with_precision("bf16"), overlap=False
+            )
+            print(f"torch eager bf16 autocast ({threads} threads) ...")
+            torch_bf16_results: list[dict[str, Any]] = []
+            report["torch_bf16"] = time_runtime(
+                tb, cal, frames, args.warmup, "torch bf16", torch_bf16_results
+            )
+            report["torch_bf16"]["versus_fp32"] = compare_results(
+                torch_results, torch_bf16_results, ("fp32", "bf16")
+            )
+            tb.close()
         from model.config import UniADConfig
 
         report["gflops"] = graph_gflops(backend, cfg_obj or UniADConfig.from_dict(model_config))
@@ -643,6 +691,15 @@ def run_bench(args: argparse.Namespace) -> int:
             if report.get(f"onnxruntime_{key}"):
                 c = report[f"onnxruntime_{key}"]["end_to_end_ms"]["p50"]
                 report[f"speedup_onnxruntime_{key}_over_torch"] = round(t / c, 3) if c > 0 else None
+        if report.get("torch_bf16") and report.get("onnxruntime_bf16"):
+            tb_, ob_ = (
+                report["torch_bf16"]["end_to_end_ms"]["p50"],
+                report["onnxruntime_bf16"]["end_to_end_ms"]["p50"],
+            )
+            report["speedup_onnxruntime_bf16_over_torch_bf16"] = (
+                round(tb_ / ob_, 3) if ob_ > 0 else None
+            )
+        report["best_versus_best"] = best_versus_best(report)
         if overlap:
             o2, t2 = (
                 report["onnxruntime_overlapped"]["end_to_end_ms"]["p50"],
@@ -656,7 +713,8 @@ def run_bench(args: argparse.Namespace) -> int:
             q = report["onnxruntime_int8"]["end_to_end_ms"]["p50"]
             report["speedup_onnxruntime_int8_over_torch"] = round(t / q, 3) if q > 0 else None
     else:
-        report["torch"] = report["torch_overlapped"] = None
+        report["torch"] = report["torch_overlapped"] = report["torch_bf16"] = None
+        report["best_versus_best"] = None
         report["speedup_onnxruntime_over_torch"] = None
         report["speedup_onnxruntime_over_torch_overlapped"] = None
     report["peak_rss_mib"] = round(peak_rss_mib(), 1)

@@ -3,7 +3,9 @@
 ``TorchBackend.run(graph, {input name: np.ndarray}) -> {output name: np.ndarray}`` is the same
 call as ``service.runtime.OnnxBackend.run``, so ``Runtime(models_dir, backend=TorchBackend...)``
 runs the PyTorch model (eval mode, no grad) through exactly the orchestration that serves the
-ONNX graphs. Used by the parity checks and the torch side of ``uniad bench``.
+ONNX graphs. Used by the parity checks and the torch side of ``uniad bench``; ``precision="bf16"``
+runs it under CPU autocast (``torch.autocast("cpu", dtype=torch.bfloat16)``: matmuls and
+convolutions in bf16, AMX where the CPU has it), the eager counterpart of OpenVINO's bf16 hint.
 """
 
 from __future__ import annotations
@@ -21,17 +23,28 @@ class TorchBackend:
     """One eval-mode ``nn.Module`` per task graph (``model.graphs.build_graphs``).
 
     ``config`` is the model's config dict (``UniADConfig.to_dict()``); the runtime checks it
-    against the manifest. ``threads`` sets ``torch.set_num_threads`` when given.
+    against the manifest. ``threads`` sets ``torch.set_num_threads`` when given. ``precision``:
+    "fp32" or "bf16" (autocast; outputs still come back as float32 arrays).
     """
 
     name = "torch"
+    PRECISIONS = ("fp32", "bf16")
 
     def __init__(
-        self, graphs: dict[str, torch.nn.Module], config: dict[str, Any], threads: int | None = None
+        self,
+        graphs: dict[str, torch.nn.Module],
+        config: dict[str, Any],
+        threads: int | None = None,
+        precision: str = "fp32",
     ) -> None:
         missing = [g for g in GRAPHS if g not in graphs]
         if missing:
             raise ValueError(f"torch backend lacks graphs {missing}")
+        if precision not in self.PRECISIONS:
+            raise ValueError(
+                f"torch backend precision {precision!r} is not one of {list(self.PRECISIONS)}"
+            )
+        self.precision = precision
         self.graphs = {k: m.eval() for k, m in graphs.items()}
         self.config = config
         self.specs = graph_specs(config)
@@ -56,10 +69,17 @@ class TorchBackend:
         model, cfg, _ = load_model(checkpoint=Path(path))
         return cls.from_model(model, cfg, threads)
 
+    def with_precision(self, precision: str) -> TorchBackend:
+        """The same modules (shared weights, no copy) run at another ``precision``."""
+        return TorchBackend(self.graphs, self.config, None, precision)
+
     def run(self, graph: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         spec = self.specs[graph]
         args = [torch.from_numpy(np.ascontiguousarray(inputs[n])) for n, _, _ in spec["inputs"]]
-        with torch.inference_mode():
+        with (
+            torch.inference_mode(),
+            torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"),
+        ):
             out = self.graphs[graph](*args)
         if isinstance(out, torch.Tensor):
             out = (out,)
@@ -68,4 +88,10 @@ class TorchBackend:
             raise ValueError(
                 f"graph {graph!r} returned {len(out)} outputs, the contract has {names}"
             )
-        return {n: o.detach().cpu().numpy() for n, o in zip(names, out, strict=True)}
+        return {n: _numpy(o) for n, o in zip(names, out, strict=True)}
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    """An output as the ONNX graph gives it: float32 where autocast left bf16."""
+    t = t.detach().cpu()
+    return (t.float() if t.dtype == torch.bfloat16 else t).numpy()

@@ -73,6 +73,12 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         assert b["end_to_end_ms"]["n"] == 2 and b["versus_fp32"]["plan_max_abs_m"] >= 0
         assert report["speedup_onnxruntime_bf16_over_torch"] > 0
         assert "### openvino bf16" in (out / "bench.md").read_text()
+        # and its eager counterpart: the same modules under bf16 autocast
+        tb = report["torch_bf16"]
+        assert tb["end_to_end_ms"]["n"] == 2 and tb["versus_fp32"]["plan_max_abs_m"] >= 0
+        assert report["speedup_onnxruntime_bf16_over_torch_bf16"] > 0
+    best = report["best_versus_best"]
+    assert best["speedup"] > 0 and best["torch"] in ("torch", "torch_bf16")
     # --int8: the quantized export timed in the same run, with its distance from fp32
     q = report["onnxruntime_int8"]
     assert q["end_to_end_ms"]["n"] == 2 and {"bev_encoder", "occ"} <= set(q["modules_ms"])

@@ -202,3 +202,47 @@ def test_results_are_kept_as_digests_and_compared() -> None:
     assert (out["tracks_x"], out["tracks_y"]) == (2, 2)
     # frame 0: a's tracks are 1 m and about 10.05 m from b's one; frame 1: a has none
     assert out["track_nearest_median_m"] == pytest.approx((1.0 + np.hypot(10, 1)) / 2, abs=1e-4)
+
+
+def test_bf16_rows_set_each_precision_against_its_eager_counterpart() -> None:
+    from bench.runner import best_versus_best
+
+    ms = lambda p50: {"p50": p50, "p90": p50, "p99": p50, "mean": p50, "n": 1}  # noqa: E731
+    r = _report()  # onnxruntime openvino fp32 26 ms, torch fp32 52 ms
+    assert best_versus_best(r) == {
+        "onnxruntime": "onnxruntime",
+        "torch": "torch",
+        "onnxruntime_ms": 26.0,
+        "torch_ms": 52.0,
+        "speedup": 2.0,
+    }
+    r["onnxruntime_bf16"] = {"modules_ms": {"planner": ms(1.0)}, "end_to_end_ms": ms(13.0)}
+    r["torch_bf16"] = {
+        "modules_ms": {"planner": ms(3.0)},
+        "end_to_end_ms": ms(39.0),
+        "versus_fp32": {"plan_max_abs_m": 0.02, "tracks_fp32": 5, "tracks_bf16": 4},
+    }
+    r["torch"]["modules_ms"] = {"planner": ms(8.0)}
+    r["best_versus_best"] = best = best_versus_best(r)
+    # each side's fastest pass: openvino bf16 (13 ms) against torch bf16 (39 ms)
+    assert (best["onnxruntime"], best["torch"], best["speedup"]) == (
+        "onnxruntime_bf16",
+        "torch_bf16",
+        3.0,
+    )
+    md = markdown(r)
+    assert "| torch eager bf16 p50 ms | bf16 over torch bf16 |" in md
+    # planner: bf16 1.0 ms, fp32 4.0, torch fp32 8.0 (8.00x), torch bf16 3.0 (3.00x)
+    assert "| planner | 1.0 | 4.0 | 8.0 | 8.00x | 3.0 | 3.00x |" in md
+    assert "| end_to_end | 13.0 | 26.0 | 52.0 | 4.00x | 39.0 | 3.00x |" in md
+    assert "against torch fp32: plan max |difference| 0.020 m, tracks 4 (fp32 5)" in md
+    assert (
+        "Each side at its fastest pass of this run: onnxruntime openvino bf16 13.0 ms against "
+        "torch eager bf16 autocast 39.0 ms end to end (p50): 3.00x; torch eager bf16 "
+        "autocast's results against fp32: plan max |difference| 0.020 m, tracks 4 (fp32 5)." in md
+    )
+    # torch fastest in fp32 (as nano's eager is): that pass is the one compared
+    r["torch_bf16"]["end_to_end_ms"] = ms(60.0)
+    best = best_versus_best(r)
+    assert (best["torch"], best["speedup"]) == ("torch", 4.0)
+    assert best_versus_best({**r, "torch": None, "torch_bf16": None}) is None
