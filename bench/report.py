@@ -45,11 +45,32 @@ def _stage(section: dict[str, Any] | None, name: str) -> dict[str, Any]:
 #: how the markdown names the passes ``bench.runner.best_versus_best`` picks from
 #: (``onnxruntime``: the provider under test, named from the report)
 _PASS_NAMES = {
+    "onnxruntime_fp32": "onnxruntime all graphs fp32",
     "onnxruntime_cpu": "onnxruntime cpu fp32",
     "onnxruntime_bf16": "onnxruntime openvino bf16",
     "torch": "torch eager fp32",
     "torch_bf16": "torch eager bf16 autocast",
 }
+
+
+def _versus_text(d: dict[str, Any]) -> str:
+    """``bench.runner.compare_results`` against fp32 as words: the plan and the track counts."""
+    other = next((v for k, v in d.items() if k.startswith("tracks_") and k != "tracks_fp32"), None)
+    return (
+        f"plan max |difference| {_fmt(d.get('plan_max_abs_m'), 3)} m, tracks {other} "
+        f"(fp32 {d.get('tracks_fp32')})"
+    )
+
+
+def _bf16_graphs_text(report: dict[str, Any]) -> str:
+    """How the served pass ran its graphs, from ``graph_precision``."""
+    gp = report.get("graph_precision") or {}
+    bf = [g for g, p in gp.items() if p == "bf16"]
+    if not bf:
+        return "every graph fp32"
+    if len(bf) == len(gp):
+        return "every graph bf16"
+    return f"{', '.join(bf)} in bf16, the other graphs fp32"
 
 
 def _scenes_text(report: dict[str, Any]) -> str:
@@ -70,7 +91,8 @@ def markdown(report: dict[str, Any]) -> str:
         "",
         f"Machine: {m.get('cpu')} ({m.get('logical_cores')} logical cores, {m.get('memory_gib')} GiB, "
         f"ISA {', '.join(m.get('isa', []))}); threads {report.get('threads')}; onnxruntime "
-        f"execution provider `{report.get('provider', 'cpu')}`, {report.get('precision', 'fp32')}; "
+        f"execution provider `{report.get('provider', 'cpu')}`, precision "
+        f"{report.get('precision', 'fp32')} ({_bf16_graphs_text(report)}); "
         f"{report.get('frames')} timed frames after {report.get('warmup')} warm-up frames of "
         + _scenes_text(report)
         + ".",
@@ -167,6 +189,19 @@ def markdown(report: dict[str, Any]) -> str:
         f"sequential, {_fmt(report.get('speedup_onnxruntime_over_torch_overlapped'), 2)}x overlapped; "
         f"peak RSS {_fmt(report.get('peak_rss_mib'))} MiB.",
     ]
+    f32 = report.get("onnxruntime_fp32")
+    if f32:
+        e = f32.get("end_to_end_ms") or {}
+        d = (report.get("onnxruntime") or {}).get("versus_fp32") or {}
+        lines += [
+            "",
+            f"The same export with every graph in fp32 (the rows above run "
+            f"{_bf16_graphs_text(report)}, the export's `graph_precision`), one graph after "
+            f"another: p50 / p90 / p99 {_fmt(e.get('p50'))} / {_fmt(e.get('p90'))} / "
+            f"{_fmt(e.get('p99'))} ms, "
+            f"{_fmt(report.get('speedup_onnxruntime_fp32_over_torch'), 2)}x torch eager; the "
+            f"rows' results against it: {_versus_text(d)}.",
+        ]
     pr = report.get("paired")
     if pr:
         o, t = pr["onnxruntime_end_to_end_ms"], pr["torch_end_to_end_ms"]
@@ -245,7 +280,9 @@ def markdown(report: dict[str, Any]) -> str:
             ]
     bvb = report.get("best_versus_best")
     if bvb:
-        main_pass = f"onnxruntime {prov} {report.get('precision', 'fp32')}"
+        main_pass = (
+            f"onnxruntime {prov} {report.get('precision', 'fp32')} ({_bf16_graphs_text(report)})"
+        )
         lines += [
             "",
             "Each side at its fastest pass of this run: "
@@ -253,9 +290,7 @@ def markdown(report: dict[str, Any]) -> str:
             f"{_fmt(bvb['onnxruntime_ms'])} ms against {_PASS_NAMES.get(bvb['torch'])} "
             f"{_fmt(bvb['torch_ms'])} ms end to end (p50): {_fmt(bvb['speedup'], 2)}x"
             + "".join(
-                f"; {_PASS_NAMES[k]}'s results against fp32: plan max |difference| "
-                f"{_fmt(d.get('plan_max_abs_m'), 3)} m, tracks {d.get('tracks_bf16')} (fp32 "
-                f"{d.get('tracks_fp32')})"
+                f"; {_PASS_NAMES.get(k, main_pass)}'s results against fp32: {_versus_text(d)}"
                 for k in dict.fromkeys((bvb["onnxruntime"], bvb["torch"]))
                 if (d := (report.get(k) or {}).get("versus_fp32"))
             )

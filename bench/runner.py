@@ -418,7 +418,7 @@ def compare_results(
 #: the passes ``best_versus_best`` chooses from: one graph after another, fp32 or bf16 (int8 has
 #: no eager counterpart here, and the overlapped rows are not what uniad serve runs on openvino)
 _BEST_CANDIDATES = {
-    "onnxruntime": ("onnxruntime", "onnxruntime_cpu", "onnxruntime_bf16"),
+    "onnxruntime": ("onnxruntime", "onnxruntime_fp32", "onnxruntime_cpu", "onnxruntime_bf16"),
     "torch": ("torch", "torch_bf16"),
 }
 
@@ -575,7 +575,12 @@ def run_bench(args: argparse.Namespace) -> int:
         f"onnxruntime ({provider} provider, {precision}, {threads} threads), {len(frames)} "
         f"frames of {scene} ..."
     )
-    fp32_results: list[dict[str, Any]] = []
+    from service.providers import graph_precisions
+    from uniad.graph_spec import GRAPHS
+
+    manifest = load_manifest(models_dir, verify_files=False)
+    report["graph_precision"] = graph_precisions(manifest, provider, precision, GRAPHS)
+    served_results: list[dict[str, Any]] = []
     overlap = not getattr(args, "no_overlap", False)
     report["onnxruntime"], report["onnxruntime_overlapped"] = time_sequential_and_overlapped(
         models_dir,
@@ -584,12 +589,33 @@ def run_bench(args: argparse.Namespace) -> int:
         frames,
         args.warmup,
         f"onnxruntime {provider}",
-        fp32_results,
+        served_results,
         overlap,
         provider,
         precision,
     )
     report["peak_rss_mib_onnxruntime"] = round(peak_rss_mib(), 1)
+    # what the other passes are compared with: the served pass where it is all fp32, else the
+    # same export all in fp32 (auto with bf16 graphs: the fp32-over-fp32 ratio needs it)
+    fp32_results = served_results
+    report["onnxruntime_fp32"] = None
+    if set(report["graph_precision"].values()) != {"fp32"}:
+        fp32_results = []
+        report["onnxruntime_fp32"], _ = time_sequential_and_overlapped(
+            models_dir,
+            threads,
+            cal,
+            frames,
+            args.warmup,
+            f"onnxruntime {provider} fp32",
+            fp32_results,
+            False,
+            provider,
+            "fp32",
+        )
+        report["onnxruntime"]["versus_fp32"] = compare_results(
+            fp32_results, served_results, ("fp32", "served")
+        )
     report["onnxruntime_cpu"] = None
     if provider != "cpu" and not getattr(args, "no_cpu_provider", False):
         # the CPU provider on the same export and frames, one graph after another
@@ -687,7 +713,7 @@ def run_bench(args: argparse.Namespace) -> int:
             report["torch"]["end_to_end_ms"]["p50"],
         )
         report["speedup_onnxruntime_over_torch"] = round(t / o, 3) if o > 0 else None
-        for key in ("cpu", "bf16"):
+        for key in ("fp32", "cpu", "bf16"):
             if report.get(f"onnxruntime_{key}"):
                 c = report[f"onnxruntime_{key}"]["end_to_end_ms"]["p50"]
                 report[f"speedup_onnxruntime_{key}_over_torch"] = round(t / c, 3) if c > 0 else None

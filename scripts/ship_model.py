@@ -10,6 +10,11 @@ progress, data info) but not the optimizer state, so the bundled model stays sma
 checkpoint's config name) sets the inference-only ``bev.sca_max_queries`` of the shipped
 model: it changes which BEV queries the spatial cross-attention computes, not the weights, so a
 checkpoint trained before the field existed ships with the current deployment setting.
+
+``--bf16-graphs occ,planner`` writes the manifest's ``runtime.graph_precision``: the graphs that
+the runtime's default precision ``auto`` runs in bf16 on OpenVINO with AMX (``service.providers``).
+Name only graphs measured to be faster in bf16 with the same held-out metrics (the bundled
+nano: occ and planner, docs/RUNTIME.md).
 """
 
 from __future__ import annotations
@@ -26,7 +31,15 @@ def main() -> int:
     ap.add_argument("--checkpoint", required=True, type=Path)
     ap.add_argument("--out", default=Path("models/uniad-nano"), type=Path)
     ap.add_argument("--sca-max-queries", dest="sca_max_queries", type=int, default=None)
+    ap.add_argument(
+        "--bf16-graphs", default="", help="comma-separated graphs for bf16 under precision auto"
+    )
     args = ap.parse_args()
+    from uniad.graph_spec import GRAPHS
+
+    bf16 = [g.strip() for g in args.bf16_graphs.split(",") if g.strip()]
+    if set(bf16) - set(GRAPHS):
+        ap.error(f"--bf16-graphs: unknown {sorted(set(bf16) - set(GRAPHS))}; graphs: {GRAPHS}")
 
     from export.cli import load_model
     from export.exporter import export_model
@@ -48,6 +61,13 @@ def main() -> int:
         training=info,
         source={"checkpoint": args.checkpoint.name},
     )
+    if bf16:
+        import json
+
+        mpath = args.out / "manifest.json"
+        manifest = json.loads(mpath.read_text())
+        manifest.setdefault("runtime", {})["graph_precision"] = dict.fromkeys(bf16, "bf16")
+        mpath.write_text(json.dumps(manifest, indent=2) + "\n")
     keep = {k: ckpt[k] for k in ("train_info", "progress", "train_settings") if k in ckpt}
     save_checkpoint(args.out / "checkpoint.pt", model, cfg, extra=keep)
     (args.out / "checkpoint.pt").chmod(0o644)  # readable by the container's non-root user

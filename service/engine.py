@@ -232,10 +232,11 @@ class Engine:
             backend = self._runtime.backend
             frozen = freeze_heap()  # no 20 ms full-collection pauses in the frames (runtime.py)
             log.info(
-                "models loaded from %s (onnxruntime %s provider, %s); %d objects frozen",
+                "models loaded from %s (onnxruntime %s provider, %s: %s); %d objects frozen",
                 self.settings.models_dir or "the bundled model",
                 getattr(backend, "provider", "?"),
                 getattr(backend, "precision", "?"),
+                _bf16_text(getattr(backend, "graph_precision", None)),
                 frozen,
             )
         except Exception as e:  # surfaced by /readyz and every request
@@ -629,3 +630,13 @@ class Engine:
         for sid in gone:
             log.info("stream %s expired after %.0f s idle", sid, self.settings.stream_idle_s)
         return gone
+
+
+def _bf16_text(graph_precision: dict[str, str] | None) -> str:
+    """``{"occ": "bf16", ...}`` -> "occ, planner in bf16, the rest fp32" (or "all fp32")."""
+    bf = [g for g, p in (graph_precision or {}).items() if p == "bf16"]
+    if not graph_precision or not bf:
+        return "all fp32"
+    if len(bf) == len(graph_precision):
+        return "all bf16"
+    return f"{', '.join(bf)} in bf16, the rest fp32"

@@ -12,9 +12,13 @@ Two providers, picked by name (``uniad serve|eval|bench --provider``, ``UNIAD_PR
 ``auto`` (the default) is ``openvino`` where onnxruntime offers it, else ``cpu``.
 
 Precision: ``fp32`` everywhere; ``bf16`` only with ``openvino`` (OpenVINO's inference precision
-hint: matmuls and convolutions in bfloat16 on CPUs with AVX-512 BF16 / AMX, accumulating in
-fp32). bf16 changes the numbers: on the trained nano it changed which tracks are born and moved
-plans by up to 2 m (docs/BENCHMARKS.md), so it is opt-in; fp32 matches the CPU provider to ~1e-5.
+hint: products and much of the element-wise work in bfloat16 on CPUs with AVX-512 BF16 / AMX).
+bf16 changes the numbers: on the trained nano it changed which tracks are born and moved plans
+by up to 2 m (docs/BENCHMARKS.md), so all-bf16 is opt-in; fp32 matches the CPU provider to
+~1e-5. ``auto`` runs each graph at the precision its export names (manifest ``runtime``
+``graph_precision``, e.g. ``{"occ": "bf16", "planner": "bf16"}``: the graphs measured to run
+faster in bf16 with the same results) where the provider is ``openvino`` and the CPU has AMX
+bf16, and fp32 everywhere else (``graph_precisions``).
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ from typing import Any
 PROVIDERS = {"cpu": "CPUExecutionProvider", "openvino": "OpenVINOExecutionProvider"}
 #: names accepted where a provider is chosen
 PROVIDER_CHOICES = ("auto", *PROVIDERS)
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "auto")
+#: the precisions one graph can run at
+GRAPH_PRECISIONS = ("fp32", "bf16")
 
 
 class ProviderError(ValueError):
@@ -49,8 +55,9 @@ def add_provider_arguments(parser: Any, defaults: bool = True, note: str = "") -
     parser.add_argument(
         "--precision",
         choices=PRECISIONS,
-        default="fp32" if defaults else None,
-        help="fp32 (default), or bf16 with openvino",
+        default="auto" if defaults else None,
+        help="auto (default): the graphs the export names in bf16 where openvino and AMX bf16 "
+        "are here, the rest fp32; fp32; or bf16 (every graph) with openvino",
     )
 
 
@@ -114,17 +121,65 @@ def disabled_optimizers(manifest: dict[str, Any]) -> list[str]:
     return ["ConstantFolding"] if manifest.get("simplified") else []
 
 
-def check_precision(provider: str, precision: str) -> str:
-    """The precision, lower-cased, if ``provider`` supports it."""
-    p = (precision or "fp32").strip().lower()
+def check_precision(provider: str, precision: str | None) -> str:
+    """The precision, lower-cased (None: ``auto``), if ``provider`` supports it."""
+    p = (precision or "auto").strip().lower()
     if p not in PRECISIONS:
         raise ProviderError(f"unknown precision {precision!r}; choose one of {PRECISIONS}")
+    if p == "auto":
+        return p
     if p == "bf16" and provider != "openvino":
         raise ProviderError(
             f"precision bf16 needs the openvino provider (got {provider!r}); onnxruntime's CPU "
             "provider runs these graphs in fp32 only"
         )
     return p
+
+
+def cpu_has_amx_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether the CPU advertises AMX bf16 tiles (``amx_bf16`` in /proc/cpuinfo; False where
+    the file cannot be read, e.g. off Linux)."""
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as f:
+            return any(
+                "amx_bf16" in line.split() for line in f if line.startswith(("flags", "Features"))
+            )
+    except OSError:
+        return False
+
+
+def graph_precisions(
+    manifest: dict[str, Any],
+    provider: str,
+    precision: str,
+    graphs: list[str] | tuple[str, ...],
+    amx_bf16: bool | None = None,
+) -> dict[str, str]:
+    """Each graph's precision ("fp32" / "bf16") for ``precision`` ("fp32", "bf16", "auto").
+
+    ``auto``: the manifest's ``runtime.graph_precision`` for the graphs it names, fp32 for the
+    rest, and fp32 for all unless ``provider`` is openvino on a CPU with AMX bf16 (``amx_bf16``;
+    None: read /proc/cpuinfo): the bf16 graphs were chosen by measuring on such a CPU.
+    """
+    p = check_precision(provider, precision)
+    if p != "auto":
+        return dict.fromkeys(graphs, p)
+    named = (manifest.get("runtime") or {}).get("graph_precision") or {}
+    if not isinstance(named, dict):
+        raise ProviderError(
+            f"manifest runtime.graph_precision must map graph names to {GRAPH_PRECISIONS}, got "
+            f"{named!r}; re-export or fix the manifest"
+        )
+    bad = {g: v for g, v in named.items() if g not in graphs or v not in GRAPH_PRECISIONS}
+    if bad:
+        raise ProviderError(
+            f"manifest runtime.graph_precision has {bad}: graphs are {list(graphs)}, "
+            f"precisions {GRAPH_PRECISIONS}"
+        )
+    if amx_bf16 is None:
+        amx_bf16 = cpu_has_amx_bf16()
+    use = provider == "openvino" and amx_bf16
+    return {g: (named.get(g, "fp32") if use else "fp32") for g in graphs}
 
 
 def session_providers(provider: str, threads: int | None, precision: str = "fp32") -> list[Any]:

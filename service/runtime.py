@@ -52,6 +52,7 @@ from service.providers import (
     check_precision,
     default_provider,
     disabled_optimizers,
+    graph_precisions,
     resolve_provider,
     session_providers,
 )
@@ -150,10 +151,11 @@ class OnnxBackend:
     ``threads`` sets the intra-op thread count of every session (None: onnxruntime's default,
     all cores), ``graph_threads`` overrides it per graph (``{"map": 1}``); ``provider`` the
     execution provider (``service.providers``: "auto", "cpu", "openvino") and ``precision``
-    ("fp32", or "bf16" with openvino). ``memory_arena=False`` turns off onnxruntime's CPU arena
-    and memory pattern: the peak memory is then the graph's true peak (the arena can round a
-    large request up to the next power of two), at about 5 % more latency on nano; meant for the
-    large configs.
+    ("auto": each graph at the export's ``runtime.graph_precision`` where it applies, else fp32;
+    "fp32"; or "bf16" with openvino; ``service.providers.graph_precisions``).
+    ``memory_arena=False`` turns off onnxruntime's CPU arena and memory pattern: the peak memory
+    is then the graph's true peak (the arena can round a large request up to the next power of
+    two), at about 5 % more latency on nano; meant for the large configs.
     """
 
     name = "onnxruntime"
@@ -166,12 +168,14 @@ class OnnxBackend:
         provider: str | None = None,
         memory_arena: bool = True,
         graph_threads: Mapping[str, int] | None = None,
-        precision: str = "fp32",
+        precision: str = "auto",
     ) -> None:
         import onnxruntime as ort
 
         self.provider = default_provider(manifest, provider)
         self.precision = check_precision(self.provider, precision)
+        #: what each graph runs at ("auto": the manifest's choice where it applies)
+        self.graph_precision = graph_precisions(manifest, self.provider, self.precision, GRAPHS)
         self.models_dir = Path(models_dir)
         self.sessions: dict[str, Any] = {}
         self.output_names: dict[str, list[str]] = {}
@@ -205,7 +209,7 @@ class OnnxBackend:
                 sess = ort.InferenceSession(
                     str(path),
                     sess_options=opts,
-                    providers=session_providers(self.provider, n, self.precision),
+                    providers=session_providers(self.provider, n, self.graph_precision[name]),
                     disabled_optimizers=disabled_optimizers(manifest),
                 )
             except Exception as e:  # noqa: BLE001 - onnxruntime raises several types
@@ -281,7 +285,8 @@ class Runtime:
     bundled ``models/uniad-nano``). ``threads``: onnxruntime intra-op threads per session.
     ``backend``: run the graphs elsewhere (e.g. ``export.torch_backend.TorchBackend``); the
     manifest still defines the model. ``provider`` / ``precision``: onnxruntime's execution
-    provider ("auto" = openvino where installed, else cpu; ``service.providers``).
+    provider ("auto" = openvino where installed, else cpu) and the graphs' precision ("auto" =
+    the export's per-graph choice where it applies, else fp32; ``service.providers``).
     ``verify_files``: check every graph's sha256 on load. ``memory_arena``: see OnnxBackend.
     ``overlap``: run the graphs that do not depend on each other at the same time on a second
     thread (``map`` beside ``track`` + ``track_update``, ``planner`` beside ``occ``); the
@@ -307,7 +312,7 @@ class Runtime:
         memory_arena: bool = True,
         overlap: bool | None = None,
         graph_threads: Mapping[str, int] | None = None,
-        precision: str = "fp32",
+        precision: str = "auto",
     ) -> None:
         if backend is None:
             resolve_provider(provider)  # a bad name fails before the manifest is read
@@ -386,6 +391,7 @@ class Runtime:
         out["runtime"] = {
             "provider": getattr(self.backend, "provider", None),
             "precision": getattr(self.backend, "precision", None),
+            "graph_precision": getattr(self.backend, "graph_precision", None),
             "overlap": self.overlap,
         }
         return out

@@ -222,7 +222,13 @@ class RuntimePublic(BaseModel):
     provider: str | None = Field(
         default=None, description="onnxruntime execution provider: cpu or openvino"
     )
-    precision: str | None = Field(default=None, description="fp32 or bf16")
+    precision: str | None = Field(
+        default=None,
+        description="what was asked: auto (the export's per-graph choice), fp32 or bf16",
+    )
+    graph_precision: dict[str, str] | None = Field(
+        default=None, description="what each graph runs at: fp32 or bf16"
+    )
     overlap: bool = Field(description="independent graphs run side by side on a second thread")
 
 

@@ -70,7 +70,9 @@ class Settings(BaseSettings):
         "cpu), cpu or openvino",
     )
     precision: str = Field(
-        default="fp32", description="graph precision: fp32, or bf16 with the openvino provider"
+        default="auto",
+        description="graph precision: auto (each graph as its export names it where openvino "
+        "and AMX bf16 are here, else fp32), fp32, or bf16 with the openvino provider",
     )
     max_concurrent_streams: int = Field(
         default=2, ge=1, description="streams whose frames run at the same time (worker threads)"

@@ -12,7 +12,15 @@ from uniad.cli import main
 
 @pytest.mark.slow
 def test_bench_writes_report(nano_export, small_world, tmp_path):
-    models_dir, ckpt = nano_export
+    import shutil
+
+    src, ckpt = nano_export
+    # an export that names a graph for bf16, as the bundled one does (precision auto)
+    models_dir = tmp_path / "models"
+    shutil.copytree(src, models_dir)
+    man = json.loads((models_dir / "manifest.json").read_text())
+    man.setdefault("runtime", {})["graph_precision"] = {"planner": "bf16"}
+    (models_dir / "manifest.json").write_text(json.dumps(man))
     out = tmp_path / "bench"
     rc = main(
         [
@@ -62,7 +70,16 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
     assert pr["onnxruntime_end_to_end_ms"]["n"] == 2 and pr["torch_end_to_end_ms"]["n"] == 2
     assert pr["speedup_onnxruntime_over_torch"] > 0 and pr["median_frame_speedup"] > 0
     # the provider uniad serve would pick; with openvino the CPU provider is timed beside it
-    assert report["provider"] == resolve_provider("auto") and report["precision"] == "fp32"
+    assert report["provider"] == resolve_provider("auto") and report["precision"] == "auto"
+    gp = report["graph_precision"]
+    assert set(gp) == {"bev_encoder", "track", "track_update", "map", "motion", "occ", "planner"}
+    if gp["planner"] == "bf16":  # openvino on an AMX CPU: the all-fp32 pass beside it
+        f = report["onnxruntime_fp32"]
+        assert f["end_to_end_ms"]["n"] == 2 and report["speedup_onnxruntime_fp32_over_torch"] > 0
+        assert report["onnxruntime"]["versus_fp32"]["plan_max_abs_m"] >= 0
+        assert "The same export with every graph in fp32" in (out / "bench.md").read_text()
+    else:
+        assert report["onnxruntime_fp32"] is None and set(gp.values()) == {"fp32"}
     if report["provider"] != "cpu":
         c = report["onnxruntime_cpu"]
         assert c["end_to_end_ms"]["n"] == 2 and "bev_encoder" in c["modules_ms"]

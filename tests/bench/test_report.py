@@ -246,3 +246,35 @@ def test_bf16_rows_set_each_precision_against_its_eager_counterpart() -> None:
     best = best_versus_best(r)
     assert (best["torch"], best["speedup"]) == ("torch", 4.0)
     assert best_versus_best({**r, "torch": None, "torch_bf16": None}) is None
+
+
+def test_a_served_pass_with_bf16_graphs_is_set_beside_the_all_fp32_one() -> None:
+    from bench.runner import best_versus_best
+
+    ms = lambda p50: {"p50": p50, "p90": p50, "p99": p50, "mean": p50, "n": 1}  # noqa: E731
+    r = _report()  # the served pass: 26 ms; torch fp32 52 ms
+    r["precision"] = "auto"
+    r["graph_precision"] = {"bev_encoder": "fp32", "occ": "bf16", "planner": "bf16"}
+    r["onnxruntime"]["versus_fp32"] = {
+        "plan_max_abs_m": 0.001,
+        "tracks_fp32": 7,
+        "tracks_served": 7,
+    }
+    r["onnxruntime_fp32"] = {"modules_ms": {}, "end_to_end_ms": ms(32.5)}
+    r["speedup_onnxruntime_fp32_over_torch"] = 1.6
+    r["best_versus_best"] = best_versus_best(r)
+    assert r["best_versus_best"]["onnxruntime"] == "onnxruntime"  # 26 < 32.5
+    md = markdown(r)
+    assert "precision auto (occ, planner in bf16, the other graphs fp32)" in md
+    assert (
+        "The same export with every graph in fp32 (the rows above run occ, planner in bf16, the "
+        "other graphs fp32, the export's `graph_precision`), one graph after another: p50 / p90 / "
+        "p99 32.5 / 32.5 / 32.5 ms, 1.60x torch eager; the rows' results against it: plan max "
+        "|difference| 0.001 m, tracks 7 (fp32 7)." in md
+    )
+    assert (
+        "onnxruntime openvino auto (occ, planner in bf16, the other graphs fp32) 26.0 ms against "
+        "torch eager fp32 52.0 ms end to end (p50): 2.00x; onnxruntime openvino auto" in md
+    )
+    r["graph_precision"] = dict.fromkeys(r["graph_precision"], "fp32")
+    assert "precision auto (every graph fp32)" in markdown(r)

@@ -127,7 +127,8 @@ def test_status_list_delete_and_models(live_service, service_scene) -> None:
     rt = live_service.engine.runtime
     assert models["runtime"] == {
         "provider": rt.backend.provider,
-        "precision": "fp32",
+        "precision": "auto",  # the default: each graph as its export names it, where it applies
+        "graph_precision": rt.backend.graph_precision,
         "overlap": rt.overlap,
     }
 

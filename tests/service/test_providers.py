@@ -16,6 +16,7 @@ from service.providers import (
     resolve_provider,
     session_providers,
 )
+from service.result import rle_decode
 from service.runtime import Runtime
 from service.settings import Settings
 from tests.fixtures.models import scene_frames
@@ -74,7 +75,7 @@ def test_overlap_follows_the_provider_unless_asked():
         ov = Runtime(provider="openvino", threads=1)
         assert not ov.overlap and (ov.backend.provider, ov.backend.precision) == (
             "openvino",
-            "fp32",
+            "auto",
         )
 
 
@@ -94,7 +95,7 @@ def test_bundled_model_gives_the_same_results_on_cpu_and_openvino(small_world):
     once)."""
     frames, calib = scene_frames(small_world, 6)
     a = _run(Runtime(provider="cpu", threads=1), frames, calib)
-    b = _run(Runtime(provider="openvino", threads=1), frames, calib)
+    b = _run(Runtime(provider="openvino", threads=1, precision="fp32"), frames, calib)
     assert sum(len(r["tracks"]) for r in a) > 0  # not vacuous
     for ra, rb in zip(a, b, strict=True):
         assert [t["id"] for t in ra["tracks"]] == [t["id"] for t in rb["tracks"]]
@@ -115,13 +116,74 @@ def test_bf16_takes_effect_and_gives_finite_results(small_world):
     docs/BENCHMARKS.md): the hint reaches OpenVINO (the numbers change) and the results stay
     well-formed and finite."""
     frames, calib = scene_frames(small_world, 3)
-    a = _run(Runtime(provider="openvino", threads=1), frames, calib)
+    a = _run(Runtime(provider="openvino", threads=1, precision="fp32"), frames, calib)
     b = _run(Runtime(provider="openvino", threads=1, precision="bf16"), frames, calib)
     assert b[0]["model"] == a[0]["model"]
     pa = np.asarray([r["plan"]["trajectory"] for r in a])
     pb = np.asarray([r["plan"]["trajectory"] for r in b])
     assert pa.shape == pb.shape and np.isfinite(pb).all()
     assert np.abs(pa - pb).max() > 1e-4  # bf16 arithmetic, not fp32 under another name
+
+
+GRAPHS7 = ("bev_encoder", "track", "track_update", "map", "motion", "occ", "planner")
+
+
+def test_auto_precision_takes_the_exports_bf16_graphs_only_on_openvino_with_amx():
+    from service.providers import graph_precisions
+
+    m = {"runtime": {"graph_precision": {"occ": "bf16", "planner": "bf16"}}}
+    auto = graph_precisions(m, "openvino", "auto", GRAPHS7, amx_bf16=True)
+    assert [g for g, p in auto.items() if p == "bf16"] == ["occ", "planner"]
+    assert set(auto.values()) == {"fp32", "bf16"} and list(auto) == list(GRAPHS7)
+    # where the choice was not measured (no AMX, the CPU provider) or not made: fp32
+    for args in (("openvino", True, {}), ("openvino", False, m), ("cpu", True, m)):
+        prov, amx, man = args
+        assert set(graph_precisions(man, prov, "auto", GRAPHS7, amx_bf16=amx).values()) == {"fp32"}
+    # an explicit precision applies to every graph
+    assert set(graph_precisions(m, "openvino", "fp32", GRAPHS7, amx_bf16=True).values()) == {"fp32"}
+    assert set(graph_precisions(m, "openvino", "bf16", GRAPHS7, amx_bf16=False).values()) == {
+        "bf16"
+    }
+    assert check_precision("cpu", None) == "auto" and check_precision("cpu", "AUTO") == "auto"
+    for bad in ({"occ": "int8"}, {"lidar": "bf16"}, ["occ"]):
+        with pytest.raises(ProviderError, match="graph_precision"):
+            graph_precisions({"runtime": {"graph_precision": bad}}, "openvino", "auto", GRAPHS7)
+
+
+def test_amx_flag_is_read_from_cpuinfo(tmp_path):
+    from service.providers import cpu_has_amx_bf16
+
+    f = tmp_path / "cpuinfo"
+    f.write_text("processor\t: 0\nflags\t\t: fpu avx512f amx_bf16 amx_tile\n")
+    assert cpu_has_amx_bf16(str(f))
+    f.write_text("processor\t: 0\nflags\t\t: fpu avx512f avx512_bf16\n")
+    assert not cpu_has_amx_bf16(str(f))
+    assert not cpu_has_amx_bf16(str(tmp_path / "missing"))
+
+
+@needs_openvino
+def test_bundled_model_runs_occ_and_planner_in_bf16_by_default_with_fp32_results(small_world):
+    """The bundled export names occ and planner for bf16 (measured: the held-out metrics
+    within 1.2e-3, docs/RUNTIME.md): by default they run so where AMX is here, the rest fp32,
+    and the results stay close to fp32's: the same tracks and forecasts (those graphs run
+    fp32), plans within 5 cm, occupancy equal on >= 99 % of the cells (measured 99.7 %: cells
+    on the edge of a threshold)."""
+    from service.providers import cpu_has_amx_bf16
+
+    rt = Runtime(provider="openvino", threads=1)
+    bf = sorted(g for g, p in rt.backend.graph_precision.items() if p == "bf16")
+    assert bf == (["occ", "planner"] if cpu_has_amx_bf16() else [])
+    assert rt.summary()["runtime"]["graph_precision"] == rt.backend.graph_precision
+    frames, calib = scene_frames(small_world, 4)
+    a = _run(Runtime(provider="openvino", threads=1, precision="fp32"), frames, calib)
+    b = _run(rt, frames, calib)
+    assert sum(len(r["tracks"]) for r in a) > 0
+    for ra, rb in zip(a, b, strict=True):
+        assert ra["tracks"] == rb["tracks"] and ra["forecasts"] == rb["forecasts"]
+        assert np.abs(np.subtract(ra["plan"]["trajectory"], rb["plan"]["trajectory"])).max() < 0.05
+        oa, ob = ra["occupancy"], rb["occupancy"]
+        ma, mb = rle_decode(oa["data"], oa["shape"]), rle_decode(ob["data"], ob["shape"])
+        assert np.mean(ma == mb) >= 0.99
 
 
 def test_auto_keeps_int8_and_simplified_exports_on_the_cpu_provider():
