@@ -558,7 +558,8 @@ def run_bench(args: argparse.Namespace) -> int:
     from service.manifest import load_manifest
     from service.runtime import Runtime
 
-    model_config = load_manifest(models_dir, verify_files=False)["config"]
+    manifest = load_manifest(models_dir, verify_files=False)
+    model_config = manifest["config"]
     report["config"] = model_config["name"]
     hi, wi = model_config["image_size_hw"]
     n = args.warmup + args.frames
@@ -578,7 +579,6 @@ def run_bench(args: argparse.Namespace) -> int:
     from service.providers import graph_precisions
     from uniad.graph_spec import GRAPHS
 
-    manifest = load_manifest(models_dir, verify_files=False)
     report["graph_precision"] = graph_precisions(manifest, provider, precision, GRAPHS)
     served_results: list[dict[str, Any]] = []
     overlap = not getattr(args, "no_overlap", False)
@@ -674,7 +674,9 @@ def run_bench(args: argparse.Namespace) -> int:
         report["paired"] = None
         if not getattr(args, "no_paired", False):
             # the sequential fp32 onnxruntime pass again, frame by frame alternating with torch
-            ort_rt = Runtime(models_dir, threads=threads, overlap=False, provider=provider)
+            ort_rt = Runtime(
+                models_dir, threads=threads, overlap=False, provider=provider, precision=precision
+            )
             paired = time_paired(ort_rt, trt, cal, frames, args.warmup, "paired")
             ort_rt.close()
             del ort_rt
