@@ -530,7 +530,7 @@ def run_bench(args: argparse.Namespace) -> int:
     from service.providers import check_precision, resolve_provider
 
     provider = resolve_provider(getattr(args, "provider", "auto"))
-    precision = check_precision(provider, getattr(args, "precision", "fp32"))
+    precision = check_precision(provider, getattr(args, "precision", "auto"))
     report: dict[str, Any] = {
         "machine": cpu_info(),
         "threads": threads,
@@ -673,7 +673,7 @@ def run_bench(args: argparse.Namespace) -> int:
         report["torch"] = time_runtime(trt, cal, frames, args.warmup, "torch", torch_results)
         report["paired"] = None
         if not getattr(args, "no_paired", False):
-            # the sequential fp32 onnxruntime pass again, frame by frame alternating with torch
+            # the sequential served onnxruntime pass again, frame by frame alternating with torch
             ort_rt = Runtime(
                 models_dir, threads=threads, overlap=False, provider=provider, precision=precision
             )
