@@ -222,7 +222,9 @@ def nano() -> UniADConfig:
         name="nano",
         embed_dims=64,
         image_size_hw=(128, 224),
-        backbone=BackboneConfig(depth=18, base_width=16, out_stages=(3,), frozen_stages=0),
+        # C3 + C4 into one stride-8 FPN level (28 x 16 per camera): a car 40 m away is a few
+        # pixels of a 224 x 128 image, under one stride-16 cell (docs/TRAINING.md, run 11)
+        backbone=BackboneConfig(depth=18, base_width=16, out_stages=(2, 3), frozen_stages=0),
         neck=NeckConfig(out_channels=64, num_outs=1),
         bev=BEVConfig(
             bev_h=50,

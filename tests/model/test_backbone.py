@@ -96,7 +96,9 @@ def test_nano_image_stack_shapes():
     bb = build_backbone(cfg)
     neck = build_neck(cfg, bb.out_channels)
     outs = neck(bb(torch.randn(2, 3, *cfg.image_size_hw)))
-    assert [tuple(o.shape) for o in outs] == [(2, cfg.neck.out_channels, 8, 14)]
+    # one stride-8 level from C3 + C4 (num_outs 1 below the 2 inputs)
+    assert bb.out_strides == [8, 16] and len(neck.fpn_convs) == 1
+    assert [tuple(o.shape) for o in outs] == [(2, cfg.neck.out_channels, 16, 28)]
 
 
 def test_base_backbone_and_neck_match_official_tensors():
