@@ -63,14 +63,10 @@ def _versus_text(d: dict[str, Any]) -> str:
 
 
 def _bf16_graphs_text(report: dict[str, Any]) -> str:
-    """How the served pass ran its graphs, from ``graph_precision``."""
-    gp = report.get("graph_precision") or {}
-    bf = [g for g, p in gp.items() if p == "bf16"]
-    if not bf:
-        return "every graph fp32"
-    if len(bf) == len(gp):
-        return "every graph bf16"
-    return f"{', '.join(bf)} in bf16, the other graphs fp32"
+    """How the served pass ran its graphs (``service.providers.describe_graph_precision``)."""
+    from service.providers import describe_graph_precision
+
+    return describe_graph_precision(report.get("graph_precision"))
 
 
 def _scenes_text(report: dict[str, Any]) -> str:
@@ -131,21 +127,7 @@ def markdown(report: dict[str, Any]) -> str:
     gfl = report.get("gflops", {})
     names = list((ort.get("modules_ms") or {}).keys()) or list((tor.get("modules_ms") or {}).keys())
     for name in [*names, "end_to_end"]:
-        o = (
-            ort.get("end_to_end_ms")
-            if name == "end_to_end"
-            else (ort.get("modules_ms") or {}).get(name)
-        )
-        t = (
-            tor.get("end_to_end_ms")
-            if name == "end_to_end"
-            else (tor.get("modules_ms") or {}).get(name)
-        )
-        c = (
-            cpu.get("end_to_end_ms")
-            if name == "end_to_end"
-            else (cpu.get("modules_ms") or {}).get(name)
-        )
+        o, t, c = _stage(ort, name), _stage(tor, name), _stage(cpu, name)
         g = sum(v for v in gfl.values() if v) if name == "end_to_end" else gfl.get(name)
         o_p50 = (o or {}).get("p50") or 0.0
         t_p50 = (t or {}).get("p50") or 0.0

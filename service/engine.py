@@ -38,6 +38,7 @@ import numpy as np
 
 from service.errors import FRAME_ERROR_STATUS, ServiceError, overloaded, unknown_stream
 from service.metrics import Metrics
+from service.providers import describe_graph_precision
 from service.schemas import FrameMeta, StreamCreate
 from service.settings import Settings
 from uniad.conventions import CAMERAS
@@ -236,7 +237,7 @@ class Engine:
                 self.settings.models_dir or "the bundled model",
                 getattr(backend, "provider", "?"),
                 getattr(backend, "precision", "?"),
-                _bf16_text(getattr(backend, "graph_precision", None)),
+                describe_graph_precision(getattr(backend, "graph_precision", None)),
                 frozen,
             )
         except Exception as e:  # surfaced by /readyz and every request
@@ -630,13 +631,3 @@ class Engine:
         for sid in gone:
             log.info("stream %s expired after %.0f s idle", sid, self.settings.stream_idle_s)
         return gone
-
-
-def _bf16_text(graph_precision: dict[str, str] | None) -> str:
-    """``{"occ": "bf16", ...}`` -> "occ, planner in bf16, the rest fp32" (or "all fp32")."""
-    bf = [g for g, p in (graph_precision or {}).items() if p == "bf16"]
-    if not graph_precision or not bf:
-        return "all fp32"
-    if len(bf) == len(graph_precision):
-        return "all bf16"
-    return f"{', '.join(bf)} in bf16, the rest fp32"

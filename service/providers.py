@@ -182,6 +182,18 @@ def graph_precisions(
     return {g: (named.get(g, "fp32") if use else "fp32") for g in graphs}
 
 
+def describe_graph_precision(graph_precision: dict[str, str] | None) -> str:
+    """``{"occ": "bf16", ...}`` (``graph_precisions``) as words for logs and reports: "occ,
+    planner in bf16, the other graphs fp32", "every graph fp32" or "every graph bf16"."""
+    gp = graph_precision or {}
+    bf = [g for g, p in gp.items() if p == "bf16"]
+    if not bf:
+        return "every graph fp32"
+    if len(bf) == len(gp):
+        return "every graph bf16"
+    return f"{', '.join(bf)} in bf16, the other graphs fp32"
+
+
 def session_providers(provider: str, threads: int | None, precision: str = "fp32") -> list[Any]:
     """The ``providers`` argument of ``onnxruntime.InferenceSession`` for one graph.
 

@@ -198,3 +198,13 @@ def test_auto_keeps_int8_and_simplified_exports_on_the_cpu_provider():
         assert default_provider({"precision": {"name": "int8"}}, "openvino") == "openvino"
         with pytest.raises(ProviderError, match="use --provider cpu"):
             default_provider({"simplified": True}, "openvino")
+
+
+def test_graph_precision_in_words():
+    from service.providers import describe_graph_precision
+
+    mixed = {"track": "fp32", "occ": "bf16", "planner": "bf16"}
+    assert describe_graph_precision(mixed) == "occ, planner in bf16, the other graphs fp32"
+    assert describe_graph_precision(dict.fromkeys(mixed, "fp32")) == "every graph fp32"
+    assert describe_graph_precision(dict.fromkeys(mixed, "bf16")) == "every graph bf16"
+    assert describe_graph_precision(None) == "every graph fp32"
