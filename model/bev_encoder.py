@@ -167,9 +167,15 @@ class SpatialCrossAttention(nn.Module):
                     f"a camera sees {most} BEV queries, more than bev.sca_max_queries = {k}; "
                     "raise sca_max_queries in the config (0 computes every query)"
                 )
-        # visible queries first, in index order (distinct scores: no ties for TopK)
-        order = torch.arange(nq, 0, -1, dtype=qp.dtype, device=qp.device) / (2.0 * (nq + 1))
-        idx = (visible + order).topk(k, dim=-1).indices  # (B, 6, K)
+        # Index arithmetic in int32, never in float: under OpenVINO's bf16 inference precision
+        # every float tensor of the graph may be bfloat16 (8 significant bits), where a float
+        # ranking key tied neighbouring queries and a float cumsum stopped counting exactly at
+        # 256, so queries were gathered and scattered to the wrong cells (the trained nano's
+        # tracks moved a median 6 m, docs/RUNTIME.md). Integers keep their precision there.
+        vis = visible.to(torch.int32)  # (B, 6, Q) 0 / 1
+        # visible queries first, in index order (distinct keys < 2**31: no ties for TopK)
+        order = torch.arange(nq, 0, -1, dtype=torch.int32, device=qp.device)  # Q .. 1
+        idx = (vis * (nq + 1) + order).topk(k, dim=-1).indices  # (B, 6, K)
         # row gathers (ONNX Gather on axis 0, a copy per row) rather than GatherElements
         b_off = (torch.arange(b, device=qp.device) * nq).view(b, 1, 1)
         q = qp.reshape(b * nq, d)[(idx + b_off).reshape(-1)].view(b * ncam, k, d)
@@ -181,8 +187,8 @@ class SpatialCrossAttention(nn.Module):
         )
         # back to the queries without a scatter: query q is row rank(q) = (visible cumsum - 1)
         # of its camera's list when the camera sees it, else a zero row (index K)
-        rank = visible.cumsum(-1) - 1.0
-        pos = torch.where(visible > 0, rank, torch.full_like(rank, float(k))).long()  # (B, 6, Q)
+        rank = vis.cumsum(-1, dtype=torch.int32) - 1
+        pos = torch.where(vis > 0, rank, torch.full_like(rank, k)).long()  # (B, 6, Q)
         padded = torch.cat([out, out.new_zeros(b, ncam, 1, d)], dim=2)  # (B, 6, K + 1, D)
         p_off = (torch.arange(b * ncam, device=qp.device) * (k + 1)).view(b, ncam, 1)
         back = padded.reshape(b * ncam * (k + 1), d)[(pos + p_off).reshape(-1)]

@@ -4,6 +4,7 @@ import io
 import math
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -277,6 +278,14 @@ def test_rebatched_spatial_cross_attention_equals_all_queries(rig_ego2img):
     args = tuple(x.values())
     model, data = export_checked(graph, args, list(x), ["bev"])
     assert {"TopK", "CumSum", "Gather"} <= {n.op_type for n in model.graph.node}
+    # the rebatch's ranking and counting are integer arithmetic: OpenVINO's bf16 precision
+    # turns float tensors into bfloat16 (8 significant bits), where a float ranking key tied
+    # neighbouring queries and a float cumsum stopped counting at 256 (tracks moved ~6 m)
+    inferred = onnx.shape_inference.infer_shapes(model)
+    types = {v.name: v.type.tensor_type.elem_type for v in inferred.graph.value_info}
+    for n in inferred.graph.node:
+        if n.op_type in ("TopK", "CumSum"):
+            assert types[n.input[0]] in (onnx.TensorProto.INT32, onnx.TensorProto.INT64), n.name
     sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
     (got,) = sess.run(None, {k: v.numpy() for k, v in x.items()})
     np.testing.assert_allclose(got, full.numpy(), atol=1e-4, rtol=0)

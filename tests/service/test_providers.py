@@ -112,11 +112,15 @@ def test_bundled_model_gives_the_same_results_on_cpu_and_openvino(small_world):
 
 
 @needs_openvino
-def test_bf16_takes_effect_and_gives_finite_results(small_world):
-    """bf16 is an opt-in approximation (it moves the trained nano's plans by up to ~2 m,
-    docs/BENCHMARKS.md): the hint reaches OpenVINO (the numbers change) and the results stay
-    well-formed and finite."""
-    frames, calib = scene_frames(small_world, 3)
+def test_bf16_takes_effect_and_stays_near_fp32_on_the_trained_model(small_world):
+    """Every graph in bf16: the hint reaches OpenVINO (the numbers change), the results stay
+    well-formed and finite, and the trained nano's tracks and plans stay near fp32's. Before
+    the BEV encoder ranked and counted its visible queries in integers, bf16 gathered them to
+    the wrong cells and moved the tracks a median 6-7 m (docs/BENCHMARKS.md, session 10); now
+    ~0.2-0.4 m, as little as one grey level of image noise moves them."""
+    from service.providers import cpu_has_amx_bf16
+
+    frames, calib = scene_frames(small_world, 8)
     a = _run(Runtime(provider="openvino", threads=1, precision="fp32"), frames, calib)
     b = _run(Runtime(provider="openvino", threads=1, precision="bf16"), frames, calib)
     assert b[0]["model"] == a[0]["model"]
@@ -124,6 +128,17 @@ def test_bf16_takes_effect_and_gives_finite_results(small_world):
     pb = np.asarray([r["plan"]["trajectory"] for r in b])
     assert pa.shape == pb.shape and np.isfinite(pb).all()
     assert np.abs(pa - pb).max() > 1e-4  # bf16 arithmetic, not fp32 under another name
+    if not cpu_has_amx_bf16():
+        pytest.skip("how near bf16 stays is measured where the CPU has AMX bf16")
+    near = []
+    for ra, rb in zip(a, b, strict=True):
+        ca = np.asarray([t["center"][:2] for t in ra["tracks"]]).reshape(-1, 2)
+        for t in rb["tracks"]:
+            if len(ca):
+                near.append(np.linalg.norm(ca - np.asarray(t["center"][:2]), axis=1).min())
+    assert len(near) > 20  # not vacuous
+    assert np.median(near) < 1.0, np.median(near)
+    assert np.abs(pa - pb).max() < 0.5
 
 
 GRAPHS7 = ("bev_encoder", "track", "track_update", "map", "motion", "occ", "planner")
