@@ -118,12 +118,21 @@ def markdown(report: dict[str, Any]) -> str:
     prov = report.get("provider", "cpu")
     lines += [
         f"| module | GFLOPs | onnxruntime {prov} p50 / p90 / p99 ms | torch eager p50 / p90 / p99 ms "
-        f"| speed-up | ORT GFLOP/s | % of {prov} fp32 peak |"
+        f"| speed-up | ORT GFLOP/s | % of {prov} peak (fp32, or bf16 for a bf16 graph) |"
         + (" onnxruntime cpu p50 ms | cpu speed-up |" if cpu else ""),
         "|---|---|---|---|---|---|---|" + ("---|---|" if cpu else ""),
     ]
     peaks = report.get("peaks", {})
     peak = peaks.get(f"ort_{prov}_fp32_gflops") or peaks.get("ort_fp32_gflops") or float("nan")
+    # a graph served in bf16 is measured against the bf16 peak; end to end only if all are
+    gp = report.get("graph_precision") or {}
+    peak_bf16 = peaks.get(f"ort_{prov}_bf16_gflops") or float("nan")
+    row_peak = {g: (peak_bf16 if p == "bf16" else peak) for g, p in gp.items()}
+    if gp:
+        row_peak["end_to_end"] = (
+            peak if set(gp.values()) == {"fp32"} else peak_bf16 if set(gp.values()) == {"bf16"}
+            else float("nan")
+        )  # fmt: skip
     gfl = report.get("gflops", {})
     names = list((ort.get("modules_ms") or {}).keys()) or list((tor.get("modules_ms") or {}).keys())
     for name in [*names, "end_to_end"]:
@@ -138,7 +147,8 @@ def markdown(report: dict[str, Any]) -> str:
             + (f"{_fmt(o['p50'])} / {_fmt(o['p90'])} / {_fmt(o['p99'])}" if o else "-")
             + " | "
             + (f"{_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p99'])}" if t else "-")
-            + f" | {_fmt(su, 2)}x | {_fmt(ach)} | {_fmt(100 * ach / peak if ach else None)} |"
+            + f" | {_fmt(su, 2)}x | {_fmt(ach)} | "
+            + f"{_fmt(100 * ach / row_peak.get(name, peak) if ach else None)} |"
             + (_cpu_cells(c, t_p50) if cpu else "")
         )
     o2 = (report.get("onnxruntime_overlapped") or {}).get("end_to_end_ms")
@@ -236,7 +246,7 @@ def markdown(report: dict[str, Any]) -> str:
         tb = report.get("torch_bf16") or {}
         for name in [*(bf.get("modules_ms") or {}), "end_to_end"]:
             b_ = (e if name == "end_to_end" else bf["modules_ms"][name]).get("p50")
-            f_ = _stage(ort, name)
+            f_ = _stage(report.get("onnxruntime_fp32") or ort, name)
             tp = _stage(tor, name).get("p50")
             tbp = _stage(tb, name).get("p50")
             lines.append(
@@ -318,7 +328,9 @@ def fp32_floor(report: dict[str, Any]) -> dict[str, float | None] | None:
     from bench.machine import fp32_peak
 
     peak = fp32_peak(report.get("peaks") or {})
-    mods = (report.get("onnxruntime") or {}).get("modules_ms") or {}
+    # the all-fp32 pass where the served one runs graphs in bf16 (``onnxruntime_fp32``)
+    f32 = report.get("onnxruntime_fp32") or report.get("onnxruntime") or {}
+    mods = f32.get("modules_ms") or {}
     gfl = report.get("gflops") or {}
     if not peak or not mods or not any(gfl.values()):
         return None
@@ -326,7 +338,7 @@ def fp32_floor(report: dict[str, Any]) -> dict[str, float | None] | None:
     rest = sum((v or {}).get("p50") or 0.0 for k, v in mods.items() if not gfl.get(k))
     floor = graphs + rest
     t = ((report.get("torch") or {}).get("end_to_end_ms") or {}).get("p50")
-    o = ((report.get("onnxruntime") or {}).get("end_to_end_ms") or {}).get("p50")
+    o = (f32.get("end_to_end_ms") or {}).get("p50")
     return {
         "peak_gflops": peak,
         "graphs_ms": round(graphs, 3),

@@ -34,6 +34,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17, default 17)")
     p.add_argument("--simplify", action="store_true", help="run onnxscript's optimizer per graph")
     p.add_argument(
+        "--bf16-graphs",
+        default=None,
+        metavar="G1,G2|none",
+        help="graphs that precision auto runs in bf16 on OpenVINO with AMX (manifest "
+        "runtime.graph_precision; default: the config's, export.exporter.DEFAULT_BF16_GRAPHS)",
+    )
+    p.add_argument(
         "--parity-frames",
         type=int,
         default=0,
@@ -112,14 +119,15 @@ def _json_safe(x: Any) -> Any:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from export.exporter import export_model
+    from export.exporter import ExportError, export_model, parse_bf16_graphs
 
     t0 = time.perf_counter()
     try:
+        bf16 = parse_bf16_graphs(args.bf16_graphs)
         model, cfg, info = load_model(
             args.checkpoint, args.config, args.seed if args.random_init else 0
         )
-    except (FileNotFoundError, ValueError) as e:
+    except (FileNotFoundError, ValueError, ExportError) as e:
         print(f"uniad export: {e}", file=sys.stderr)
         return 2
     source = {
@@ -134,6 +142,7 @@ def run_export(args: argparse.Namespace) -> int:
         simplify=args.simplify,
         training=info,
         source=source,
+        bf16_graphs=bf16,
     )
     total = sum(g["size_bytes"] for g in manifest["graphs"].values())
     print(

@@ -20,6 +20,7 @@ import logging
 import os
 import tempfile
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -188,9 +189,13 @@ def export_model(
     training: dict[str, Any] | None = None,
     source: dict[str, Any] | None = None,
     progress: bool = True,
+    bf16_graphs: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Export every task graph of ``model`` (a ``model.uniad`` model, ``cfg`` its UniADConfig)
     to ``out_dir/<graph>.onnx`` and write ``out_dir/manifest.json``; returns the manifest.
+
+    ``bf16_graphs``: the graphs the runtime's precision ``auto`` runs in bf16 (manifest
+    ``runtime.graph_precision``; None: ``default_bf16_graphs(cfg.name)``, () for none).
 
     ``opset`` must be >= 17 (LayerNormalization, GridSample). ``simplify`` runs onnxscript's
     optimizer on each graph after export. Raises :class:`ExportError` naming the failing graph.
@@ -199,6 +204,7 @@ def export_model(
 
     if opset < 17:
         raise ExportError(f"opset {opset} is too old; GridSample and LayerNormalization need >= 17")
+    bf16 = check_bf16_graphs(default_bf16_graphs(cfg.name) if bf16_graphs is None else bf16_graphs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg_dict = cfg.to_dict()
@@ -265,8 +271,46 @@ def export_model(
         },  # fmt: skip
     )
     manifest["runtime"]["overlap_split_threads"] = overlap_split_threads(cfg)
+    if bf16:
+        manifest["runtime"]["graph_precision"] = dict.fromkeys(bf16, "bf16")
     write_manifest(out, manifest)
     return manifest
+
+
+#: The graphs each config's export names for bf16 (``runtime.graph_precision``), which the
+#: runtime's default precision ``auto`` runs in bf16 on OpenVINO with AMX bf16 (fp32 elsewhere).
+#: Measured on the build machine (docs/BENCHMARKS.md, session 10): on the trained nano every
+#: graph in bf16 keeps the held-out metrics within what one grey level of image noise moves them
+#: (motion minADE 0.85 in bf16; 0.84 and 0.94 with noise; fp32 0.79), so a graph is named where
+#: bf16 is faster: nano's occ and planner (its other graphs are overhead-bound and no faster),
+#: every graph of tiny and base (tiny 978 -> 542 ms a frame, base 23.5 -> 13.3 s).
+DEFAULT_BF16_GRAPHS: dict[str, tuple[str, ...]] = {
+    "nano": ("occ", "planner"),
+    "tiny": GRAPHS,
+    "base": GRAPHS,
+}
+
+
+def default_bf16_graphs(config_name: str) -> tuple[str, ...]:
+    """The graphs an export of config ``config_name`` names for bf16 (none for other configs)."""
+    return DEFAULT_BF16_GRAPHS.get(config_name, ())
+
+
+def parse_bf16_graphs(text: str | None) -> tuple[str, ...] | None:
+    """A ``--bf16-graphs`` value: None (not given: the config's default), "none" or "" (no
+    graph) or comma-separated graph names (checked)."""
+    if text is None:
+        return None
+    names = [g.strip() for g in text.split(",") if g.strip()]
+    return () if names in ([], ["none"]) else check_bf16_graphs(names)
+
+
+def check_bf16_graphs(graphs: Sequence[str]) -> tuple[str, ...]:
+    """``graphs`` in ``GRAPHS`` order; raises :class:`ExportError` naming an unknown one."""
+    unknown = sorted(set(graphs) - set(GRAPHS))
+    if unknown:
+        raise ExportError(f"bf16 graphs {unknown} are not graphs of the model; graphs: {GRAPHS}")
+    return tuple(g for g in GRAPHS if g in set(graphs))
 
 
 #: Below this many GFLOPs per frame a graph is bound by per-operator overhead, not arithmetic:

@@ -173,7 +173,7 @@ def synthetic_parity(
     models_dir: str | Path, torch_backend: Backend, frames: int = 10, threads: int | None = None
 ) -> dict[str, Any]:
     """``uniad export --parity-frames``: compare_runs over ``synthetic_frames(frames)``."""
-    onnx_rt = Runtime(models_dir, threads=threads)
+    onnx_rt = Runtime(models_dir, threads=threads, precision="fp32")  # the export, not bf16
     torch_rt = Runtime(models_dir, backend=torch_backend)
     calib = {k: v.to_json() for k, v in default_rig((224, 128)).items()}
     report = compare_runs(onnx_rt, torch_rt, synthetic_frames(frames), calib)

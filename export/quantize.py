@@ -47,7 +47,7 @@ def record_graph_inputs(
     return, per graph, the inputs it was called with (one dict per call)."""
     from service.runtime import Runtime
 
-    rt = Runtime(models_dir, threads=threads, overlap=False)
+    rt = Runtime(models_dir, threads=threads, overlap=False, precision="fp32")
     seen: dict[str, list[dict[str, np.ndarray]]] = {g: [] for g in GRAPHS}
     run = rt.backend.run
 

@@ -25,6 +25,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-scenes", type=int, default=None, help="only the first N scenes")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     add_provider_arguments(p, note=", as uniad serve")
+    p.add_argument(
+        "--image-noise",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="add Gaussian noise of SIGMA grey levels (0-255) to every camera image, rounded "
+        "and clipped to uint8: how much the metrics move under an imperceptible change of the "
+        "input, the yardstick for a precision change (docs/RUNTIME.md; default 0: none)",
+    )
+    p.add_argument("--noise-seed", type=int, default=0, help="seed of --image-noise (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -50,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
             provider=args.provider,
             precision=args.precision,
             progress=not args.no_progress,
+            image_noise=args.image_noise,
+            noise_seed=args.noise_seed,
         )
     except ValueError as e:  # DatasetError, ManifestError and bad arguments
         print(f"error: {e}", file=sys.stderr)

@@ -316,10 +316,19 @@ def _check_instances(occ: dict[str, Any]) -> None:
         )
 
 
-def _frame(sample: Any, frame_cls: type) -> Any:
+def noisy_images(images: Any, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """uint8 images (..., H, W, 3) plus Gaussian noise of ``sigma`` grey levels, rounded and
+    clipped to uint8 (``uniad eval --image-noise``)."""
+    x = np.asarray(images, dtype=np.float32)
+    x = x + rng.normal(0.0, sigma, x.shape).astype(np.float32)
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def _frame(sample: Any, frame_cls: type, images: Any = None) -> Any:
     e2g = sample.ego2global
+    images = sample.images if images is None else images
     return frame_cls(
-        images={cam: sample.images[i] for i, cam in enumerate(CAMERAS)},
+        images={cam: images[i] for i, cam in enumerate(CAMERAS)},
         timestamp_us=int(sample.timestamp_us),
         command=COMMANDS[int(sample.command)],
         ego_translation=np.asarray(e2g[:3, 3], dtype=np.float64),
@@ -349,8 +358,13 @@ def evaluate_split(
     progress: bool = True,
     provider: str | None = None,
     precision: str = "fp32",
+    image_noise: float = 0.0,
+    noise_seed: int = 0,
 ) -> dict[str, Any]:
     """Replay ``split`` of the dataroot ``data`` through ``Runtime(models)``; returns metrics.
+
+    ``image_noise`` > 0 adds Gaussian noise of that many grey levels to every camera image
+    (``noisy_images``, seeded by ``noise_seed``) before the runtime sees it.
 
     Writes ``out_dir/tracking_submission.json`` and the devkit's output under
     ``out_dir/tracking/``; the caller writes metrics.json / metrics.md (``metrics.report``).
@@ -370,6 +384,9 @@ def evaluate_split(
         scenes = scenes[:max_scenes]
     if not scenes:
         raise ValueError(f"split {split!r} of {data} has no scenes; pick another split or 'all'")
+    if not image_noise >= 0.0:
+        raise ValueError(f"--image-noise must be >= 0 grey levels (got {image_noise})")
+    rng = np.random.default_rng(noise_seed)
     rt = Runtime(
         Path(models) if models is not None else None,
         threads=threads,
@@ -390,7 +407,9 @@ def evaluate_split(
             if state is None:
                 state = rt.new_state(_calibration(sample))
             trace: dict[str, Any] = {}
-            state, result = rt.step(state, _frame(sample, Frame), include_map=True, trace=trace)
+            images = noisy_images(sample.images, image_noise, rng) if image_noise > 0 else None
+            frame = _frame(sample, Frame, images)
+            state, result = rt.step(state, frame, include_map=True, trace=trace)
             occ = result.get("occupancy")
             if occ is not None:
                 if not occ.get("instances"):
@@ -424,6 +443,10 @@ def evaluate_split(
         "config": rt.config.get("name"),
         "provider": getattr(rt.backend, "provider", None),
         "precision": getattr(rt.backend, "precision", None),
+        "graph_precision": getattr(rt.backend, "graph_precision", None),
+        "image_noise": {"sigma": float(image_noise), "seed": int(noise_seed)}
+        if image_noise > 0
+        else None,
         "replay_s": round(replay_s, 3),
         "frames_per_s": round(ev.num_frames / replay_s, 3) if replay_s > 0 else None,
     }

@@ -11,10 +11,11 @@ checkpoint's config name) sets the inference-only ``bev.sca_max_queries`` of the
 model: it changes which BEV queries the spatial cross-attention computes, not the weights, so a
 checkpoint trained before the field existed ships with the current deployment setting.
 
-``--bf16-graphs occ,planner`` writes the manifest's ``runtime.graph_precision``: the graphs that
-the runtime's default precision ``auto`` runs in bf16 on OpenVINO with AMX (``service.providers``).
-Name only graphs measured to be faster in bf16 with the same held-out metrics (the bundled
-nano: occ and planner, docs/RUNTIME.md).
+``--bf16-graphs occ,planner`` (default: the config's, ``export.exporter.DEFAULT_BF16_GRAPHS``;
+``none`` for no graph) writes the manifest's ``runtime.graph_precision``: the graphs that the
+runtime's default precision ``auto`` runs in bf16 on OpenVINO with AMX (``service.providers``).
+Name only graphs measured to be faster in bf16 with held-out metrics that stay within the
+model's own noise (the bundled nano: occ and planner, docs/RUNTIME.md).
 """
 
 from __future__ import annotations
@@ -32,17 +33,20 @@ def main() -> int:
     ap.add_argument("--out", default=Path("models/uniad-nano"), type=Path)
     ap.add_argument("--sca-max-queries", dest="sca_max_queries", type=int, default=None)
     ap.add_argument(
-        "--bf16-graphs", default="", help="comma-separated graphs for bf16 under precision auto"
+        "--bf16-graphs",
+        default=None,
+        help="comma-separated graphs for bf16 under precision auto, or none (default: the "
+        "config's)",
     )
     args = ap.parse_args()
-    from uniad.graph_spec import GRAPHS
+    from export.exporter import ExportError, export_model, parse_bf16_graphs
 
-    bf16 = [g.strip() for g in args.bf16_graphs.split(",") if g.strip()]
-    if set(bf16) - set(GRAPHS):
-        ap.error(f"--bf16-graphs: unknown {sorted(set(bf16) - set(GRAPHS))}; graphs: {GRAPHS}")
+    try:
+        bf16 = parse_bf16_graphs(args.bf16_graphs)
+    except ExportError as e:
+        ap.error(f"--bf16-graphs: {e}")
 
     from export.cli import load_model
-    from export.exporter import export_model
     from model.checkpoint import load_checkpoint, save_checkpoint
     from model.config import CONFIGS
 
@@ -60,14 +64,8 @@ def main() -> int:
         args.out,
         training=info,
         source={"checkpoint": args.checkpoint.name},
+        bf16_graphs=bf16,
     )
-    if bf16:
-        import json
-
-        mpath = args.out / "manifest.json"
-        manifest = json.loads(mpath.read_text())
-        manifest.setdefault("runtime", {})["graph_precision"] = dict.fromkeys(bf16, "bf16")
-        mpath.write_text(json.dumps(manifest, indent=2) + "\n")
     keep = {k: ckpt[k] for k in ("train_info", "progress", "train_settings") if k in ckpt}
     save_checkpoint(args.out / "checkpoint.pt", model, cfg, extra=keep)
     (args.out / "checkpoint.pt").chmod(0o644)  # readable by the container's non-root user

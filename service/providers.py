@@ -13,12 +13,13 @@ Two providers, picked by name (``uniad serve|eval|bench --provider``, ``UNIAD_PR
 
 Precision: ``fp32`` everywhere; ``bf16`` only with ``openvino`` (OpenVINO's inference precision
 hint: products and much of the element-wise work in bfloat16 on CPUs with AVX-512 BF16 / AMX).
-bf16 changes the numbers: on the trained nano it changed which tracks are born and moved plans
-by up to 2 m (docs/BENCHMARKS.md), so all-bf16 is opt-in; fp32 matches the CPU provider to
-~1e-5. ``auto`` runs each graph at the precision its export names (manifest ``runtime``
-``graph_precision``, e.g. ``{"occ": "bf16", "planner": "bf16"}``: the graphs measured to run
-faster in bf16 with the same results) where the provider is ``openvino`` and the CPU has AMX
-bf16, and fp32 everywhere else (``graph_precisions``).
+bf16 changes the numbers: on the trained nano every graph in bf16 moves the held-out metrics
+about as far as one grey level of image noise does (docs/RUNTIME.md); fp32 matches the CPU
+provider to ~1e-5. ``auto`` (the default) runs each graph at the precision its export names
+(manifest ``runtime`` ``graph_precision``, e.g. ``{"occ": "bf16", "planner": "bf16"}``: the
+graphs measured to run faster in bf16; ``export.exporter.DEFAULT_BF16_GRAPHS``) where the
+provider is ``openvino`` and the CPU has AMX bf16, and fp32 everywhere else
+(``graph_precisions``).
 """
 
 from __future__ import annotations

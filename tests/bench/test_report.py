@@ -44,7 +44,23 @@ def test_floor_runs_every_graph_at_the_best_fp32_peak() -> None:
     assert fl["onnxruntime_over_floor"] == pytest.approx(26.0 / 13.5, abs=1e-3)
     md = markdown(_report())
     assert "Floor at the machine's fp32 limit: every graph at 250.0 GFLOP/s" in md
-    assert "% of openvino fp32 peak" in md
+    assert "% of openvino peak (fp32, or bf16 for a bf16 graph)" in md
+
+
+def test_a_served_bf16_graph_is_measured_against_bf16_and_the_floor_against_fp32() -> None:
+    ms = lambda p50: {"p50": p50, "p90": p50, "p99": p50, "mean": p50, "n": 1}  # noqa: E731
+    r = _report()
+    r["peaks"]["ort_openvino_bf16_gflops"] = 1000.0
+    r["graph_precision"] = {"bev_encoder": "bf16", "planner": "fp32"}
+    fp32_pass = {k: dict(v) for k, v in r["onnxruntime"]["modules_ms"].items()}
+    fp32_pass["bev_encoder"] = ms(40.0)
+    r["onnxruntime_fp32"] = {"modules_ms": fp32_pass, "end_to_end_ms": ms(46.0)}
+    fl = fp32_floor(r)
+    assert fl["onnxruntime_over_floor"] == pytest.approx(46.0 / 13.5, abs=1e-3)  # the fp32 pass
+    rows = {ln.split(" | ")[0]: ln for ln in markdown(r).splitlines() if ln.startswith("| ")}
+    # bev_encoder: 2.5 GFLOP in 20 ms = 125 GFLOP/s, 12.5 % of the bf16 peak (not 50 % of fp32)
+    assert rows["| bev_encoder"].rstrip(" |").endswith("125.0 | 12.5")
+    assert rows["| planner"].rstrip(" |").endswith("125.0 | 50.0")  # 0.5 GFLOP in 4 ms, fp32
 
 
 def test_no_floor_without_flop_counts_or_peaks() -> None:

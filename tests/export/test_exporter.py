@@ -112,8 +112,9 @@ def test_cli_export_from_checkpoint_with_simplify(nano_export, tmp_path: Path) -
     models_dir, ckpt = nano_export
     out = tmp_path / "simplified"
     rc = main(["export", "--config", "nano", "--checkpoint", str(ckpt), "--out", str(out),
-               "--simplify", "--parity-frames", "2"])  # fmt: skip
+               "--simplify", "--parity-frames", "2", "--bf16-graphs", "planner"])  # fmt: skip
     assert rc == 0
+    assert load_manifest(out)["runtime"]["graph_precision"] == {"planner": "bf16"}
     parity = json.loads((out / "parity.json").read_text())["summary"]
     assert parity["frames"] == 2 and parity["same_track_ids_all_frames"]
     assert parity["plan_max_m"] <= 1e-3
@@ -152,6 +153,10 @@ def test_cli_refuses_a_checkpoint_of_another_config(nano_export, tmp_path: Path,
     rc = main(["export", "--config", "nano", "--checkpoint", str(tmp_path / "none.pt"), "--out",
                str(tmp_path / "x")])  # fmt: skip
     assert rc == 2
+    rc = main(["export", "--config", "nano", "--checkpoint", str(nano_export[1]), "--out",
+               str(tmp_path / "x"), "--bf16-graphs", "occ,lidar"])  # fmt: skip
+    assert rc == 2
+    assert "lidar" in capsys.readouterr().err
 
 
 def test_plan_only_planner_exports_with_the_contract_inputs(tmp_path: Path) -> None:
@@ -189,3 +194,23 @@ def test_the_manifest_says_whether_side_by_side_graphs_split_the_threads(nano_ex
     assert overlap_split_threads(nano()) is True and overlap_split_threads(tiny()) is False
     manifest = json.loads((Path(nano_export[0]) / "manifest.json").read_text())
     assert manifest["runtime"]["overlap_split_threads"] is True
+
+
+def test_each_config_names_its_bf16_graphs_and_the_flag_overrides_them() -> None:
+    """nano: occ + planner (its other graphs are no faster in bf16); tiny and base: every
+    graph (docs/BENCHMARKS.md, session 10); a config without an entry: none."""
+    from export.exporter import default_bf16_graphs, parse_bf16_graphs
+
+    assert default_bf16_graphs("nano") == ("occ", "planner")
+    assert default_bf16_graphs("tiny") == default_bf16_graphs("base") == GRAPHS
+    assert default_bf16_graphs("custom") == ()
+    assert parse_bf16_graphs(None) is None
+    assert parse_bf16_graphs("none") == parse_bf16_graphs("") == ()
+    assert parse_bf16_graphs("planner, occ") == ("occ", "planner")  # GRAPHS order
+    with pytest.raises(ExportError, match="lidar"):
+        parse_bf16_graphs("occ,lidar")
+
+
+def test_the_export_manifest_names_the_configs_bf16_graphs(nano_export) -> None:
+    m = json.loads((nano_export[0] / "manifest.json").read_text())
+    assert m["runtime"]["graph_precision"] == {"occ": "bf16", "planner": "bf16"}

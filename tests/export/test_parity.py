@@ -78,7 +78,7 @@ def test_end_to_end_parity_on_a_small_world_scene(
     frames, calib = scene_frames(small_world, SCENE_FRAMES)
     assert len(frames) == SCENE_FRAMES
     # one thread each: robust on a loaded machine
-    onnx_rt = Runtime(models_dir, threads=1, provider=provider)
+    onnx_rt = Runtime(models_dir, threads=1, provider=provider, precision="fp32")
     assert onnx_rt.backend.provider == provider
     torch_rt = Runtime(models_dir, backend=torch_backend)
     threads = torch.get_num_threads()

@@ -264,3 +264,51 @@ def test_uniad_eval_reports_bad_arguments(small_world: Path, tmp_path: Path, cap
     assert rc == 2
     assert "--max-scenes must be >= 1" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_image_noise_is_seeded_grey_levels_kept_in_uint8(small_world: Path, tmp_path: Path) -> None:
+    """``uniad eval --image-noise``: noise of SIGMA grey levels, rounded, clipped, reproducible;
+    a negative SIGMA is refused before anything runs."""
+    from metrics.evaluate import noisy_images
+    from uniad.cli import main
+
+    img = np.full((6, 40, 50, 3), 128, np.uint8)
+    img[0, :, :10] = 0
+    img[0, :, 10:20] = 255
+    a = noisy_images(img, 2.0, np.random.default_rng(3))
+    assert a.dtype == np.uint8 and a.shape == img.shape
+    assert np.array_equal(a, noisy_images(img, 2.0, np.random.default_rng(3)))
+    d = a[1:].astype(float) - 128.0
+    assert abs(d.mean()) < 0.05 and 1.9 < d.std() < 2.1  # rounding adds 1/12 of a level^2
+    assert a[0, :, :10].min() == 0 and a[0, :, 10:20].max() == 255  # clipped, not wrapped
+    rc = main(["eval", "--data", str(small_world), "--split", "val", "--out", str(tmp_path / "x"),
+               "--image-noise", "-1"])  # fmt: skip
+    assert rc == 2 and not (tmp_path / "x").exists()
+
+
+def test_uniad_eval_feeds_the_noisy_images_to_the_runtime(
+    small_world: Path, nano_export, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service.runtime import Runtime
+    from uniad.cli import main
+    from uniad.dataset import NuScenesDataset
+
+    seen: list[np.ndarray] = []
+    step = Runtime.step
+
+    def recording_step(self, state, frame, **kw):
+        seen.append(np.asarray(frame.images["CAM_FRONT"]))
+        return step(self, state, frame, **kw)
+
+    monkeypatch.setattr(Runtime, "step", recording_step)
+    out = tmp_path / "noisy"
+    rc = main(["eval", "--data", str(small_world), "--split", "val", "--models",
+               str(nano_export[0]), "--out", str(out), "--threads", "1", "--no-progress",
+               "--max-scenes", "1", "--image-noise", "3", "--noise-seed", "7"])  # fmt: skip
+    assert rc == 0
+    meta = json.loads((out / "metrics.json").read_text())["meta"]
+    assert meta["image_noise"] == {"sigma": 3.0, "seed": 7}
+    ds = NuScenesDataset(small_world, split="val")
+    clean = ds.load(ds.scene_samples(meta["scenes"][0])[0]).images[0]
+    d = seen[0].astype(float) - clean.astype(float)
+    assert seen[0].shape == clean.shape and 2.5 < d.std() < 3.5
