@@ -219,8 +219,9 @@ def markdown(report: dict[str, Any]) -> str:
             f"onnxruntime p50 would take {_fmt(fl['end_to_end_ms'])} ms end to end (graphs "
             f"{_fmt(fl['graphs_ms'])} ms); torch eager's p50 over that floor: "
             f"{_fmt(fl.get('torch_over_floor'), 2)}x, the most any fp32 runtime could gain over "
-            f"this eager run on this machine; onnxruntime {prov} is "
-            f"{_fmt(fl.get('onnxruntime_over_floor'), 2)}x the floor.",
+            f"this eager run on this machine; onnxruntime {prov}"
+            + (" with every graph fp32" if report.get("onnxruntime_fp32") else "")
+            + f" is {_fmt(fl.get('onnxruntime_over_floor'), 2)}x the floor.",
         ]
     if cpu:
         d = cpu.get(f"versus_{prov}") or {}

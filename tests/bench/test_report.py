@@ -57,6 +57,7 @@ def test_a_served_bf16_graph_is_measured_against_bf16_and_the_floor_against_fp32
     r["onnxruntime_fp32"] = {"modules_ms": fp32_pass, "end_to_end_ms": ms(46.0)}
     fl = fp32_floor(r)
     assert fl["onnxruntime_over_floor"] == pytest.approx(46.0 / 13.5, abs=1e-3)  # the fp32 pass
+    assert "onnxruntime openvino with every graph fp32 is 3.41x the floor" in markdown(r)
     rows = {ln.split(" | ")[0]: ln for ln in markdown(r).splitlines() if ln.startswith("| ")}
     # bev_encoder: 2.5 GFLOP in 20 ms = 125 GFLOP/s, 12.5 % of the bf16 peak (not 50 % of fp32)
     assert rows["| bev_encoder"].rstrip(" |").endswith("125.0 | 12.5")
