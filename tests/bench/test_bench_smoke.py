@@ -124,3 +124,36 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
     assert md.startswith("# uniad bench") and "### onnxruntime int8" in md
     assert "Floor at the machine's fp32 limit" in md
     assert (out / "latency_breakdown.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_bench_does_not_time_bf16_twice_when_every_graph_is_served_in_bf16(
+    nano_export, small_world, tmp_path
+):
+    """tiny and base exports name every graph for bf16: with ``--bf16`` the served pass is the
+    bf16 pass (not timed again), set against the all-fp32 pass."""
+    import shutil
+
+    from service.providers import cpu_has_amx_bf16
+    from uniad.graph_spec import GRAPHS
+
+    if "openvino" not in available_providers() or not cpu_has_amx_bf16():
+        pytest.skip("precision auto serves bf16 graphs only on openvino with AMX bf16")
+    models_dir = tmp_path / "models"
+    shutil.copytree(nano_export[0], models_dir)
+    man = json.loads((models_dir / "manifest.json").read_text())
+    man["runtime"]["graph_precision"] = dict.fromkeys(GRAPHS, "bf16")
+    (models_dir / "manifest.json").write_text(json.dumps(man))
+    out = tmp_path / "bench"
+    rc = main(["bench", "--out", str(out), "--models", str(models_dir), "--data",
+               str(small_world), "--frames", "2", "--warmup", "1", "--threads", "1",
+               "--no-torch", "--no-service", "--no-cpu-provider", "--no-overlap",
+               "--bf16"])  # fmt: skip
+    assert rc == 0
+    report = json.loads((out / "bench.json").read_text())
+    assert set(report["graph_precision"].values()) == {"bf16"}
+    bf = report["onnxruntime_bf16"]
+    assert bf["same_as"] == "onnxruntime"
+    assert bf["end_to_end_ms"] == report["onnxruntime"]["end_to_end_ms"]
+    assert report["onnxruntime_fp32"]["end_to_end_ms"]["n"] == 2
+    assert bf["versus_fp32"]["plan_max_abs_m"] >= 0
