@@ -61,31 +61,34 @@ def tracks_json(
     ids: np.ndarray, labels: np.ndarray, scores: np.ndarray, boxes: np.ndarray
 ) -> list[dict[str, Any]]:
     """Reported tracks: ids (N,), labels (N,), scores (N,), boxes (N, 9) BOX_FIELDS, ego frame."""
-    out = []
-    for i in range(len(ids)):
-        b = boxes[i].astype(np.float64)
-        out.append(
-            {
-                "id": int(ids[i]),
-                "label": CLASSES[int(labels[i])],
-                "score": _round(scores[i]),
-                "center": _round_list(b[0:3]),
-                "size": _round_list(b[3:6]),
-                "yaw": _round(b[6]),
-                "velocity": _round_list(b[7:9]),
-            }
-        )
-    return out
+    # one rounding and one tolist per array, not per track (postprocess time, docs/BENCHMARKS.md)
+    b = np.asarray(boxes, dtype=np.float64).reshape(len(ids), 9)
+    metres = np.round(b, METRE_DECIMALS).tolist()
+    yaw = np.round(b[:, 6], UNIT_DECIMALS).tolist() if len(ids) else []
+    sc = np.round(np.asarray(scores, dtype=np.float64), UNIT_DECIMALS).tolist()
+    return [
+        {
+            "id": int(ids[i]),
+            "label": CLASSES[int(labels[i])],
+            "score": sc[i],
+            "center": metres[i][0:3],
+            "size": metres[i][3:6],
+            "yaw": yaw[i],
+            "velocity": metres[i][7:9],
+        }
+        for i in range(len(ids))
+    ]
 
 
 def forecasts_json(ids: np.ndarray, traj_xy: np.ndarray, probs: np.ndarray) -> list[dict[str, Any]]:
     """Forecasts: ids (N,), traj_xy (N, K, T, 2) ego-frame metres, probs (N, K)."""
+    traj = np.round(np.asarray(traj_xy, dtype=np.float64), METRE_DECIMALS).tolist()
+    pr = np.round(np.asarray(probs, dtype=np.float64), UNIT_DECIMALS).tolist()
     return [
         {
             "track_id": int(ids[i]),
             "modes": [
-                {"probability": _round(probs[i, k]), "trajectory": _round_list(traj_xy[i, k])}
-                for k in range(traj_xy.shape[1])
+                {"probability": pr[i][k], "trajectory": traj[i][k]} for k in range(len(traj[i]))
             ],
         }
         for i in range(len(ids))
