@@ -630,7 +630,6 @@ def run_bench(args: argparse.Namespace) -> int:
     if getattr(args, "bf16", False) and set(report["graph_precision"].values()) == {"bf16"}:
         # the served pass is every graph in bf16 already (tiny, base): not timed twice
         report["onnxruntime_bf16"] = {**report["onnxruntime"], "same_as": "onnxruntime"}
-        report["onnxruntime_bf16"].pop("versus_fp32", None)
         report["onnxruntime_bf16"]["versus_fp32"] = compare_results(
             fp32_results, served_results, ("fp32", "bf16")
         )

@@ -279,11 +279,12 @@ def export_model(
 
 #: The graphs each config's export names for bf16 (``runtime.graph_precision``), which the
 #: runtime's default precision ``auto`` runs in bf16 on OpenVINO with AMX bf16 (fp32 elsewhere).
-#: Measured on the build machine (docs/BENCHMARKS.md, session 10): on the trained nano every
-#: graph in bf16 keeps the held-out metrics within what one grey level of image noise moves them
-#: (motion minADE 0.85 in bf16; 0.84 and 0.94 with noise; fp32 0.79), so a graph is named where
-#: bf16 is faster: nano's occ and planner (its other graphs are overhead-bound and no faster),
-#: every graph of tiny and base (tiny 978 -> 542 ms a frame, base 23.5 -> 13.3 s).
+#: Measured on the build machine (session 10, docs/RUNTIME.md and docs/BENCHMARKS.md): on the
+#: trained nano every graph in bf16 moves the held-out metrics about as far as one grey level of
+#: image noise does (motion minADE 0.846 in bf16, 0.811-0.856 with noise, 0.792 in fp32), so a
+#: graph is named where bf16 is faster: nano's occ and planner (its other graphs are bound by
+#: per-operator overhead and no faster), every graph of tiny and base (tiny 1075 -> 585 ms a
+#: frame, base 25.0 -> 15.2 s).
 DEFAULT_BF16_GRAPHS: dict[str, tuple[str, ...]] = {
     "nano": ("occ", "planner"),
     "tiny": GRAPHS,
