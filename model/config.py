@@ -71,6 +71,10 @@ class TrackConfig:
     # a third of a negative, which holds an undertrained detector's scores under the runtime's
     # absolute 0.4 birth score, so nano uses 0.5 (see docs/TRAINING.md)
     focal_alpha: float = 0.25
+    # move each track's reference point by its predicted velocity x dt before the ego-motion
+    # compensation (the official ``velo_update``, in training and inference); models exported
+    # before this option existed were trained without it and run without it
+    velocity_update: bool = True
 
 
 @dataclass
@@ -171,6 +175,9 @@ class UniADConfig:
             sub = _SECTION_TYPES.get(f.name)
             if sub is not None:
                 names = {sf.name for sf in dataclasses.fields(sub)}
+                if f.name == "track" and "velocity_update" not in v:
+                    # written before the option existed: that model was trained without it
+                    v = {**v, "velocity_update": False}
                 v = sub(**{k: _tuple(x) for k, x in v.items() if k in names})
             kwargs[f.name] = _tuple(v)
         return cls(**kwargs)

@@ -421,12 +421,23 @@ class TrackFormer(nn.Module):
         return out
 
 
-def compensate_refs(ref: Tensor, prev2curr: Tensor, track: TrackFormer) -> Tensor:
+def compensate_refs(
+    ref: Tensor,
+    prev2curr: Tensor,
+    track: TrackFormer,
+    velocity: Tensor | None = None,
+    dt_s: float | Tensor = 0.0,
+) -> Tensor:
     """Move reference points from the previous ego frame into the current one.
 
     ref (B, N, 3) in [0, 1] over ``track.pc_range``, prev2curr (B, 4, 4) -> (B, N, 3) in
-    [0, 1] (clamped). The training twin of the runtime's numpy compensation.
+    [0, 1] (clamped). With ``velocity`` (B, N, 2) m/s in the previous ego frame, each point
+    is first moved by ``velocity * dt_s`` (the official ``velo_update``: a track's reference
+    point goes where its predicted velocity takes the object). The training twin of the
+    runtime's numpy compensation.
     """
     xyz = track.denormalize(ref)  # (B, N, 3) metres, previous ego frame
+    if velocity is not None:
+        xyz = torch.cat([xyz[..., :2] + velocity * dt_s, xyz[..., 2:]], dim=-1)
     xyz = torch.einsum("bij,bnj->bni", prev2curr[:, :3, :3], xyz) + prev2curr[:, None, :3, 3]
     return track.normalize(xyz).clamp(0.0, 1.0)

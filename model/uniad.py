@@ -58,7 +58,7 @@ class TrainTracks:
     """The training-time track slots of one clip (batch 1), the same shapes as the runtime's.
 
     query (1, Nt, 2D), ref (1, Nt, 3) in [0, 1], mask (1, Nt), gt_ids (Nt,) int64 (-1: none),
-    memory (1, Nt, L, D), memory_mask (1, Nt, L).
+    memory (1, Nt, L, D), memory_mask (1, Nt, L), velocity (1, Nt, 2) m/s.
     """
 
     query: Tensor
@@ -67,6 +67,7 @@ class TrainTracks:
     gt_ids: Tensor
     memory: Tensor
     memory_mask: Tensor
+    velocity: Tensor  # (1, Nt, 2) m/s, the slots' predicted velocity (previous ego frame)
 
     @classmethod
     def empty(cls, nt: int, d: int, mem_len: int, device: torch.device) -> TrainTracks:
@@ -77,6 +78,7 @@ class TrainTracks:
             gt_ids=torch.full((nt,), -1, dtype=torch.long, device=device),
             memory=torch.zeros(1, nt, mem_len, d, device=device),
             memory_mask=torch.zeros(1, nt, mem_len, device=device),
+            velocity=torch.zeros(1, nt, 2, device=device),
         )
 
 
@@ -235,12 +237,17 @@ class UniAD(nn.Module):
         tracks = TrainTracks.empty(nt, d, self.memory_len, dev)
         prev_bev = torch.zeros(1, hw, d, device=dev)
         prev_valid = torch.zeros(1, device=dev)
+        prev_ts: int | None = None
         for t, raw in enumerate(clip):
             fr = {k: (v.to(dev) if isinstance(v, Tensor) else v) for k, v in raw.items()}
             if t > 0 and bool(_scalar(fr.get("scene_start", False))):
                 tracks = TrainTracks.empty(nt, d, self.memory_len, dev)
                 prev_valid = torch.zeros(1, device=dev)
             prev2curr = fr["prev2curr"].float()[None]
+            ts = fr.get("timestamp_us")
+            ts = None if ts is None else int(_scalar(ts))
+            dt = 0.0 if ts is None or prev_ts is None else (ts - prev_ts) / 1e6
+            prev_ts = ts
             enc_grad = stage == 1 and torch.is_grad_enabled()
             with torch.set_grad_enabled(enc_grad):
                 bev = self.encode_bev(
@@ -251,7 +258,7 @@ class UniAD(nn.Module):
                     prev2curr,
                     fr["can_bus"].float()[None],
                 )
-            losses, tracks, frame_out = self._frame(bev, fr, tracks, prev2curr, stage)
+            losses, tracks, frame_out = self._frame(bev, fr, tracks, prev2curr, stage, dt)
             if trace is not None:
                 frame_out["bev"] = bev
                 trace.append(frame_out)
@@ -262,9 +269,18 @@ class UniAD(nn.Module):
         return totals
 
     def _frame(
-        self, bev: Tensor, fr: dict[str, Any], tracks: TrainTracks, prev2curr: Tensor, stage: int
+        self,
+        bev: Tensor,
+        fr: dict[str, Any],
+        tracks: TrainTracks,
+        prev2curr: Tensor,
+        stage: int,
+        dt_s: float = 0.0,
     ) -> tuple[dict[str, Tensor], TrainTracks, dict[str, Tensor]]:
-        """One frame of ``forward_train``: losses, the next slots, and the frame's outputs."""
+        """One frame of ``forward_train``: losses, the next slots, and the frame's outputs.
+
+        ``dt_s``: seconds since the previous frame of the clip (the velocity update's step).
+        """
         if stage == 2 and self.config.planner.plan_only:
             return self._plan_only(bev, fr), tracks, {}
         dev = bev.device
@@ -276,7 +292,8 @@ class UniAD(nn.Module):
         gt_code = torch.from_numpy(encode_boxes(gt_boxes.cpu().numpy())).to(dev)
 
         # --- TrackFormer -------------------------------------------------------------------
-        ref = compensate_refs(tracks.ref, prev2curr, th)
+        vel = tracks.velocity if self.config.track.velocity_update else None
+        ref = compensate_refs(tracks.ref, prev2curr, th, vel, dt_s)
         out = th(bev, tracks.query, ref, tracks.mask, return_aux=True)
         last = out["aux"][-1]
         target = assign_targets(
@@ -324,6 +341,7 @@ class UniAD(nn.Module):
         slot_feat = out["query_feat"][:, src] * m[..., None]
         slot_pos = out["query_pos"][:, src] * m[..., None]
         slot_ref = out["ref_points"][:, src].detach() * m[..., None]
+        slot_vel = out["box_code"][:, src, 8:10].detach() * m[..., None]
         keep = plan.continued[None, :, None].float()  # memory of continuing slots is kept
         memory = tracks.memory * keep[..., None]
         memory_mask = tracks.memory_mask * keep
@@ -335,6 +353,7 @@ class UniAD(nn.Module):
             gt_ids=plan.gt_ids,
             memory=torch.cat([memory[:, :, 1:], upd["memory_entry"][:, :, None]], dim=2),
             memory_mask=torch.cat([memory_mask[:, :, 1:], m[..., None]], dim=2),
+            velocity=slot_vel,
         )
         frame_out: dict[str, Any] = {
             "track": out,

@@ -9,6 +9,11 @@ taken), ``other_class`` (only a box of another class within 2 m) or ``far`` (no 
 m). Prints the count, the median score and the range from the ego per bin: whether the false
 positives that keep AMOTA at 0 are duplicates of found objects or detections of nothing
 (docs/TRAINING.md).
+
+Then, by track age (frames since the id was born): for every track born within 2 m of a GT
+box, the distance to that same GT instance while it is annotated, the share within 2 m and
+the median score, and how many outputs the track gave after its instance left the annotations:
+whether tracks stay on their object.
 """
 
 from __future__ import annotations
@@ -43,9 +48,13 @@ def main() -> int:
         k: [] for k in ("tp", "dup", "other_class", "far")
     }  # (score, range from the ego, distance to the nearest GT box)
     frames = 0
+    ages = 10  # the last age bin holds every older track
+    follow: dict[int, list[tuple[float, float]]] = {a: [] for a in range(ages + 1)}
+    orphaned = np.zeros(ages + 1, dtype=np.int64)
     for scene in ds.scene_names()[: args.scenes]:
         state = None
-        for tok in ds.scene_samples(scene)[: args.frames]:
+        owner: dict[int, tuple[int | None, int]] = {}  # track id -> (GT instance, birth frame)
+        for fi, tok in enumerate(ds.scene_samples(scene)[: args.frames]):
             s = ds.load(tok)
             if state is None:
                 state = rt.new_state(_calibration(s))
@@ -53,6 +62,22 @@ def main() -> int:
             frames += 1
             gt = s.gt_boxes[:, :2]
             gt_cls = np.array([CLASSES[int(c)] for c in s.gt_labels])
+            inst = [int(i) for i in s.gt_instance_ids]
+            for t in res["tracks"]:
+                c = np.asarray(t["center"][:2])
+                if t["id"] not in owner:
+                    d = np.linalg.norm(gt - c, axis=1) if len(gt) else np.full(1, np.inf)
+                    j = int(np.argmin(d))
+                    owner[t["id"]] = (inst[j] if d[j] < MATCH_M else None, fi)
+                o, born = owner[t["id"]]
+                if o is None:
+                    continue
+                age = min(fi - born, ages)
+                if o in inst:
+                    err = float(np.linalg.norm(gt[inst.index(o)] - c))
+                    follow[age].append((err, float(t["score"])))
+                else:
+                    orphaned[age] += 1
             taken: set[int] = set()
             for t in sorted(res["tracks"], key=lambda t: -t["score"]):
                 c = np.asarray(t["center"][:2])
@@ -78,6 +103,18 @@ def main() -> int:
             f"ego <20 m {np.mean(rng < 20):.2f}, 20-35 m {np.mean((rng >= 20) & (rng < 35)):.2f}, "
             f">35 m {np.mean(rng >= 35):.2f}"
             + (f"  nearest GT median {np.median(a[:, 2]):.1f} m" if kind == "far" else "")
+        )
+    print("tracks born within 2 m of a GT box, by age (frames since birth):")
+    for age in range(ages + 1):
+        rows = np.asarray(follow[age]).reshape(-1, 2)
+        label = f"{age:>3d}" if age < ages else f">={ages}"
+        if not len(rows):
+            print(f"  age {label}: n=0, after the instance left {orphaned[age]}")
+            continue
+        print(
+            f"  age {label}: n={len(rows):5d}  distance to its instance median "
+            f"{np.median(rows[:, 0]):.2f} m, within 2 m {np.mean(rows[:, 0] < MATCH_M):.2f}, "
+            f"score median {np.median(rows[:, 1]):.2f}; after the instance left {orphaned[age]}"
         )
     return 0
 

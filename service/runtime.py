@@ -334,6 +334,9 @@ class Runtime:
             float(self.config["bev"]["z_range"][0]),
             float(self.config["bev"]["z_range"][1]),
         )
+        # the official velo_update of the track reference points; a manifest written before
+        # the option existed describes a model trained without it
+        self.velocity_update = bool(self.config["track"].get("velocity_update", False))
         self.model_name = str(self.manifest["model"]["name"])
         self.model_version = str(self.manifest["model"]["version"])
         rt = self.manifest.get("runtime", {})
@@ -467,7 +470,10 @@ class Runtime:
         self._check_cells_seen(e2i[0])
         if not first and new.track_mask.any():
             m = new.track_mask
-            new.track_ref[m] = compensate_refs(new.track_ref[m], p2c, self.grid, self.z_range)
+            vel = new.track_boxes[m, 7:9] if self.velocity_update else None
+            new.track_ref[m] = compensate_refs(
+                new.track_ref[m], p2c, self.grid, self.z_range, vel, dt
+            )
         timing["preprocess"] = _ms(t_start)
 
         f32 = np.float32

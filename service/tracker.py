@@ -102,17 +102,26 @@ def push_memory(state: StreamState, entry: np.ndarray) -> None:
 
 
 def compensate_refs(
-    ref: np.ndarray, prev2curr: np.ndarray, grid: BEVGrid, z_range: tuple[float, float]
+    ref: np.ndarray,
+    prev2curr: np.ndarray,
+    grid: BEVGrid,
+    z_range: tuple[float, float],
+    velocity: np.ndarray | None = None,
+    dt_s: float = 0.0,
 ) -> np.ndarray:
     """Move reference points (Nt, 3) in [0, 1] from the previous into the current ego frame.
 
     x, y are normalised over the grid extent and z over ``z_range``; the result is clipped
-    to [0, 1] (a point that left the grid stays on its border).
+    to [0, 1] (a point that left the grid stays on its border). With ``velocity`` (Nt, 2) m/s
+    in the previous ego frame, each point first moves by ``velocity * dt_s`` (the official
+    ``velo_update``).
     """
     ref = np.asarray(ref, dtype=np.float64)
     xy = grid.denormalize(ref[:, :2])
     z0, z1 = z_range
     z = ref[:, 2] * (z1 - z0) + z0
+    if velocity is not None:
+        xy = xy + np.asarray(velocity, dtype=np.float64).reshape(-1, 2) * dt_s
     p = np.concatenate([xy, z[:, None]], axis=1) @ prev2curr[:3, :3].T + prev2curr[:3, 3]
     out = np.concatenate([grid.normalize(p[:, :2]), ((p[:, 2] - z0) / (z1 - z0))[:, None]], 1)
     return np.clip(out, 0.0, 1.0).astype(np.float32)

@@ -118,6 +118,10 @@ def test_save_and_load_round_trip(tmp_path):
     ckpt = load_checkpoint(path)
     assert ckpt["progress"] == {"step": 7}
     assert UniADConfig.from_dict(ckpt["config"]) == cfg
+    # a config stored before track.velocity_update existed describes a model trained without it
+    old = {**ckpt["config"], "track": dict(ckpt["config"]["track"])}
+    del old["track"]["velocity_update"]
+    assert cfg.track.velocity_update and not UniADConfig.from_dict(old).track.velocity_update
     rebuilt = model_from_checkpoint(path)
     for (k, a), (_, b) in zip(
         model.state_dict().items(), rebuilt.state_dict().items(), strict=True

@@ -142,6 +142,24 @@ def test_compensate_refs_moves_points_with_the_ego():
     assert torch.allclose(out, torch.tensor([[[-5.0, 10.0, 0.5]]]), atol=1e-4)
 
 
+def test_compensate_refs_moves_points_by_velocity_first():
+    # the official velo_update: the point moves by v * dt in the previous ego frame, then
+    # the ego motion applies
+    track = _track_former(decoder_layers=1)
+    ref = track.normalize(torch.tensor([[[10.0, 3.0, 0.5], [-4.0, 1.0, 0.0]]]))
+    p2c = torch.eye(4)[None]
+    p2c[0, 0, 3] = -2.0
+    vel = torch.tensor([[[4.0, -2.0], [0.0, 0.0]]])
+    out = track.denormalize(compensate_refs(ref, p2c, track, vel, 0.5))
+    # (10 + 2, 3 - 1) - (2, 0) = (10, 2); the still point only moves with the ego
+    assert torch.allclose(out[0, 0], torch.tensor([10.0, 2.0, 0.5]), atol=1e-4)
+    assert torch.allclose(out[0, 1], torch.tensor([-6.0, 1.0, 0.0]), atol=1e-4)
+    # without a velocity (or dt 0) it is the ego-motion-only compensation
+    assert torch.allclose(
+        compensate_refs(ref, p2c, track, vel, 0.0), compensate_refs(ref, p2c, track)
+    )
+
+
 def test_hungarian_match_picks_the_obvious_assignment():
     logits = torch.full((4, C), -5.0)
     logits[1, 0] = logits[3, 8] = 5.0

@@ -81,6 +81,7 @@ def synthetic_clip(cfg, n_frames: int = 3, seed: int = 0) -> list[dict]:
                 "ego_future_valid": torch.ones(6, dtype=torch.bool),
                 "ego_size": torch.tensor([1.85, 4.08, 1.5]),
                 "scene_start": t == 0,
+                "timestamp_us": 1_600_000_000_000_000 + t * 500_000,
             }
         )
     return clip
@@ -192,6 +193,39 @@ def test_track_ids_are_carried_from_frame_to_frame(stage1, cfg):
             assert not hit.any(), f"instance {inst} matched to a detection query in frame {t}"
     # instance 13 was new in frame 1: matched to exactly one detection query
     assert int((trace[1]["target"][:nd] == 2).sum()) == 1
+
+
+@pytest.mark.parametrize("velocity_update", [True, False])
+def test_slot_reference_points_take_the_velocity_step(cfg, monkeypatch, velocity_update):
+    import copy
+
+    import model.uniad as uniad_mod
+
+    calls = []
+    real = uniad_mod.compensate_refs
+
+    def spy(ref, prev2curr, track, velocity=None, dt_s=0.0):
+        calls.append((None if velocity is None else velocity.clone(), dt_s))
+        return real(ref, prev2curr, track, velocity, dt_s)
+
+    monkeypatch.setattr(uniad_mod, "compensate_refs", spy)
+    c = copy.deepcopy(cfg)
+    c.track.velocity_update = velocity_update
+    _, _, trace = _run(c, synthetic_clip(c, n_frames=2), stage=1, deterministic_slots=True)
+    assert [dt for _, dt in calls] == [0.0, 0.5]  # seconds since the clip's previous frame
+    if not velocity_update:
+        assert all(v is None for v, _ in calls)
+        return
+    # frame 1 moves each live slot by the velocity its frame-0 candidate predicted: with no
+    # random drop or false positives the slots are exactly the GT-matched candidates
+    vel = calls[1][0][0]  # (Nt, 2)
+    live = trace[0]["slot_mask"] > 0.5
+    assert live.sum() == 2 and not vel[~live].any()
+    matched = torch.nonzero(trace[0]["target"] >= 0).flatten()
+    expected = trace[0]["track"]["box_code"][0, matched, 8:10]
+    assert torch.allclose(
+        torch.sort(vel[live].flatten()).values, torch.sort(expected.flatten()).values
+    )
 
 
 def test_scene_start_resets_tracks(cfg):

@@ -232,6 +232,41 @@ def test_track_ids_persist_and_slots_follow_ego_motion(runtime: Runtime) -> None
         np.testing.assert_allclose(c1[tid], centres[tid] - [2.5, 0.0], atol=1e-3)
 
 
+class MovingFakeBackend(FakeBackend):
+    """The double with every box moving at 3 m/s along +x of its frame."""
+
+    def _track(self, bev, track_query, track_ref, track_mask):
+        out = super()._track(bev, track_query, track_ref, track_mask)
+        out["box_code"][0, :, 8] = 3.0
+        return out
+
+
+@pytest.mark.parametrize("velocity_update", [True, None])
+def test_slots_move_by_their_velocity_when_the_model_was_trained_so(
+    tmp_path: Path, velocity_update: bool | None
+) -> None:
+    cfg = _tiny_cfg()
+    if velocity_update is None:  # a manifest written before the option existed
+        del cfg["track"]["velocity_update"]
+    files = {}
+    for g in GRAPHS:
+        (tmp_path / f"{g}.onnx").write_bytes(b"placeholder")
+        files[g] = f"{g}.onnx"
+    write_manifest(tmp_path, build_manifest(tmp_path, cfg, files, exporter="test double"))
+    rt = Runtime(tmp_path, backend=MovingFakeBackend(_tiny_cfg()), overlap=False)
+    assert rt.velocity_update is bool(velocity_update)
+    state = rt.new_state(_calib())
+    state, res0 = rt.step(state, _frame(0))
+    centres = {t["id"]: np.array(t["center"][:2]) for t in res0["tracks"]}
+    state, res1 = rt.step(state, _frame(1))  # 0.5 s later, ego 2.5 m further along +x
+    c1 = {t["id"]: np.array(t["center"][:2]) for t in res1["tracks"]}
+    common = set(centres) & set(c1)
+    assert common
+    moved = 3.0 * 0.5 if velocity_update else 0.0
+    for tid in common:
+        np.testing.assert_allclose(c1[tid], centres[tid] + [moved - 2.5, 0.0], atol=1e-3)
+
+
 def test_results_do_not_depend_on_include_flags_and_omitted_keys_are_none(runtime: Runtime) -> None:
     s0 = runtime.new_state(_calib())
     sa, ra = runtime.step(s0, _frame(0), include_map=True, include_occupancy=True)

@@ -103,6 +103,18 @@ def test_compensate_refs_moves_points_with_the_ego() -> None:
     assert out[0, 2] == pytest.approx(6.0 / 8.0)
 
 
+def test_compensate_refs_applies_velocity_before_the_ego_motion() -> None:
+    grid = BEVGrid()
+    z_range = (-5.0, 3.0)
+    prev2ego_new = np.linalg.inv(transform([5.0, 0.0, 0.0], yaw_to_quat(np.pi / 2)))
+    ref = np.array([[*grid.normalize(np.array([10.0, 0.0])), 0.5]], np.float32)
+    # 4 m/s along the old y for 0.5 s: (10, 2) in the old frame -> (2, -5) in the new one
+    out = compensate_refs(ref, prev2ego_new, grid, z_range, np.array([[0.0, 4.0]]), 0.5)
+    np.testing.assert_allclose(grid.denormalize(out[:, :2])[0], [2.0, -5.0], atol=1e-4)
+    still = compensate_refs(ref, prev2ego_new, grid, z_range, np.zeros((1, 2)), 0.5)
+    np.testing.assert_allclose(still, compensate_refs(ref, prev2ego_new, grid, z_range))
+
+
 def test_sigmoid_is_stable() -> None:
     x = np.array([-1000.0, 0.0, 1000.0])
     np.testing.assert_allclose(sigmoid(x), [0.0, 0.5, 1.0])
