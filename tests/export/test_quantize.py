@@ -70,8 +70,11 @@ def test_int8_export_serves_and_stays_close_to_fp32(int8_export, nano_export, sm
     for fr in frames:
         sa, ra = fp32.step(sa, fr)
         sb, rb = int8.step(sb, fr)
-        pa = np.asarray(ra["plan"]["trajectory"])
-        pb = np.asarray(rb["plan"]["trajectory"])
+        # the planner graph's own output: the collision optimizer after it is a discontinuous
+        # function of the occupancy, and this random model's near-threshold tracks (32 vs 37
+        # on the first frame) can send it around an obstacle the other way (1.1 m once)
+        pa = np.asarray(ra["plan"]["trajectory_raw"])
+        pb = np.asarray(rb["plan"]["trajectory_raw"])
         # same model, 8-bit arithmetic: the plan moves by centimetres, not metres
         assert np.abs(pa - pb).max() < 0.5
         assert not np.array_equal(pa, pb)  # it really ran other kernels

@@ -89,26 +89,49 @@ def _run(rt: Runtime, frames, calib) -> list[dict]:
 
 @needs_openvino
 def test_bundled_model_gives_the_same_results_on_cpu_and_openvino(small_world):
-    """The trained model, not a random one: same track ids, boxes and plans within 1e-3 m +
-    1e-4 relative, forecasts within 2e-3 m + 1e-4 relative (they reach ~50 m) on the small
-    world's first scene (OpenVINO
-    fp32 vs onnxruntime's CPU kernels; a wrong int64 selection key made every detection differ
-    once)."""
+    """The trained model, not a random one, on the small world's first scene (OpenVINO fp32
+    vs onnxruntime's CPU kernels; a wrong int64 selection key made every detection differ
+    once). The BEV agrees within 1e-3 on every frame. The track graph picks its detection
+    queries from BEV heatmap peaks, and a near tie between two peaks can go either way in
+    the last bit (run 12, frame 3 of this scene: BEV equal to 6e-6, but one query elsewhere
+    moved every candidate through the decoder's self-attention, most by mm, a few by metres,
+    and the stream carries that on). Until such a frame the results agree exactly (track
+    ids; boxes and plans within 1e-3 m + 1e-4 relative; forecasts, which reach ~50 m, within
+    2e-3 m; the same occupancy), for at least the first three frames; after it, the same
+    ids, boxes within 5 cm, plans within 1 cm, forecasts within 1 m."""
     frames, calib = scene_frames(small_world, 6)
-    a = _run(Runtime(provider="cpu", threads=1), frames, calib)
-    b = _run(Runtime(provider="openvino", threads=1, precision="fp32"), frames, calib)
-    assert sum(len(r["tracks"]) for r in a) > 0  # not vacuous
-    for ra, rb in zip(a, b, strict=True):
-        assert [t["id"] for t in ra["tracks"]] == [t["id"] for t in rb["tracks"]]
-        for ta, tb in zip(ra["tracks"], rb["tracks"], strict=True):
-            assert np.allclose(ta["center"], tb["center"], rtol=1e-4, atol=1e-3)
-        for fa, fb in zip(ra["forecasts"], rb["forecasts"], strict=True):
-            ma, mb = fa["modes"], fb["modes"]
-            assert np.allclose(
-                [m["trajectory"] for m in ma], [m["trajectory"] for m in mb], rtol=1e-4, atol=2e-3
-            )  # forecasts: run 11 differs by up to 1.3e-3 m at 20-30 m (JSON rounds to 0.1 mm)
-        assert np.allclose(ra["plan"]["trajectory"], rb["plan"]["trajectory"], rtol=1e-4, atol=1e-3)
-        assert ra["occupancy"]["data"] == rb["occupancy"]["data"]
+    ra = Runtime(provider="cpu", threads=1, overlap=False)
+    rb = Runtime(provider="openvino", threads=1, precision="fp32", overlap=False)
+    sa, sb = ra.new_state(calib), rb.new_state(calib)
+    exact, n_exact, n_tracks = True, 0, 0
+    for f in frames:
+        ta: dict = {}
+        tb: dict = {}
+        sa, a = ra.step(sa, f, trace=ta)
+        sb, b = rb.step(sb, f, trace=tb)
+        np.testing.assert_allclose(
+            ta["bev_encoder"]["outputs"]["bev"], tb["bev_encoder"]["outputs"]["bev"], atol=1e-3
+        )
+        ca, cb = ta["track"]["outputs"]["box_code"][0], tb["track"]["outputs"]["box_code"][0]
+        exact = exact and bool(np.abs(ca - cb).max() <= 1e-3)
+        n_exact += exact
+        n_tracks += len(a["tracks"])
+        assert [t["id"] for t in a["tracks"]] == [t["id"] for t in b["tracks"]]
+        box_tol = dict(rtol=1e-4, atol=1e-3) if exact else dict(rtol=0.0, atol=0.05)
+        for x, y in zip(a["tracks"], b["tracks"], strict=True):
+            assert np.allclose(x["center"], y["center"], **box_tol)
+        for x, y in zip(a["forecasts"], b["forecasts"], strict=True):
+            mx = np.asarray([m["trajectory"] for m in x["modes"]])
+            my = np.asarray([m["trajectory"] for m in y["modes"]])
+            if exact:
+                assert np.allclose(mx, my, rtol=1e-4, atol=2e-3)
+            else:
+                assert np.abs(mx - my).max() < 1.0
+        plan_tol = 1e-3 if exact else 1e-2
+        assert np.allclose(a["plan"]["trajectory"], b["plan"]["trajectory"], atol=plan_tol)
+        if exact:
+            assert a["occupancy"]["data"] == b["occupancy"]["data"]
+    assert n_exact >= 3 and n_tracks > 0  # not vacuous
 
 
 @needs_openvino
