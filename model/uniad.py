@@ -34,7 +34,13 @@ from model.memory_bank import MemoryBank
 from model.query_interaction import QueryInteractionModule
 from model.track_former import TrackFormer, compensate_refs
 from service.manifest import MAP_QUERY_SCORE
-from uniad.conventions import MAP_THING_CLASSES, class_index, decode_boxes, encode_boxes
+from uniad.conventions import (
+    BOX_CODE_VELOCITY,
+    MAP_THING_CLASSES,
+    class_index,
+    decode_boxes,
+    encode_boxes,
+)
 
 #: Stage-1 modules (tracking + mapping, with the image and BEV encoders).
 STAGE1_MODULES = (
@@ -341,7 +347,7 @@ class UniAD(nn.Module):
         slot_feat = out["query_feat"][:, src] * m[..., None]
         slot_pos = out["query_pos"][:, src] * m[..., None]
         slot_ref = out["ref_points"][:, src].detach() * m[..., None]
-        slot_vel = out["box_code"][:, src, 8:10].detach() * m[..., None]
+        slot_vel = out["box_code"][:, src, BOX_CODE_VELOCITY].detach() * m[..., None]
         keep = plan.continued[None, :, None].float()  # memory of continuing slots is kept
         memory = tracks.memory * keep[..., None]
         memory_mask = tracks.memory_mask * keep

@@ -78,6 +78,7 @@ from service.validation import (
     parse_calibration,
 )
 from uniad.conventions import (
+    BOX_VELOCITY,
     CAMERAS,
     COMMANDS,
     MAP_THING_CLASSES,
@@ -470,7 +471,7 @@ class Runtime:
         self._check_cells_seen(e2i[0])
         if not first and new.track_mask.any():
             m = new.track_mask
-            vel = new.track_boxes[m, 7:9] if self.velocity_update else None
+            vel = new.track_boxes[m, BOX_VELOCITY] if self.velocity_update else None
             new.track_ref[m] = compensate_refs(
                 new.track_ref[m], p2c, self.grid, self.z_range, vel, dt
             )

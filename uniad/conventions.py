@@ -241,6 +241,8 @@ OCC_FAR_HALF_M = 50.0
 #: Column order of a 3D box array in the ego frame: centre, size (nuScenes w, l, h), yaw, velocity.
 BOX_FIELDS: tuple[str, ...] = ("x", "y", "z", "w", "l", "h", "yaw", "vx", "vy")
 BOX_DIM = len(BOX_FIELDS)
+#: Columns of vx, vy in a BOX_FIELDS box.
+BOX_VELOCITY = slice(BOX_FIELDS.index("vx"), BOX_FIELDS.index("vy") + 1)
 #: Column order of the model's box regression (the official UniAD code order):
 #: centre x, y in metres, log w, log l, centre z, log h, sin yaw, cos yaw, vx, vy.
 BOX_CODE_FIELDS: tuple[str, ...] = (
@@ -256,6 +258,8 @@ BOX_CODE_FIELDS: tuple[str, ...] = (
     "vy",
 )
 BOX_CODE_DIM = len(BOX_CODE_FIELDS)
+#: Columns of vx, vy in a box code.
+BOX_CODE_VELOCITY = slice(BOX_CODE_FIELDS.index("vx"), BOX_CODE_FIELDS.index("vy") + 1)
 
 
 def encode_boxes(boxes: np.ndarray) -> np.ndarray:
