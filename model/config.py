@@ -12,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from uniad import graph_spec
 from uniad.conventions import CLASSES, MAP_STUFF_CLASSES, MAP_THING_CLASSES, BEVGrid
 
 
@@ -175,9 +176,8 @@ class UniADConfig:
             sub = _SECTION_TYPES.get(f.name)
             if sub is not None:
                 names = {sf.name for sf in dataclasses.fields(sub)}
-                if f.name == "track" and "velocity_update" not in v:
-                    # written before the option existed: that model was trained without it
-                    v = {**v, "velocity_update": False}
+                if f.name == "track":
+                    v = {**v, "velocity_update": graph_spec.velocity_update(v)}
                 v = sub(**{k: _tuple(x) for k, x in v.items() if k in names})
             kwargs[f.name] = _tuple(v)
         return cls(**kwargs)

@@ -88,7 +88,7 @@ from uniad.conventions import (
 )
 from uniad.ego_motion import can_bus_vector, prev2curr
 from uniad.geometry import bev_cells_seen, transform
-from uniad.graph_spec import GRAPHS, graph_specs, symbols
+from uniad.graph_spec import GRAPHS, graph_specs, symbols, velocity_update
 from uniad.planning import optimize_plan
 
 __all__ = [
@@ -335,9 +335,7 @@ class Runtime:
             float(self.config["bev"]["z_range"][0]),
             float(self.config["bev"]["z_range"][1]),
         )
-        # the official velo_update of the track reference points; a manifest written before
-        # the option existed describes a model trained without it
-        self.velocity_update = bool(self.config["track"].get("velocity_update", False))
+        self.velocity_update = velocity_update(self.config["track"])
         self.model_name = str(self.manifest["model"]["name"])
         self.model_version = str(self.manifest["model"]["version"])
         rt = self.manifest.get("runtime", {})

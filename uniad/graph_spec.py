@@ -18,6 +18,7 @@ current ego frame); ``*_boxes`` use ``BOX_FIELDS``. Reference points are in [0, 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 #: Graph names in execution order.
@@ -32,6 +33,15 @@ GRAPHS: tuple[str, ...] = (
 )
 
 Spec = dict[str, list[tuple[str, tuple[int, ...], str]]]
+
+
+def velocity_update(track: Mapping[str, Any]) -> bool:
+    """Whether a model moves its track reference points by the predicted velocity x dt before
+    the ego-motion compensation (the official ``velo_update``), from the ``track`` section of a
+    config dict. A config written before the option existed has no key: that model was trained
+    (and is run) without it. The one place of this rule for the model and the runtime.
+    """
+    return bool(track.get("velocity_update", False))
 
 
 def symbols(cfg: dict[str, Any]) -> dict[str, int]:
