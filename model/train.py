@@ -280,10 +280,14 @@ def run_training(args: argparse.Namespace) -> int:
         model.load_state_dict(ckpt["model"])
         progress = ckpt["progress"]
     else:
-        if s.init:
-            _warm_start(model, Path(s.init))
-        traj, labels = collect_agent_trajectories(base, base.scene_names())
-        model.set_motion_anchors(traj, labels, seed=s.seed)
+        warm = _warm_start(model, Path(s.init)) if s.init else {"loaded": []}
+        if "motion_head.kmeans_anchors" in warm["loaded"]:
+            # the init's motion head was trained with these anchors; a new k-means (another
+            # seed, another cluster order) would hand it other modes (a stage-1 run keeps it)
+            print(f"--init {s.init}: keeping its motion anchors")
+        else:
+            traj, labels = collect_agent_trajectories(base, base.scene_names())
+            model.set_motion_anchors(traj, labels, seed=s.seed)
 
     info = {
         "config": cfg.name,

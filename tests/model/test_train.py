@@ -111,3 +111,22 @@ def test_plan_only_stage2_trains_the_planner_alone(small_world, tmp_path):
     }
     assert changed == {"planning_head"}, changed
     assert "planning_head.plan_only_mode_queries" in after
+
+
+def test_warm_start_keeps_the_motion_anchors_its_motion_head_was_trained_with(
+    small_world, tmp_path
+):
+    first = tmp_path / "s1"
+    assert run_training(_args(small_world, first, stage="1", steps1=1)) == 0
+    anchors = _weights(first / "final.pt")["motion_head.kmeans_anchors"]
+    assert anchors.abs().sum() > 0
+    # a fresh run with another seed clusters otherwise (so the check below can fail)
+    fresh = tmp_path / "fresh"
+    assert run_training(_args(small_world, fresh, stage="1", steps1=1, seed=4)) == 0
+    assert not torch.equal(_weights(fresh / "final.pt")["motion_head.kmeans_anchors"], anchors)
+    # warm-started with that seed, the init's anchors stay (a stage-1 run does not retrain the
+    # motion head that learned its modes from them)
+    warm = tmp_path / "warm"
+    args = _args(small_world, warm, stage="1", steps1=1, seed=4, init=str(first / "final.pt"))
+    assert run_training(args) == 0
+    assert torch.equal(_weights(warm / "final.pt")["motion_head.kmeans_anchors"], anchors)
