@@ -95,7 +95,8 @@ def test_bundled_model_gives_the_same_results_on_cpu_and_openvino(small_world):
     queries from BEV heatmap peaks, and a near tie between two peaks can go either way in
     the last bit (run 12, frame 3 of this scene: BEV equal to 6e-6, but one query elsewhere
     moved every candidate through the decoder's self-attention, most by mm, a few by metres,
-    and the stream carries that on). Until such a frame the results agree exactly (track
+    and the stream carries that on). Until the track graph's candidates first differ by more
+    than 1 cm (float noise moves a few by millimetres) the results agree exactly (track
     ids; boxes and plans within 1e-3 m + 1e-4 relative; forecasts, which reach ~50 m, within
     2e-3 m; the same occupancy), for at least the first three frames; after it, the same
     ids, boxes within 5 cm, plans within 1 cm, forecasts within 1 m."""
@@ -113,7 +114,9 @@ def test_bundled_model_gives_the_same_results_on_cpu_and_openvino(small_world):
             ta["bev_encoder"]["outputs"]["bev"], tb["bev_encoder"]["outputs"]["bev"], atol=1e-3
         )
         ca, cb = ta["track"]["outputs"]["box_code"][0], tb["track"]["outputs"]["box_code"][0]
-        exact = exact and bool(np.abs(ca - cb).max() <= 1e-3)
+        # float noise moves a few candidates by up to ~2 mm (run 13, frame 0: one by 1.2 mm,
+        # the median by 8e-6 m); a flipped peak moves some by metres
+        exact = exact and bool(np.abs(ca - cb).max() <= 1e-2)
         n_exact += exact
         n_tracks += len(a["tracks"])
         assert [t["id"] for t in a["tracks"]] == [t["id"] for t in b["tracks"]]
