@@ -283,7 +283,7 @@ def run_training(args: argparse.Namespace) -> int:
         warm = _warm_start(model, Path(s.init)) if s.init else {"loaded": []}
         if "motion_head.kmeans_anchors" in warm["loaded"]:
             # the init's motion head was trained with these anchors; a new k-means (another
-            # seed, another cluster order) would hand it other modes (a stage-1 run keeps it)
+            # seed, another cluster order) would hand it other modes (stage 1 does not retrain it)
             print(f"--init {s.init}: keeping its motion anchors")
         else:
             traj, labels = collect_agent_trajectories(base, base.scene_names())
