@@ -382,7 +382,9 @@ def test_freeze_heap_moves_live_objects_out_of_the_collections() -> None:
         gc.unfreeze()
         assert any(o is cycle for o in gc.get_objects())
         n = freeze_heap()
-        assert n == gc.get_freeze_count() > 0
+        # frozen objects still die by reference counting, also in threads of earlier tests, so
+        # the count can only have fallen since (CI once saw 688944 -> 688941)
+        assert 0 < gc.get_freeze_count() <= n
         assert not any(o is cycle for o in gc.get_objects())  # in the permanent generation
         later: list = []
         later.append(later)
