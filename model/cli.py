@@ -83,6 +83,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="stop with a resumable checkpoint after this many steps of this run",
     )
+    t.add_argument(
+        "--birth-score",
+        dest="birth_score",
+        type=float,
+        default=None,
+        help="a matched detection becomes a training track only at this score, as the runtime "
+        "births at TRACK_NEW_SCORE (default 0: every matched detection, as MOTR / UniAD)",
+    )
     t.add_argument("--cache-dir", dest="cache_dir", default=None, help="decoded-frame cache")
     t.add_argument(
         "--init",

@@ -12,6 +12,10 @@ twin of the runtime lifecycle): continuing slots stay in place, newly matched de
 free slots, a random ``drop_prob`` of live tracks is dropped and, with probability ``fp_ratio``
 per live track, the unmatched detection nearest to it is added as a false-positive track
 (MOTR's QIM ``_random_drop_tracks`` / ``_add_fp_tracks``; centre distance replaces the 2D IoU).
+With ``birth_score`` > 0 (not in MOTR / UniAD, whose training turns every matched detection into
+a track) a matched detection is born as a track only when its score reaches it, as the runtime
+births at ``TRACK_NEW_SCORE``: the objects a weak detector scores low stay with the detection
+queries in the clip's later frames, which is what those queries meet in a stream.
 """
 
 from __future__ import annotations
@@ -124,6 +128,7 @@ def next_slots(
     capacity: int,
     drop_prob: float = 0.0,
     fp_ratio: float = 0.0,
+    birth_score: float = 0.0,
     generator: torch.Generator | None = None,
 ) -> SlotPlan:
     """Plan the next frame's track slots from this frame's assignment (training).
@@ -135,6 +140,7 @@ def next_slots(
         drop_prob: chance to drop a live track (MOTR ``random_drop``; 0 in evaluation).
         fp_ratio: chance per live track to add its nearest unmatched detection as a
             false-positive track (MOTR ``fp_ratio``).
+        birth_score: a matched detection scoring below it is not born (0: every one is).
     """
     dev = target.device
     source = torch.full((capacity,), -1, dtype=torch.long, device=dev)
@@ -152,6 +158,8 @@ def next_slots(
     # newly matched detections, best score first, into free slots
     det = torch.nonzero(target[:num_det] >= 0).flatten()
     det = det[scores[det].argsort(descending=True)]
+    if birth_score > 0 and det.numel():
+        det = det[scores[det] >= birth_score]
     if drop_prob > 0 and det.numel():
         det = det[rand(det.numel()) >= drop_prob]
     live = [int(c) for c in source[source >= 0]] + det.tolist()

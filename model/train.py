@@ -56,6 +56,7 @@ class TrainSettings:
     stop_after: int = 0  # stop (with a resumable checkpoint) after this many steps of this run
     init: str = ""  # warm start: a checkpoint whose same-name, same-shape tensors are loaded
     plan_only: bool = False  # the planning-only ablation: stage 2 trains a BEV-only planner
+    birth_score: float = 0.0  # a matched detection becomes a training track at this score (0: all)
 
 
 class _Stop(Exception):
@@ -268,7 +269,7 @@ def run_training(args: argparse.Namespace) -> int:
         for k in explicit:  # a longer (or shorter) schedule may be asked for on resume
             if k in saved and saved[k] != getattr(s, k):
                 print(f"--resume: {k} {saved[k]} -> {getattr(s, k)} (schedule re-planned)")
-        for k in ("steps1", "steps2", "stage", "seed", "queue_len"):
+        for k in ("steps1", "steps2", "stage", "seed", "queue_len", "birth_score"):
             if k in explicit:
                 continue
             if k in saved and saved[k] != getattr(s, k):
@@ -288,6 +289,7 @@ def run_training(args: argparse.Namespace) -> int:
         else:
             traj, labels = collect_agent_trajectories(base, base.scene_names())
             model.set_motion_anchors(traj, labels, seed=s.seed)
+    model.qim_birth_score = s.birth_score
 
     info = {
         "config": cfg.name,

@@ -95,7 +95,8 @@ class UniAD(nn.Module):
     memory_bank, query_interact, seg_head, motion_head, occ_head, planning_head; the track
     criterion (``criterion``, holding the official ``code_weights``); track_capacity Nt,
     memory_len L; qim_drop / qim_fp_ratio: MOTR's training-time track drop and false-positive
-    track rates.
+    track rates; qim_birth_score: the score a matched detection needs to be born as a training
+    track (0: every matched detection is, as in MOTR; see ``model.matcher.next_slots``).
     """
 
     def __init__(
@@ -116,6 +117,7 @@ class UniAD(nn.Module):
         memory_len: int,
         qim_drop: float = 0.1,
         qim_fp_ratio: float = 0.3,
+        qim_birth_score: float = 0.0,
     ) -> None:
         super().__init__()
         self.config = config
@@ -131,6 +133,7 @@ class UniAD(nn.Module):
         self.criterion = criterion  # the official name of the track criterion
         self.track_capacity, self.memory_len = track_capacity, memory_len
         self.qim_drop, self.qim_fp_ratio = qim_drop, qim_fp_ratio
+        self.qim_birth_score = qim_birth_score
         self.sdc_label = class_index("car")
         self._stage = 1
 
@@ -341,6 +344,7 @@ class UniAD(nn.Module):
             nt,
             drop_prob=self.qim_drop if self.training else 0.0,
             fp_ratio=self.qim_fp_ratio if self.training else 0.0,
+            birth_score=self.qim_birth_score if self.training else 0.0,
         )
         src = plan.source.clamp(min=0)
         m = plan.mask[None]  # (1, Nt)

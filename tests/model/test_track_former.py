@@ -214,6 +214,22 @@ def test_next_slots_keeps_positions_and_fills_free_slots():
     assert fp.source.tolist() == [2, nd + 1, 3] and fp.gt_ids.tolist() == [9, 7, -1]
 
 
+def test_next_slots_births_only_detections_that_reach_birth_score():
+    nd, nt = 4, 3
+    target = torch.tensor([0, -1, 1, -1, -1, 2, -1])  # det 0 -> gt 0, det 2 -> gt 1; slot 1 -> gt 2
+    gt_ids = torch.tensor([5, 6, 7])
+    scores = torch.tensor([0.6, 0.9, 0.2, 0.1, 0.0, 0.05, 0.0])
+    centers = torch.zeros(nd + nt, 2)
+    plan = next_slots(target, gt_ids, scores, centers, nd, nt, birth_score=0.4)
+    # det 2 (0.2) stays unborn: its object is the detection queries' target next frame; the
+    # continuing slot keeps its object whatever its score
+    assert plan.source.tolist() == [0, nd + 1, -1]
+    assert plan.gt_ids.tolist() == [5, 7, -1]
+    assert plan.continued.tolist() == [False, True, False]
+    every = next_slots(target, gt_ids, scores, centers, nd, nt)
+    assert sorted(every.source.tolist()) == [0, 2, nd + 1]
+
+
 def _heatmap_former() -> TrackFormer:
     torch.manual_seed(0)
     return _track_former(1, query_init="bev_heatmap").eval()

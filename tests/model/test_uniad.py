@@ -96,11 +96,12 @@ def _grad_sum(module: torch.nn.Module) -> float:
     return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
 
 
-def _run(cfg, clip, stage, deterministic_slots=False):
+def _run(cfg, clip, stage, deterministic_slots=False, birth_score=0.0):
     torch.manual_seed(0)
     model = build_uniad(cfg)
     if deterministic_slots:
         model.qim_drop = model.qim_fp_ratio = 0.0  # no random track drop / false positives
+    model.qim_birth_score = birth_score
     model.freeze_for_stage(stage)
     model.train()
     trace: list[dict] = []
@@ -236,6 +237,23 @@ def test_scene_start_resets_tracks(cfg):
     target = trace[1]["target"]
     nd = cfg.track.num_det_queries
     assert int((target[:nd] >= 0).sum()) == 3 and int((target[nd:] >= 0).sum()) == 0
+
+
+def test_birth_score_leaves_unborn_objects_to_the_detection_queries(cfg):
+    nd = cfg.track.num_det_queries
+    # no candidate of an untrained model scores 1: nothing is born, so in frame 1 every
+    # instance is again a detection query's target (as in a stream, where only detections
+    # that reach TRACK_NEW_SCORE become tracks)
+    _, losses, trace = _run(
+        cfg, synthetic_clip(cfg, n_frames=2), stage=1, deterministic_slots=True, birth_score=1.0
+    )
+    assert torch.isfinite(losses["loss"])
+    assert float(trace[0]["slot_mask"].sum()) == 0
+    target = trace[1]["target"]
+    assert int((target[:nd] >= 0).sum()) == 3 and int((target[nd:] >= 0).sum()) == 0
+    # the default (0) births every matched detection, as MOTR does
+    _, _, born = _run(cfg, synthetic_clip(cfg, n_frames=2), stage=1, deterministic_slots=True)
+    assert float(born[0]["slot_mask"].sum()) == 2
 
 
 def test_frames_without_objects_or_map(cfg):
