@@ -91,6 +91,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a matched detection becomes a training track only at this score, as the runtime "
         "births at TRACK_NEW_SCORE (default 0: every matched detection, as MOTR / UniAD)",
     )
+    t.add_argument(
+        "--active-dist",
+        dest="active_dist",
+        type=float,
+        default=None,
+        help="a training track ends once its predicted centre is this many metres off its "
+        "instance (default 0: never; MOTR ends it at IoU <= 0.5)",
+    )
     t.add_argument("--cache-dir", dest="cache_dir", default=None, help="decoded-frame cache")
     t.add_argument(
         "--init",

@@ -15,7 +15,11 @@ per live track, the unmatched detection nearest to it is added as a false-positi
 With ``birth_score`` > 0 (not in MOTR / UniAD, whose training turns every matched detection into
 a track) a matched detection is born as a track only when its score reaches it, as the runtime
 births at ``TRACK_NEW_SCORE``: the objects a weak detector scores low stay with the detection
-queries in the clip's later frames, which is what those queries meet in a stream.
+queries in the clip's later frames, which is what those queries meet in a stream. With
+``active_dist`` > 0 a track continues only while its predicted centre is within that many metres
+of its instance (the centre-distance twin of MOTR's ``iou > 0.5`` for active tracks, which
+``docs/MODEL.md`` lists as a difference): a track that drifted off its object ends and the
+object goes back to the detection queries.
 """
 
 from __future__ import annotations
@@ -129,6 +133,8 @@ def next_slots(
     drop_prob: float = 0.0,
     fp_ratio: float = 0.0,
     birth_score: float = 0.0,
+    gt_centers: Tensor | None = None,
+    active_dist: float = 0.0,
     generator: torch.Generator | None = None,
 ) -> SlotPlan:
     """Plan the next frame's track slots from this frame's assignment (training).
@@ -141,6 +147,9 @@ def next_slots(
         fp_ratio: chance per live track to add its nearest unmatched detection as a
             false-positive track (MOTR ``fp_ratio``).
         birth_score: a matched detection scoring below it is not born (0: every one is).
+        gt_centers: (G, 2) metres, this frame's GT centres (needed with ``active_dist``).
+        active_dist: a slot continues only while its centre is within this many metres of its
+            instance (0: whatever the distance).
     """
     dev = target.device
     source = torch.full((capacity,), -1, dtype=torch.long, device=dev)
@@ -150,10 +159,18 @@ def next_slots(
     def rand(n: int) -> Tensor:
         return torch.rand(n, generator=generator).to(dev)
 
-    # continuing slots keep their position
+    if active_dist > 0 and gt_centers is None:
+        raise ValueError("next_slots: active_dist needs gt_centers")
+    # continuing slots keep their position (while on their object, with active_dist)
     for s in range(capacity):
         c = num_det + s
-        if target[c] >= 0 and (drop_prob <= 0 or float(rand(1)) >= drop_prob):
+        if target[c] < 0:
+            continue
+        if active_dist > 0:
+            gap = torch.linalg.vector_norm(centers[c].float() - gt_centers[target[c]].float())
+            if float(gap) >= active_dist:
+                continue
+        if drop_prob <= 0 or float(rand(1)) >= drop_prob:
             source[s], slot_ids[s], continued[s] = c, gt_ids[target[c]], True
     # newly matched detections, best score first, into free slots
     det = torch.nonzero(target[:num_det] >= 0).flatten()

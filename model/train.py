@@ -57,6 +57,7 @@ class TrainSettings:
     init: str = ""  # warm start: a checkpoint whose same-name, same-shape tensors are loaded
     plan_only: bool = False  # the planning-only ablation: stage 2 trains a BEV-only planner
     birth_score: float = 0.0  # a matched detection becomes a training track at this score (0: all)
+    active_dist: float = 0.0  # a training track ends this far (m) off its instance (0: never)
 
 
 class _Stop(Exception):
@@ -269,7 +270,7 @@ def run_training(args: argparse.Namespace) -> int:
         for k in explicit:  # a longer (or shorter) schedule may be asked for on resume
             if k in saved and saved[k] != getattr(s, k):
                 print(f"--resume: {k} {saved[k]} -> {getattr(s, k)} (schedule re-planned)")
-        for k in ("steps1", "steps2", "stage", "seed", "queue_len", "birth_score"):
+        for k in ("steps1", "steps2", "stage", "seed", "queue_len", "birth_score", "active_dist"):
             if k in explicit:
                 continue
             if k in saved and saved[k] != getattr(s, k):
@@ -289,7 +290,7 @@ def run_training(args: argparse.Namespace) -> int:
         else:
             traj, labels = collect_agent_trajectories(base, base.scene_names())
             model.set_motion_anchors(traj, labels, seed=s.seed)
-    model.qim_birth_score = s.birth_score
+    model.qim_birth_score, model.qim_active_dist = s.birth_score, s.active_dist
 
     info = {
         "config": cfg.name,

@@ -96,7 +96,8 @@ class UniAD(nn.Module):
     criterion (``criterion``, holding the official ``code_weights``); track_capacity Nt,
     memory_len L; qim_drop / qim_fp_ratio: MOTR's training-time track drop and false-positive
     track rates; qim_birth_score: the score a matched detection needs to be born as a training
-    track (0: every matched detection is, as in MOTR; see ``model.matcher.next_slots``).
+    track (0: every matched detection is, as in MOTR); qim_active_dist: a training track ends
+    once its centre is that many metres off its instance (0: never; ``model.matcher.next_slots``).
     """
 
     def __init__(
@@ -118,6 +119,7 @@ class UniAD(nn.Module):
         qim_drop: float = 0.1,
         qim_fp_ratio: float = 0.3,
         qim_birth_score: float = 0.0,
+        qim_active_dist: float = 0.0,
     ) -> None:
         super().__init__()
         self.config = config
@@ -133,7 +135,7 @@ class UniAD(nn.Module):
         self.criterion = criterion  # the official name of the track criterion
         self.track_capacity, self.memory_len = track_capacity, memory_len
         self.qim_drop, self.qim_fp_ratio = qim_drop, qim_fp_ratio
-        self.qim_birth_score = qim_birth_score
+        self.qim_birth_score, self.qim_active_dist = qim_birth_score, qim_active_dist
         self.sdc_label = class_index("car")
         self._stage = 1
 
@@ -345,6 +347,8 @@ class UniAD(nn.Module):
             drop_prob=self.qim_drop if self.training else 0.0,
             fp_ratio=self.qim_fp_ratio if self.training else 0.0,
             birth_score=self.qim_birth_score if self.training else 0.0,
+            gt_centers=gt_code[:, :2],
+            active_dist=self.qim_active_dist if self.training else 0.0,
         )
         src = plan.source.clamp(min=0)
         m = plan.mask[None]  # (1, Nt)

@@ -230,6 +230,25 @@ def test_next_slots_births_only_detections_that_reach_birth_score():
     assert sorted(every.source.tolist()) == [0, 2, nd + 1]
 
 
+def test_next_slots_ends_tracks_that_drifted_off_their_instance():
+    nd, nt = 2, 3
+    target = torch.tensor([-1, -1, 0, 1, -1])  # slot 0 -> gt 0, slot 1 -> gt 1
+    gt_ids = torch.tensor([4, 5])
+    gt_centers = torch.tensor([[10.0, 0.0], [-20.0, 5.0]])
+    centers = torch.zeros(nd + nt, 2)
+    centers[nd + 0] = torch.tensor([11.0, 0.5])  # 1.1 m off: on its object
+    centers[nd + 1] = torch.tensor([-20.0, 8.0])  # 3 m off: drifted
+    scores = torch.full((nd + nt,), 0.9)
+    plan = next_slots(
+        target, gt_ids, scores, centers, nd, nt, gt_centers=gt_centers, active_dist=2.0
+    )
+    assert plan.source.tolist() == [nd + 0, -1, -1] and plan.gt_ids.tolist() == [4, -1, -1]
+    # without active_dist both continue, whatever the distance (MOTR without its IoU test)
+    assert next_slots(target, gt_ids, scores, centers, nd, nt).source.tolist() == [2, 3, -1]
+    with pytest.raises(ValueError, match="gt_centers"):
+        next_slots(target, gt_ids, scores, centers, nd, nt, active_dist=2.0)
+
+
 def _heatmap_former() -> TrackFormer:
     torch.manual_seed(0)
     return _track_former(1, query_init="bev_heatmap").eval()

@@ -96,12 +96,12 @@ def _grad_sum(module: torch.nn.Module) -> float:
     return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
 
 
-def _run(cfg, clip, stage, deterministic_slots=False, birth_score=0.0):
+def _run(cfg, clip, stage, deterministic_slots=False, birth_score=0.0, active_dist=0.0):
     torch.manual_seed(0)
     model = build_uniad(cfg)
     if deterministic_slots:
         model.qim_drop = model.qim_fp_ratio = 0.0  # no random track drop / false positives
-    model.qim_birth_score = birth_score
+    model.qim_birth_score, model.qim_active_dist = birth_score, active_dist
     model.freeze_for_stage(stage)
     model.train()
     trace: list[dict] = []
@@ -254,6 +254,21 @@ def test_birth_score_leaves_unborn_objects_to_the_detection_queries(cfg):
     # the default (0) births every matched detection, as MOTR does
     _, _, born = _run(cfg, synthetic_clip(cfg, n_frames=2), stage=1, deterministic_slots=True)
     assert float(born[0]["slot_mask"].sum()) == 2
+
+
+def test_active_dist_ends_tracks_off_their_instance(cfg):
+    nd = cfg.track.num_det_queries
+    # no untrained box is within 1 um of its instance: every followed instance is dropped
+    # after the frame it was a slot's target in, and goes back to a detection query
+    _, _, trace = _run(
+        cfg, synthetic_clip(cfg), stage=1, deterministic_slots=True, active_dist=1e-6
+    )
+    assert sorted(trace[0]["slot_gt_ids"][trace[0]["slot_mask"] > 0.5].tolist()) == [11, 12]
+    # frame 1: 11 and 12 were the slots' targets and are dropped; 13 (new) is born
+    assert trace[1]["slot_gt_ids"][trace[1]["slot_mask"] > 0.5].tolist() == [13]
+    assert int((trace[1]["target"][nd:] >= 0).sum()) == 2
+    # frame 2: 11 and 12 are detection-query targets again
+    assert int((trace[2]["target"][:nd] >= 0).sum()) == 2
 
 
 def test_frames_without_objects_or_map(cfg):
