@@ -10,13 +10,14 @@ the detection scores between queries within 1 m of a GT box and queries farther 
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _replay import open_replay, probe_parser  # noqa: E402  (scripts/ is on sys.path)
 
 
 def _auc(pos: np.ndarray, neg: np.ndarray) -> float:
@@ -27,19 +28,15 @@ def _auc(pos: np.ndarray, neg: np.ndarray) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", type=Path, default=None, help="export directory (default: bundled)")
-    ap.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    ap = probe_parser(__doc__)
     ap.add_argument("--frames", type=int, default=20, help="keyframes of the first scene")
     ap.add_argument("--auc-frames", type=int, default=10, help="keyframes per scene for the AUC")
     args = ap.parse_args()
 
     from metrics.evaluate import _calibration, _frame
-    from service.runtime import Frame, Runtime
-    from uniad.dataset import NuScenesDataset
+    from service.runtime import Frame
 
-    ds = NuScenesDataset(args.data, split="all")
-    rt = Runtime(args.models, threads=1)
+    ds, rt = open_replay(args)
     nd = rt.sym["Nd"]
     rows, near, far = [], [], []
     for si, scene in enumerate(ds.scene_names()[:2]):

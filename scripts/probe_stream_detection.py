@@ -19,13 +19,14 @@ slots silence the detection queries.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _replay import open_replay, probe_parser  # noqa: E402  (scripts/ is on sys.path)
 
 MATCH_M = 2.0
 #: The devkit's tracking class ranges (``tracking_nips_2019``), metres from the ego.
@@ -53,21 +54,17 @@ def _covered(gt: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", type=Path, default=None, help="export directory (default: bundled)")
-    ap.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    ap = probe_parser(__doc__)
     ap.add_argument("--scenes", type=int, default=6, help="first N scenes")
     ap.add_argument("--frames", type=int, default=40, help="keyframes per scene")
     args = ap.parse_args()
 
     from metrics.evaluate import _calibration, _frame
-    from service.runtime import Frame, Runtime
+    from service.runtime import Frame
     from service.tracker import sigmoid
     from uniad.conventions import CLASSES, TRACK_NEW_SCORE, decode_boxes
-    from uniad.dataset import NuScenesDataset
 
-    ds = NuScenesDataset(args.data, split="all")
-    rt = Runtime(args.models, threads=1)
+    ds, rt = open_replay(args)
     nd = rt.sym["Nd"]
     scenes = ds.scene_names()[: args.scenes]
     # counts[mode][class] = [GT boxes, covered by a detection candidate, covered by a track]

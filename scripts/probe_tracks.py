@@ -18,7 +18,6 @@ whether tracks stay on their object.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -26,24 +25,22 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _replay import open_replay, probe_parser  # noqa: E402  (scripts/ is on sys.path)
+
 MATCH_M = 2.0
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", type=Path, default=None, help="export directory (default: bundled)")
-    ap.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    ap = probe_parser(__doc__)
     ap.add_argument("--scenes", type=int, default=6, help="first N scenes")
     ap.add_argument("--frames", type=int, default=40, help="keyframes per scene")
     args = ap.parse_args()
 
     from metrics.evaluate import _calibration, _frame
-    from service.runtime import Frame, Runtime
+    from service.runtime import Frame
     from uniad.conventions import CLASSES
-    from uniad.dataset import NuScenesDataset
 
-    ds = NuScenesDataset(args.data, split="all")
-    rt = Runtime(args.models, threads=1)
+    ds, rt = open_replay(args)
     bins: dict[str, list[tuple[float, float, float]]] = {
         k: [] for k in ("tp", "dup", "other_class", "far")
     }  # (score, range from the ego, distance to the nearest GT box)

@@ -1,0 +1,26 @@
+"""What the probe scripts share: the ``--models`` / ``--data`` arguments and the replay objects."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def probe_parser(doc: str) -> argparse.ArgumentParser:
+    """A parser with ``--models`` (default: the bundled model) and ``--data`` (required)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--models", type=Path, default=None, help="export directory (default: bundled)")
+    ap.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    return ap
+
+
+def open_replay(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(dataset over every scene of ``args.data``, a one-thread Runtime of ``args.models``)."""
+    from service.runtime import Runtime
+    from uniad.dataset import NuScenesDataset
+
+    return NuScenesDataset(args.data, split="all"), Runtime(args.models, threads=1)
