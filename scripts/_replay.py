@@ -10,11 +10,15 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def probe_parser(doc: str) -> argparse.ArgumentParser:
-    """A parser with ``--models`` (default: the bundled model) and ``--data`` (required)."""
+def probe_parser(doc: str, scenes: int | None = None) -> argparse.ArgumentParser:
+    """A parser with ``--models`` (default: the bundled model) and ``--data`` (required); with
+    ``scenes``, also ``--scenes`` (that default) and ``--frames`` (40 keyframes per scene)."""
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--models", type=Path, default=None, help="export directory (default: bundled)")
     ap.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    if scenes is not None:
+        ap.add_argument("--scenes", type=int, default=scenes, help="first N scenes")
+        ap.add_argument("--frames", type=int, default=40, help="keyframes per scene")
     return ap
 
 

@@ -54,10 +54,7 @@ def _covered(gt: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def main() -> int:
-    ap = probe_parser(__doc__)
-    ap.add_argument("--scenes", type=int, default=6, help="first N scenes")
-    ap.add_argument("--frames", type=int, default=40, help="keyframes per scene")
-    args = ap.parse_args()
+    args = probe_parser(__doc__, scenes=6).parse_args()
 
     from metrics.evaluate import _calibration, _frame
     from service.runtime import Frame
