@@ -1,13 +1,12 @@
-"""What the probe scripts share: the ``--models`` / ``--data`` arguments and the replay objects."""
+"""What the probe scripts share: the ``--models`` / ``--data`` arguments and the replay objects.
+
+The scripts put the repository root on ``sys.path`` before they import this module."""
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def probe_parser(doc: str, scenes: int | None = None) -> argparse.ArgumentParser:

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when loaded from elsewhere
 
-from _replay import open_replay, probe_parser  # noqa: E402  (scripts/ is on sys.path)
+from _replay import open_replay, probe_parser  # noqa: E402
 
 
 def _auc(pos: np.ndarray, neg: np.ndarray) -> float:

@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when loaded from elsewhere
 
-from _replay import open_replay, probe_parser  # noqa: E402  (scripts/ is on sys.path)
+from _replay import open_replay, probe_parser  # noqa: E402
 
 MATCH_M = 2.0
 #: The devkit's tracking class ranges (``tracking_nips_2019``), metres from the ego.
