@@ -99,6 +99,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a training track ends once its predicted centre is this many metres off its "
         "instance (default 0: never; MOTR ends it at IoU <= 0.5)",
     )
+    t.add_argument(
+        "--background-dist",
+        dest="background_dist",
+        type=float,
+        default=None,
+        help="a training track whose predicted centre is this many metres or more off its "
+        "instance is background in the classification loss (its score is taught to fall) and "
+        "ends; its instance is matched anew (default 0: a track is its instance's positive "
+        "wherever its box is, as MOTR / UniAD)",
+    )
     t.add_argument("--cache-dir", dest="cache_dir", default=None, help="decoded-frame cache")
     t.add_argument(
         "--init",

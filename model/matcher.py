@@ -19,7 +19,11 @@ queries in the clip's later frames, which is what those queries meet in a stream
 ``active_dist`` > 0 a track continues only while its predicted centre is within that many metres
 of its instance (the centre-distance twin of MOTR's ``iou > 0.5`` for active tracks, which
 ``docs/MODEL.md`` lists as a difference): a track that drifted off its object ends and the
-object goes back to the detection queries.
+object goes back to the detection queries. With ``background_dist`` > 0 (``assign_targets``;
+not in MOTR / UniAD, where a slot is its instance's positive wherever its box is) a slot whose
+predicted centre is that many metres or more off its instance is background in the loss, so
+its score is taught to fall before the runtime reports it; its instance is matched anew to the
+detection queries, and the slot, having no target, ends.
 """
 
 from __future__ import annotations
@@ -76,6 +80,7 @@ def assign_targets(
     gt_labels: Tensor,
     gt_code: Tensor,
     num_det: int,
+    background_dist: float = 0.0,
 ) -> Tensor:
     """GT index (or -1) for each of the Nq = Nd + Nt candidates of one frame.
 
@@ -85,6 +90,9 @@ def assign_targets(
         slot_mask: (Nt,) 1.0 for a live slot.
         gt_ids: (G,) int64 instance ids of this frame's GT boxes; gt_labels (G,); gt_code (G, 10).
         num_det: Nd.
+        background_dist: a slot whose centre (``box_code`` channels 0-1, metres) is this many
+            metres or more off its instance (``gt_code`` channels 0-1) is background, and the
+            instance is left to the Hungarian matching (0: a slot keeps its instance anywhere).
 
     Returns:
         (Nq,) int64: index into the frame's GT arrays, -1 for background.
@@ -94,6 +102,12 @@ def assign_targets(
     taken = torch.zeros(gt_ids.shape[0], dtype=torch.bool, device=gt_ids.device)
     for s in torch.nonzero((slot_mask > 0.5) & (slot_gt_ids >= 0)).flatten().tolist():
         hit = torch.nonzero(gt_ids == slot_gt_ids[s]).flatten()
+        if hit.numel() and background_dist > 0:
+            gap = torch.linalg.vector_norm(
+                box_code[num_det + s, :2].float() - gt_code[hit[0], :2].float()
+            )
+            if float(gap) >= background_dist:
+                continue
         if hit.numel():
             target[num_det + s] = hit[0]
             taken[hit[0]] = True

@@ -58,6 +58,7 @@ class TrainSettings:
     plan_only: bool = False  # the planning-only ablation: stage 2 trains a BEV-only planner
     birth_score: float = 0.0  # a matched detection becomes a training track at this score (0: all)
     active_dist: float = 0.0  # a training track ends this far (m) off its instance (0: never)
+    background_dist: float = 0.0  # ... and is background in the loss this far off (0: never)
 
 
 class _Stop(Exception):
@@ -270,7 +271,16 @@ def run_training(args: argparse.Namespace) -> int:
         for k in explicit:  # a longer (or shorter) schedule may be asked for on resume
             if k in saved and saved[k] != getattr(s, k):
                 print(f"--resume: {k} {saved[k]} -> {getattr(s, k)} (schedule re-planned)")
-        for k in ("steps1", "steps2", "stage", "seed", "queue_len", "birth_score", "active_dist"):
+        for k in (
+            "steps1",
+            "steps2",
+            "stage",
+            "seed",
+            "queue_len",
+            "birth_score",
+            "active_dist",
+            "background_dist",
+        ):
             if k in explicit:
                 continue
             if k in saved and saved[k] != getattr(s, k):
@@ -291,6 +301,7 @@ def run_training(args: argparse.Namespace) -> int:
             traj, labels = collect_agent_trajectories(base, base.scene_names())
             model.set_motion_anchors(traj, labels, seed=s.seed)
     model.qim_birth_score, model.qim_active_dist = s.birth_score, s.active_dist
+    model.qim_background_dist = s.background_dist
 
     info = {
         "config": cfg.name,

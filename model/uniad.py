@@ -97,7 +97,9 @@ class UniAD(nn.Module):
     memory_len L; qim_drop / qim_fp_ratio: MOTR's training-time track drop and false-positive
     track rates; qim_birth_score: the score a matched detection needs to be born as a training
     track (0: every matched detection is, as in MOTR); qim_active_dist: a training track ends
-    once its centre is that many metres off its instance (0: never; ``model.matcher.next_slots``).
+    once its centre is that many metres off its instance (0: never; ``model.matcher.next_slots``);
+    qim_background_dist: a training track that far or farther off its instance is background in
+    the loss and its instance is matched anew (0: never; ``model.matcher.assign_targets``).
     """
 
     def __init__(
@@ -120,6 +122,7 @@ class UniAD(nn.Module):
         qim_fp_ratio: float = 0.3,
         qim_birth_score: float = 0.0,
         qim_active_dist: float = 0.0,
+        qim_background_dist: float = 0.0,
     ) -> None:
         super().__init__()
         self.config = config
@@ -136,6 +139,7 @@ class UniAD(nn.Module):
         self.track_capacity, self.memory_len = track_capacity, memory_len
         self.qim_drop, self.qim_fp_ratio = qim_drop, qim_fp_ratio
         self.qim_birth_score, self.qim_active_dist = qim_birth_score, qim_active_dist
+        self.qim_background_dist = qim_background_dist
         self.sdc_label = class_index("car")
         self._stage = 1
 
@@ -316,6 +320,7 @@ class UniAD(nn.Module):
             gt_labels,
             gt_code,
             nd,
+            background_dist=self.qim_background_dist if self.training else 0.0,
         )
         cand_valid = torch.cat([torch.ones(nd, device=dev), tracks.mask[0]])
         traj_t, traj_v = self._traj_targets(fr, gt_boxes)

@@ -193,6 +193,28 @@ def test_assign_targets_inherits_ids_and_matches_only_new_objects():
     assert target[nd + 0] == -1
 
 
+def test_assign_targets_makes_tracks_off_their_instance_background():
+    nd, nt = 3, 2
+    logits = torch.full((nd + nt, C), -5.0)
+    boxes = torch.zeros(nd + nt, 10)
+    gt_ids = torch.tensor([7, 9])
+    gt_code = torch.zeros(2, 10)
+    gt_code[0, :2] = torch.tensor([10.0, 0.0])
+    gt_code[1, :2] = torch.tensor([-20.0, 5.0])
+    boxes[nd + 0, :2] = torch.tensor([11.0, 0.5])  # slot 0 follows 7, 1.1 m off: on it
+    boxes[nd + 1, :2] = torch.tensor([-20.0, 8.0])  # slot 1 follows 9, 3 m off: drifted
+    boxes[1, :2] = torch.tensor([-20.0, 5.2])  # detection 1 sits on instance 9
+    slot_ids, slot_mask = torch.tensor([7, 9]), torch.ones(nt)
+    args = (logits, boxes, slot_ids, slot_mask, gt_ids, torch.tensor([0, 0]), gt_code, nd)
+    target = assign_targets(*args, background_dist=2.0)
+    assert target[nd + 0] == 0  # on its instance: still its positive
+    assert target[nd + 1] == -1  # drifted: background, its score is taught to fall
+    assert target[1] == 1 and int((target[:nd] >= 0).sum()) == 1  # 9 matched anew
+    # without background_dist both slots keep their instances wherever their boxes are
+    inherited = assign_targets(*args)
+    assert inherited[nd:].tolist() == [0, 1] and int((inherited[:nd] >= 0).sum()) == 0
+
+
 def test_next_slots_keeps_positions_and_fills_free_slots():
     nd, nt = 4, 3
     target = torch.tensor([-1, -1, 1, -1, -1, 0, -1])  # det 2 -> gt 1; slot 1 -> gt 0

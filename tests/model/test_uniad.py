@@ -96,12 +96,21 @@ def _grad_sum(module: torch.nn.Module) -> float:
     return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
 
 
-def _run(cfg, clip, stage, deterministic_slots=False, birth_score=0.0, active_dist=0.0):
+def _run(
+    cfg,
+    clip,
+    stage,
+    deterministic_slots=False,
+    birth_score=0.0,
+    active_dist=0.0,
+    background_dist=0.0,
+):
     torch.manual_seed(0)
     model = build_uniad(cfg)
     if deterministic_slots:
         model.qim_drop = model.qim_fp_ratio = 0.0  # no random track drop / false positives
     model.qim_birth_score, model.qim_active_dist = birth_score, active_dist
+    model.qim_background_dist = background_dist
     model.freeze_for_stage(stage)
     model.train()
     trace: list[dict] = []
@@ -269,6 +278,24 @@ def test_active_dist_ends_tracks_off_their_instance(cfg):
     assert int((trace[1]["target"][nd:] >= 0).sum()) == 2
     # frame 2: 11 and 12 are detection-query targets again
     assert int((trace[2]["target"][:nd] >= 0).sum()) == 2
+
+
+def test_background_dist_makes_tracks_off_their_instance_background(cfg):
+    nd = cfg.track.num_det_queries
+    # no untrained box is within 1 um of its instance: from frame 1 on, every slot is
+    # background and its instance goes to a detection query in the same frame
+    _, losses, trace = _run(
+        cfg, synthetic_clip(cfg), stage=1, deterministic_slots=True, background_dist=1e-6
+    )
+    assert torch.isfinite(losses["loss"])
+    followed = trace[0]["slot_gt_ids"][trace[0]["slot_mask"] > 0.5]
+    assert sorted(followed.tolist()) == [11, 12]
+    assert int((trace[1]["target"][nd:] >= 0).sum()) == 0  # no slot keeps its instance
+    frame1_ids = set(trace[1]["target"][:nd][trace[1]["target"][:nd] >= 0].tolist())
+    assert len(frame1_ids) == int((trace[1]["target"][:nd] >= 0).sum()) == 3  # 11, 12, 13
+    # the default keeps them (as in the test above without active_dist)
+    _, _, kept = _run(cfg, synthetic_clip(cfg), stage=1, deterministic_slots=True)
+    assert int((kept[1]["target"][nd:] >= 0).sum()) == 2
 
 
 def test_frames_without_objects_or_map(cfg):
