@@ -109,6 +109,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "ends; its instance is matched anew (default 0: a track is its instance's positive "
         "wherever its box is, as MOTR / UniAD)",
     )
+    t.add_argument(
+        "--false-births",
+        dest="false_births",
+        type=float,
+        default=None,
+        help="every unmatched detection scoring at least this becomes a false training track "
+        "(no instance), taught as background while it scores TRACK_OUTPUT_SCORE or more, as the "
+        "runtime births and reports (default 0: only MOTR's fp_ratio false tracks)",
+    )
     t.add_argument("--cache-dir", dest="cache_dir", default=None, help="decoded-frame cache")
     t.add_argument(
         "--init",

@@ -23,7 +23,14 @@ object goes back to the detection queries. With ``background_dist`` > 0 (``assig
 not in MOTR / UniAD, where a slot is its instance's positive wherever its box is) a slot whose
 predicted centre is that many metres or more off its instance is background in the loss, so
 its score is taught to fall before the runtime reports it; its instance is matched anew to the
-detection queries, and the slot, having no target, ends.
+detection queries, and the slot, having no target, ends. With ``false_births`` > 0 (not in MOTR /
+UniAD, whose false-positive tracks are only the ``fp_ratio`` ones next to live tracks) training
+births false tracks as the runtime does: every unmatched detection scoring at least that is born
+as a track of no instance, and a slot without a target (such a false track, a track that drifted
+``background_dist`` off its instance, a track whose instance left) carries on, taught as
+background, while it scores ``TRACK_OUTPUT_SCORE`` or more, the score at which the runtime still
+reports it: the track queries learn to let go of a false detection, which in a stream would
+otherwise stay a reported track for as long as it lives.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
 from model.losses.common import focal_cost
+from uniad.conventions import TRACK_OUTPUT_SCORE
 
 
 @torch.no_grad()
@@ -149,6 +157,8 @@ def next_slots(
     birth_score: float = 0.0,
     gt_centers: Tensor | None = None,
     active_dist: float = 0.0,
+    false_births: float = 0.0,
+    slot_mask: Tensor | None = None,
     generator: torch.Generator | None = None,
 ) -> SlotPlan:
     """Plan the next frame's track slots from this frame's assignment (training).
@@ -164,6 +174,11 @@ def next_slots(
         gt_centers: (G, 2) metres, this frame's GT centres (needed with ``active_dist``).
         active_dist: a slot continues only while its centre is within this many metres of its
             instance (0: whatever the distance).
+        false_births: every unmatched detection scoring at least this is born as a
+            false-positive track (after the matched ones, while slots are free), and a live slot
+            without a target continues as one while it scores ``TRACK_OUTPUT_SCORE`` or more,
+            as the runtime births and reports (0: neither).
+        slot_mask: (Nt,) this frame's live slots (needed with ``false_births``).
     """
     dev = target.device
     source = torch.full((capacity,), -1, dtype=torch.long, device=dev)
@@ -175,10 +190,17 @@ def next_slots(
 
     if active_dist > 0 and gt_centers is None:
         raise ValueError("next_slots: active_dist needs gt_centers")
+    if false_births > 0 and slot_mask is None:
+        raise ValueError("next_slots: false_births needs slot_mask")
     # continuing slots keep their position (while on their object, with active_dist)
     for s in range(capacity):
         c = num_det + s
         if target[c] < 0:
+            # a false track the runtime would still report carries on, taught as background
+            alive = false_births > 0 and bool(slot_mask[s] > 0.5)
+            if alive and float(scores[c]) >= TRACK_OUTPUT_SCORE:
+                if drop_prob <= 0 or float(rand(1)) >= drop_prob:
+                    source[s], continued[s] = c, True
             continue
         if active_dist > 0:
             gap = torch.linalg.vector_norm(centers[c].float() - gt_centers[target[c]].float())
@@ -207,5 +229,14 @@ def next_slots(
             free = torch.nonzero(source < 0).flatten().tolist()
             for c, s in zip(fps, free, strict=False):
                 source[s] = c
+    # false births: the unmatched detections the runtime would birth at ``false_births``
+    if false_births > 0:
+        taken = set(source[source >= 0].tolist())
+        unmatched = torch.nonzero((target[:num_det] < 0) & (scores[:num_det] >= false_births))
+        unmatched = unmatched.flatten()
+        unmatched = unmatched[scores[unmatched].argsort(descending=True)].tolist()
+        free = torch.nonzero(source < 0).flatten().tolist()
+        for c, s in zip([c for c in unmatched if c not in taken], free, strict=False):
+            source[s] = c
     mask = (source >= 0).float()
     return SlotPlan(source=source, gt_ids=slot_ids, mask=mask, continued=continued)

@@ -59,6 +59,7 @@ class TrainSettings:
     birth_score: float = 0.0  # a matched detection becomes a training track at this score (0: all)
     active_dist: float = 0.0  # a training track ends this far (m) off its instance (0: never)
     background_dist: float = 0.0  # ... and is background in the loss this far off (0: never)
+    false_births: float = 0.0  # unmatched detections at this score become false tracks (0: never)
 
 
 class _Stop(Exception):
@@ -280,6 +281,7 @@ def run_training(args: argparse.Namespace) -> int:
             "birth_score",
             "active_dist",
             "background_dist",
+            "false_births",
         ):
             if k in explicit:
                 continue
@@ -301,7 +303,7 @@ def run_training(args: argparse.Namespace) -> int:
             traj, labels = collect_agent_trajectories(base, base.scene_names())
             model.set_motion_anchors(traj, labels, seed=s.seed)
     model.qim_birth_score, model.qim_active_dist = s.birth_score, s.active_dist
-    model.qim_background_dist = s.background_dist
+    model.qim_background_dist, model.qim_false_births = s.background_dist, s.false_births
 
     info = {
         "config": cfg.name,

@@ -99,7 +99,10 @@ class UniAD(nn.Module):
     track (0: every matched detection is, as in MOTR); qim_active_dist: a training track ends
     once its centre is that many metres off its instance (0: never; ``model.matcher.next_slots``);
     qim_background_dist: a training track that far or farther off its instance is background in
-    the loss and its instance is matched anew (0: never; ``model.matcher.assign_targets``).
+    the loss and its instance is matched anew (0: never; ``model.matcher.assign_targets``);
+    qim_false_births: unmatched detections scoring at least this are born as false training
+    tracks, kept as background while the runtime would report them (0: never;
+    ``model.matcher.next_slots``).
     """
 
     def __init__(
@@ -123,6 +126,7 @@ class UniAD(nn.Module):
         qim_birth_score: float = 0.0,
         qim_active_dist: float = 0.0,
         qim_background_dist: float = 0.0,
+        qim_false_births: float = 0.0,
     ) -> None:
         super().__init__()
         self.config = config
@@ -140,6 +144,7 @@ class UniAD(nn.Module):
         self.qim_drop, self.qim_fp_ratio = qim_drop, qim_fp_ratio
         self.qim_birth_score, self.qim_active_dist = qim_birth_score, qim_active_dist
         self.qim_background_dist = qim_background_dist
+        self.qim_false_births = qim_false_births
         self.sdc_label = class_index("car")
         self._stage = 1
 
@@ -354,6 +359,8 @@ class UniAD(nn.Module):
             birth_score=self.qim_birth_score if self.training else 0.0,
             gt_centers=gt_code[:, :2],
             active_dist=self.qim_active_dist if self.training else 0.0,
+            false_births=self.qim_false_births if self.training else 0.0,
+            slot_mask=tracks.mask[0],
         )
         src = plan.source.clamp(min=0)
         m = plan.mask[None]  # (1, Nt)

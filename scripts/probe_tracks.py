@@ -13,7 +13,9 @@ positives that keep AMOTA at 0 are duplicates of found objects or detections of 
 Then, by track age (frames since the id was born): for every track born within 2 m of a GT
 box, the distance to that same GT instance while it is annotated, the share within 2 m and
 the median score, and how many outputs the track gave after its instance left the annotations:
-whether tracks stay on their object.
+whether tracks stay on their object. The ``far`` bin is also split by where its tracks were born
+(near a GT box, or away from every GT box) and by their age: whether false tracks are drifted
+tracks of objects or false detections that the track queries keep alive.
 """
 
 from __future__ import annotations
@@ -39,9 +41,9 @@ def main() -> int:
     from uniad.conventions import CLASSES
 
     ds, rt = open_replay(args)
-    bins: dict[str, list[tuple[float, float, float]]] = {
+    bins: dict[str, list[tuple[float, float, float, float, float]]] = {
         k: [] for k in ("tp", "dup", "other_class", "far")
-    }  # (score, range from the ego, distance to the nearest GT box)
+    }  # (score, range from the ego, distance to the nearest GT box, age, born near a GT box)
     frames = 0
     ages = 10  # the last age bin holds every older track
     follow: dict[int, list[tuple[float, float]]] = {a: [] for a in range(ages + 1)}
@@ -85,7 +87,10 @@ def main() -> int:
                     taken.add(j)
                 else:
                     kind = "other_class" if d.min() < MATCH_M else "far"
-                bins[kind].append((t["score"], float(np.linalg.norm(c)), float(d.min())))
+                o, born = owner[t["id"]]
+                bins[kind].append(
+                    (t["score"], float(np.linalg.norm(c)), float(d.min()), fi - born, o is not None)
+                )
     print(f"{frames} keyframes of {min(args.scenes, len(ds.scene_names()))} scenes of {args.data}")
     for kind, rows in bins.items():
         if not rows:
@@ -98,6 +103,14 @@ def main() -> int:
             f"ego <20 m {np.mean(rng < 20):.2f}, 20-35 m {np.mean((rng >= 20) & (rng < 35)):.2f}, "
             f">35 m {np.mean(rng >= 35):.2f}"
             + (f"  nearest GT median {np.median(a[:, 2]):.1f} m" if kind == "far" else "")
+        )
+    far = np.asarray(bins["far"]).reshape(-1, 5)
+    if len(far):
+        age, near = far[:, 3], far[:, 4] > 0
+        print(
+            f"far, by the track's birth: born within {MATCH_M:g} m of a GT box {near.mean():.2f}; "
+            f"born away from every GT box {(~near).mean():.2f} (at age 0 {(~near & (age == 0)).mean():.2f}, "
+            f"1-4 {(~near & (age >= 1) & (age <= 4)).mean():.2f}, >=5 {(~near & (age >= 5)).mean():.2f})"
         )
     print("tracks born within 2 m of a GT box, by age (frames since birth):")
     for age in range(ages + 1):

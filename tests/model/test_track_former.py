@@ -271,6 +271,30 @@ def test_next_slots_ends_tracks_that_drifted_off_their_instance():
         next_slots(target, gt_ids, scores, centers, nd, nt, active_dist=2.0)
 
 
+def test_next_slots_births_false_tracks_and_keeps_them_while_the_runtime_would_report_them():
+    nd, nt = 4, 4
+    # det 0 -> gt 0; dets 1 (0.7) and 2 (0.3) unmatched; slot 0 -> gt 1, slot 1 live without a
+    # target (scoring 0.5), slot 2 live without a target (scoring 0.2), slot 3 free
+    target = torch.tensor([0, -1, -1, -1, 1, -1, -1, -1])
+    gt_ids = torch.tensor([5, 6])
+    scores = torch.tensor([0.8, 0.7, 0.3, 0.1, 0.9, 0.5, 0.2, 0.0])
+    centers = torch.zeros(nd + nt, 2)
+    slot_mask = torch.tensor([1.0, 1.0, 1.0, 0.0])
+    plan = next_slots(
+        target, gt_ids, scores, centers, nd, nt, false_births=0.4, slot_mask=slot_mask
+    )
+    # slot 1 carries on as a false track (0.5 >= TRACK_OUTPUT_SCORE), slot 2 (0.2) ends; det 0
+    # is born for its instance, det 1 (0.7) as a false track, det 2 (0.3) is not born
+    assert plan.source.tolist() == [nd + 0, nd + 1, 0, 1]
+    assert plan.gt_ids.tolist() == [6, -1, 5, -1]
+    assert plan.continued.tolist() == [True, True, False, False]
+    # without false_births only tracked instances and matched detections hold slots
+    plain = next_slots(target, gt_ids, scores, centers, nd, nt)
+    assert plain.source.tolist() == [nd + 0, 0, -1, -1]
+    with pytest.raises(ValueError, match="slot_mask"):
+        next_slots(target, gt_ids, scores, centers, nd, nt, false_births=0.4)
+
+
 def _heatmap_former() -> TrackFormer:
     torch.manual_seed(0)
     return _track_former(1, query_init="bev_heatmap").eval()

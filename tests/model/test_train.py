@@ -34,9 +34,14 @@ def _weights(path):
     return torch.load(path, map_location="cpu", weights_only=False)["model"]
 
 
+#: the runtime-lifecycle training flags (``uniad train --birth-score`` ...): a resumed run must
+#: keep them from its checkpoint when the resuming command does not repeat them
+LIFECYCLE = dict(birth_score=0.4, active_dist=2.0, background_dist=2.0, false_births=0.01)
+
+
 def test_resume_is_exact(small_world, tmp_path):
     straight = tmp_path / "straight"
-    assert run_training(_args(small_world, straight)) == 0
+    assert run_training(_args(small_world, straight, **LIFECYCLE)) == 0
     rows = [json.loads(x) for x in (straight / "log.jsonl").read_text().splitlines()]
     assert [(r["stage"], r["step"]) for r in rows] == [(1, 1), (1, 2), (2, 1), (2, 2)]
     assert all(torch.isfinite(torch.tensor(r["loss"])) for r in rows)
@@ -44,9 +49,9 @@ def test_resume_is_exact(small_world, tmp_path):
 
     # stop in the middle of stage 2, then continue from latest.pt in a new invocation
     split = tmp_path / "split"
-    assert run_training(_args(small_world, split, stop_after=3)) == 0
+    assert run_training(_args(small_world, split, stop_after=3, **LIFECYCLE)) == 0
     assert not (split / "final.pt").exists()
-    assert run_training(_args(small_world, split, resume=True)) == 0
+    assert run_training(_args(small_world, split, resume=True)) == 0  # flags from the checkpoint
 
     a, b = _weights(straight / "final.pt"), _weights(split / "final.pt")
     assert a.keys() == b.keys()

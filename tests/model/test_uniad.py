@@ -104,13 +104,14 @@ def _run(
     birth_score=0.0,
     active_dist=0.0,
     background_dist=0.0,
+    false_births=0.0,
 ):
     torch.manual_seed(0)
     model = build_uniad(cfg)
     if deterministic_slots:
         model.qim_drop = model.qim_fp_ratio = 0.0  # no random track drop / false positives
     model.qim_birth_score, model.qim_active_dist = birth_score, active_dist
-    model.qim_background_dist = background_dist
+    model.qim_background_dist, model.qim_false_births = background_dist, false_births
     model.freeze_for_stage(stage)
     model.train()
     trace: list[dict] = []
@@ -296,6 +297,26 @@ def test_background_dist_makes_tracks_off_their_instance_background(cfg):
     # the default keeps them (as in the test above without active_dist)
     _, _, kept = _run(cfg, synthetic_clip(cfg), stage=1, deterministic_slots=True)
     assert int((kept[1]["target"][nd:] >= 0).sum()) == 2
+
+
+def test_false_births_fill_free_slots_with_tracks_of_no_instance(cfg):
+    nt = cfg.track.track_capacity
+    # every unmatched detection reaches a 1e-6 birth score: the slots the instances leave free
+    # take false tracks, which follow no instance and are background in the next frame
+    _, losses, trace = _run(
+        cfg, synthetic_clip(cfg), stage=1, deterministic_slots=True, false_births=1e-6
+    )
+    assert torch.isfinite(losses["loss"])
+    ids, mask = trace[0]["slot_gt_ids"], trace[0]["slot_mask"]
+    assert float(mask.sum()) == nt  # every slot is live
+    assert sorted(ids[ids >= 0].tolist()) == [11, 12]
+    false = (mask > 0.5) & (ids < 0)
+    assert int(false.sum()) == nt - 2
+    nd = cfg.track.num_det_queries
+    assert int((trace[1]["target"][nd:][false] >= 0).sum()) == 0
+    # the default births only the matched detections
+    _, _, plain = _run(cfg, synthetic_clip(cfg), stage=1, deterministic_slots=True)
+    assert float(plain[0]["slot_mask"].sum()) == 2
 
 
 def test_frames_without_objects_or_map(cfg):
