@@ -118,6 +118,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(no instance), taught as background while it scores TRACK_OUTPUT_SCORE or more, as the "
         "runtime births and reports (default 0: only MOTR's fp_ratio false tracks)",
     )
+    t.add_argument(
+        "--stream",
+        action="store_true",
+        default=None,
+        help="streaming training: each scene as back-to-back clips of --queue-len keyframes, the "
+        "track slots and the BEV history carried from clip to clip (detached), so training tracks "
+        "grow as old as the runtime's (default: independent clips, every one starting empty)",
+    )
     t.add_argument("--cache-dir", dest="cache_dir", default=None, help="decoded-frame cache")
     t.add_argument(
         "--init",

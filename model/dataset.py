@@ -98,6 +98,40 @@ def clip_indices(num_clips: int, epoch: int, seed: int) -> list[int]:
     return rng.permutation(num_clips).tolist()
 
 
+def stream_indices(
+    clip_starts: list[tuple[str, int]], clip_len: int, epoch: int, seed: int
+) -> tuple[list[int], list[bool]]:
+    """Clip order for streaming training: scenes in an order that depends only on ``(seed,
+    epoch)``, each scene as back-to-back clips (from a random first keyframe in ``[0,
+    clip_len)``, then every ``clip_len``-th), so that each clip continues the previous one.
+
+    ``clip_starts`` is ``ClipDataset.clip_starts``. Returns the clip indices and, per index,
+    whether that clip continues the previous one (False at every scene's first clip).
+    """
+    if clip_len < 1 or epoch < 0 or seed < 0:
+        raise ValueError(
+            f"clip_len >= 1, epoch and seed >= 0 needed, got {clip_len}, {epoch}, {seed}"
+        )
+    rng = np.random.default_rng(np.random.SeedSequence([seed, epoch, 1]))
+    by_scene: dict[str, dict[int, int]] = {}
+    for i, (scene, start) in enumerate(clip_starts):
+        by_scene.setdefault(scene, {})[start] = i
+    order: list[int] = []
+    continues: list[bool] = []
+    for k in rng.permutation(len(by_scene)).tolist():
+        starts = list(by_scene.values())[k]
+        start = int(rng.integers(0, clip_len))
+        if start not in starts:  # a scene of fewer than clip_len + start keyframes
+            start = 0
+        first = True
+        while start in starts:
+            order.append(starts[start])
+            continues.append(not first)
+            first = False
+            start += clip_len
+    return order, continues
+
+
 def _file_stem(token: str) -> str:
     """A file-name-safe stem for a sample token (the token itself when it is already safe)."""
     if token and all(c.isalnum() or c in "-_." for c in token) and not token.startswith("."):
@@ -139,10 +173,12 @@ class ClipDataset(Dataset):
         self.grid: BEVGrid = cfg.grid()
         self.map_grid: BEVGrid = self.grid.downsample(int(cfg.map.mask_downsample))
         self.clips: list[list[str]] = []
+        self.clip_starts: list[tuple[str, int]] = []  # (scene, first keyframe index) per clip
         for scene in dataset.scene_names(split):
             tokens = dataset.scene_samples(scene)
             for start in range(0, len(tokens) - clip_len + 1, stride):
                 self.clips.append(tokens[start : start + clip_len])
+                self.clip_starts.append((scene, start))
         if not self.clips:
             raise DatasetError(
                 f"split {split!r} of {dataset.dataroot} has no scene with >= {clip_len} keyframes; "

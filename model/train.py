@@ -60,6 +60,7 @@ class TrainSettings:
     active_dist: float = 0.0  # a training track ends this far (m) off its instance (0: never)
     background_dist: float = 0.0  # ... and is background in the loss this far off (0: never)
     false_births: float = 0.0  # unmatched detections at this score become false tracks (0: never)
+    stream: bool = False  # back-to-back clips of a scene, the track slots carried between them
 
 
 class _Stop(Exception):
@@ -236,8 +237,8 @@ def run_training(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from model.checkpoint import load_checkpoint, save_checkpoint
-    from model.dataset import ClipDataset, clip_indices
-    from model.uniad import build_uniad
+    from model.dataset import ClipDataset, clip_indices, stream_indices
+    from model.uniad import StreamCarry, build_uniad
     from uniad.dataset import NuScenesDataset
 
     s = _settings_from_args(args)
@@ -282,6 +283,7 @@ def run_training(args: argparse.Namespace) -> int:
             "active_dist",
             "background_dist",
             "false_births",
+            "stream",
         ):
             if k in explicit:
                 continue
@@ -330,6 +332,16 @@ def run_training(args: argparse.Namespace) -> int:
     elapsed0 = float(progress.get("elapsed_s", 0.0))
     last_ckpt = time.time()
     steps_done = [0]
+    # streaming training: what the last clip hands to the next one of its scene (None: none)
+    carry: list[StreamCarry | None] = [None]
+    if ckpt is not None and ckpt.get("stream_carry") is not None:
+        carry[0] = StreamCarry.from_state_dict(ckpt["stream_carry"], torch.device("cpu"))
+
+    def _order(epoch: int) -> tuple[list[int], list[bool]]:
+        if s.stream:
+            return stream_indices(clips.clip_starts, s.queue_len, epoch, s.seed)
+        idx = clip_indices(len(clips), epoch, s.seed)
+        return idx, [False] * len(idx)
 
     def _save(path: Path, optimizer, scheduler) -> None:
         progress["elapsed_s"] = elapsed0 + time.time() - t_start
@@ -344,6 +356,7 @@ def run_training(args: argparse.Namespace) -> int:
                 "progress": dict(progress),
                 "train_settings": asdict(s),
                 "train_info": info,
+                "stream_carry": None if carry[0] is None else carry[0].state_dict(),
             },
         )
 
@@ -363,16 +376,20 @@ def run_training(args: argparse.Namespace) -> int:
                 scheduler.load_state_dict(ckpt["scheduler"])
                 _set_rng_state(ckpt["rng"])
             ckpt = None
-            order = clip_indices(len(clips), progress["epoch"], s.seed)
+            order, continues = _order(progress["epoch"])
             bar = tqdm(total=total, initial=progress["step"], desc=f"stage {stage}", unit="step")
             while progress["step"] < total:
                 if progress["pos"] >= len(order):
                     progress["epoch"] += 1
                     progress["pos"] = 0
-                    order = clip_indices(len(clips), progress["epoch"], s.seed)
+                    order, continues = _order(progress["epoch"])
                 clip = clips[order[progress["pos"]]]
                 t0 = time.time()
-                losses = model.forward_train(clip, stage=stage)
+                if s.stream:
+                    prev = carry[0] if continues[progress["pos"]] else None
+                    losses, carry[0] = model.forward_stream(clip, stage, prev)
+                else:
+                    losses = model.forward_train(clip, stage=stage)
                 loss = losses["loss"]
                 optimizer.zero_grad(set_to_none=True)
                 if torch.isfinite(loss):
@@ -415,6 +432,7 @@ def run_training(args: argparse.Namespace) -> int:
             bar.close()
             progress["stage_idx"] += 1
             progress["step"] = progress["epoch"] = progress["pos"] = 0
+            carry[0] = None
             _save(out / f"stage{stage}.pt", optimizer, scheduler)
             _save(latest, optimizer, scheduler)
     except _Stop:

@@ -87,6 +87,33 @@ class TrainTracks:
             velocity=torch.zeros(1, nt, 2, device=device),
         )
 
+    def detach(self) -> TrainTracks:
+        return TrainTracks(**{k: v.detach() for k, v in vars(self).items()})
+
+
+@dataclass
+class StreamCarry:
+    """What one clip hands to the next clip of the same scene in streaming training
+    (``UniAD.forward_stream``): the track slots, the last BEV (1, HW, D) and its timestamp, all
+    detached (truncated back-propagation: gradients stay inside a clip)."""
+
+    tracks: TrainTracks
+    prev_bev: Tensor
+    prev_ts: int | None
+
+    def state_dict(self) -> dict[str, Any]:
+        """Plain tensors and ints, for a checkpoint (exact resume)."""
+        return {
+            "tracks": dict(vars(self.tracks)),
+            "prev_bev": self.prev_bev,
+            "prev_ts": self.prev_ts,
+        }
+
+    @classmethod
+    def from_state_dict(cls, d: dict[str, Any], device: torch.device) -> StreamCarry:
+        tracks = TrainTracks(**{k: v.to(device) for k, v in d["tracks"].items()})
+        return cls(tracks=tracks, prev_bev=d["prev_bev"].to(device), prev_ts=d["prev_ts"])
+
 
 class UniAD(nn.Module):
     """The whole model. Built by ``build_uniad(cfg)``; see the module docstring for names.
@@ -246,6 +273,33 @@ class UniAD(nn.Module):
         Returns:
             ``{name: scalar}`` per loss term (mean over frames) and ``"loss"``, their sum.
         """
+        return self._forward_clip(clip, stage, trace, None)[0]
+
+    def forward_stream(
+        self,
+        clip: list[dict[str, Tensor]],
+        stage: int,
+        carry: StreamCarry | None,
+        trace: list[dict[str, Any]] | None = None,
+    ) -> tuple[dict[str, Tensor], StreamCarry]:
+        """``forward_train`` for a clip that continues the previous clip of its scene.
+
+        ``carry`` is what the previous clip returned (its first frame's ``prev2curr`` and
+        timestamp must follow that clip's last frame), or None at a scene's first clip. The
+        track slots and the BEV history then live as long as in a stream, not one clip: the
+        runtime keeps a track for tens of frames, and a model trained only on clips of a few
+        frames has never seen an older track (docs/MODEL.md, difference 11). Returns the
+        losses and the carry for the next clip, detached.
+        """
+        return self._forward_clip(clip, stage, trace, carry)
+
+    def _forward_clip(
+        self,
+        clip: list[dict[str, Tensor]],
+        stage: int,
+        trace: list[dict[str, Any]] | None,
+        carry: StreamCarry | None,
+    ) -> tuple[dict[str, Tensor], StreamCarry]:
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage!r}")
         if not clip:
@@ -258,9 +312,12 @@ class UniAD(nn.Module):
         prev_bev = torch.zeros(1, hw, d, device=dev)
         prev_valid = torch.zeros(1, device=dev)
         prev_ts: int | None = None
+        if carry is not None:
+            tracks, prev_bev, prev_ts = carry.tracks, carry.prev_bev, carry.prev_ts
+            prev_valid = torch.ones(1, device=dev)
         for t, raw in enumerate(clip):
             fr = {k: (v.to(dev) if isinstance(v, Tensor) else v) for k, v in raw.items()}
-            if t > 0 and bool(_scalar(fr.get("scene_start", False))):
+            if (t > 0 or carry is not None) and bool(_scalar(fr.get("scene_start", False))):
                 tracks = TrainTracks.empty(nt, d, self.memory_len, dev)
                 prev_valid = torch.zeros(1, device=dev)
             prev2curr = fr["prev2curr"].float()[None]
@@ -286,7 +343,7 @@ class UniAD(nn.Module):
                 totals[k] = totals.get(k, 0.0) + v / len(clip)
             prev_bev, prev_valid = bev.detach(), torch.ones(1, device=dev)
         totals["loss"] = sum(totals.values())
-        return totals
+        return totals, StreamCarry(tracks=tracks.detach(), prev_bev=prev_bev, prev_ts=prev_ts)
 
     def _frame(
         self,

@@ -15,7 +15,9 @@ box, the distance to that same GT instance while it is annotated, the share with
 the median score, and how many outputs the track gave after its instance left the annotations:
 whether tracks stay on their object. The ``far`` bin is also split by where its tracks were born
 (near a GT box, or away from every GT box) and by their age: whether false tracks are drifted
-tracks of objects or false detections that the track queries keep alive.
+tracks of objects or false detections that the track queries keep alive. Last, for tracks born
+on a moving vehicle, by age: the GT and predicted speeds and the track's offset along the
+vehicle's motion (negative: behind it): whether tracks keep up with what they track.
 """
 
 from __future__ import annotations
@@ -31,6 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when loaded fro
 from _replay import open_replay, probe_parser  # noqa: E402
 
 MATCH_M = 2.0
+#: a GT box faster than this (m/s) is moving
+MOVING_MPS = 1.0
+VEHICLES = ("car", "truck", "bus")
 
 
 def main() -> int:
@@ -47,6 +52,8 @@ def main() -> int:
     frames = 0
     ages = 10  # the last age bin holds every older track
     follow: dict[int, list[tuple[float, float]]] = {a: [] for a in range(ages + 1)}
+    # tracks of moving vehicles: (GT speed, predicted speed, offset along the GT motion) by age
+    moving: dict[int, list[tuple[float, float, float]]] = {a: [] for a in range(ages + 1)}
     orphaned = np.zeros(ages + 1, dtype=np.int64)
     for scene in ds.scene_names()[: args.scenes]:
         state = None
@@ -71,8 +78,14 @@ def main() -> int:
                     continue
                 age = min(fi - born, ages)
                 if o in inst:
-                    err = float(np.linalg.norm(gt[inst.index(o)] - c))
+                    j = inst.index(o)
+                    err = float(np.linalg.norm(gt[j] - c))
                     follow[age].append((err, float(t["score"])))
+                    v = s.gt_boxes[j, 7:9]
+                    speed = float(np.linalg.norm(v))
+                    if speed > MOVING_MPS and gt_cls[j] in VEHICLES:
+                        pred = float(np.linalg.norm(np.asarray(t["velocity"][:2])))
+                        moving[age].append((speed, pred, float((c - gt[j]) @ v / speed)))
                 else:
                     orphaned[age] += 1
             taken: set[int] = set()
@@ -123,6 +136,18 @@ def main() -> int:
             f"  age {label}: n={len(rows):5d}  distance to its instance median "
             f"{np.median(rows[:, 0]):.2f} m, within 2 m {np.mean(rows[:, 0] < MATCH_M):.2f}, "
             f"score median {np.median(rows[:, 1]):.2f}; after the instance left {orphaned[age]}"
+        )
+    print(f"tracks of moving vehicles (GT speed > {MOVING_MPS:g} m/s) born on them, by age:")
+    for age in range(ages + 1):
+        rows = np.asarray(moving[age]).reshape(-1, 3)
+        label = f"{age:>3d}" if age < ages else f">={ages}"
+        if not len(rows):
+            print(f"  age {label}: n=0")
+            continue
+        print(
+            f"  age {label}: n={len(rows):5d}  GT speed median {np.median(rows[:, 0]):.2f} m/s, "
+            f"predicted {np.median(rows[:, 1]):.2f} m/s; offset along the motion median "
+            f"{np.median(rows[:, 2]):+.2f} m"
         )
     return 0
 

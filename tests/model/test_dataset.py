@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from model.config import nano
-from model.dataset import ClipDataset, clip_indices, collate_clips
+from model.dataset import ClipDataset, clip_indices, collate_clips, stream_indices
 from uniad.conventions import IMAGE_MEAN_RGB, IMAGE_STD_RGB, MAP_CLASSES
 from uniad.dataset import DatasetError, NuScenesDataset
 
@@ -136,6 +136,26 @@ def test_clip_indices_are_deterministic_permutations():
     assert clip_indices(0, 0, 0) == []
     with pytest.raises(ValueError):
         clip_indices(5, -1, 0)
+
+
+def test_stream_indices_give_each_scene_as_back_to_back_clips():
+    # three scenes of 12, 9 and 3 keyframes, every start of a clip of 3
+    starts = [(sc, k) for sc, n in (("a", 12), ("b", 9), ("c", 3)) for k in range(n - 2)]
+    order, continues = stream_indices(starts, clip_len=3, epoch=2, seed=5)
+    assert (order, continues) == stream_indices(starts, clip_len=3, epoch=2, seed=5)
+    assert order != stream_indices(starts, clip_len=3, epoch=3, seed=5)[0]
+    seen = set()
+    for i, (idx, cont) in enumerate(zip(order, continues, strict=True)):
+        scene, start = starts[idx]
+        if cont:  # the clip right after the previous one, in the same scene
+            assert starts[order[i - 1]] == (scene, start - 3)
+        else:  # a scene's first clip starts within its first clip length
+            assert scene not in seen and start < 3
+        seen.add(scene)
+    assert seen == {"a", "b", "c"}  # the 3-keyframe scene too, from its only start
+    assert len(set(order)) == len(order)
+    with pytest.raises(ValueError):
+        stream_indices(starts, clip_len=0, epoch=0, seed=0)
 
 
 def test_dataloader_and_errors(ds):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+import pytest
 import torch
 
 from model.train import run_training
@@ -36,12 +37,16 @@ def _weights(path):
 
 #: the runtime-lifecycle training flags (``uniad train --birth-score`` ...): a resumed run must
 #: keep them from its checkpoint when the resuming command does not repeat them
-LIFECYCLE = dict(birth_score=0.4, active_dist=2.0, background_dist=2.0, false_births=0.01)
+#: (streaming training also carries the track slots from clip to clip: a resume must restore them)
+LIFECYCLE = dict(
+    birth_score=0.4, active_dist=2.0, background_dist=2.0, false_births=0.01, stream=True
+)
 
 
-def test_resume_is_exact(small_world, tmp_path):
+@pytest.mark.parametrize("flags", [{}, LIFECYCLE], ids=["default", "lifecycle_stream"])
+def test_resume_is_exact(small_world, tmp_path, flags):
     straight = tmp_path / "straight"
-    assert run_training(_args(small_world, straight, **LIFECYCLE)) == 0
+    assert run_training(_args(small_world, straight, **flags)) == 0
     rows = [json.loads(x) for x in (straight / "log.jsonl").read_text().splitlines()]
     assert [(r["stage"], r["step"]) for r in rows] == [(1, 1), (1, 2), (2, 1), (2, 2)]
     assert all(torch.isfinite(torch.tensor(r["loss"])) for r in rows)
@@ -49,7 +54,7 @@ def test_resume_is_exact(small_world, tmp_path):
 
     # stop in the middle of stage 2, then continue from latest.pt in a new invocation
     split = tmp_path / "split"
-    assert run_training(_args(small_world, split, stop_after=3, **LIFECYCLE)) == 0
+    assert run_training(_args(small_world, split, stop_after=3, **flags)) == 0
     assert not (split / "final.pt").exists()
     assert run_training(_args(small_world, split, resume=True)) == 0  # flags from the checkpoint
 

@@ -319,6 +319,37 @@ def test_false_births_fill_free_slots_with_tracks_of_no_instance(cfg):
     assert float(plain[0]["slot_mask"].sum()) == 2
 
 
+def test_streamed_clips_continue_as_one_clip(cfg):
+    """A clip cut in two and streamed (the carry from the first half into the second) gives the
+    second half the same slots, targets and outputs as the uncut clip; without the carry the
+    second half starts with empty slots."""
+    torch.manual_seed(0)
+    model = build_uniad(cfg)
+    model.qim_drop = model.qim_fp_ratio = 0.0
+    model.freeze_for_stage(1)
+    model.train()
+    clip = synthetic_clip(cfg)
+    nd = cfg.track.num_det_queries
+    whole: list[dict] = []
+    with torch.no_grad():
+        model.forward_train(clip, stage=1, trace=whole)
+        first, carry = model.forward_stream(clip[:1], 1, None)
+        streamed: list[dict] = []
+        _, carry = model.forward_stream(clip[1:], 1, carry, trace=streamed)
+        cold: list[dict] = []
+        model.forward_train(clip[1:], stage=1, trace=cold)
+    assert torch.isfinite(first["loss"])
+    for a, b in zip(whole[1:], streamed, strict=True):
+        assert torch.equal(a["target"], b["target"])
+        assert torch.equal(a["slot_gt_ids"], b["slot_gt_ids"])
+        torch.testing.assert_close(a["track"]["box_code"], b["track"]["box_code"])
+        torch.testing.assert_close(a["bev"], b["bev"])
+    assert int((streamed[0]["target"][nd:] >= 0).sum()) == 2  # 11 and 12 stay in their slots
+    assert int((cold[0]["target"][nd:] >= 0).sum()) == 0  # a fresh clip has no slots
+    assert sorted(carry.tracks.gt_ids[carry.tracks.gt_ids >= 0].tolist()) == [11, 12, 13]
+    assert not carry.tracks.query.requires_grad and not carry.prev_bev.requires_grad
+
+
 def test_frames_without_objects_or_map(cfg):
     clip = synthetic_clip(cfg, n_frames=2)
     empty = clip[1]
