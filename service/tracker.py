@@ -6,6 +6,13 @@ Rules (values from ``uniad.conventions``):
   missed time is then 0, otherwise it grows by the time since the previous frame.
 - A live slot is kept while it is hit or its missed time is < ``TRACK_MISS_S``; else it is
   freed (id 0, memory cleared).
+- Duplicates (not in the official runtime, which relies on the decoder's self-attention
+  alone): a hit slot whose centre lies within ``duplicate_radius`` of an older hit slot of its
+  class (older: a lower id) is the same object tracked twice and is freed now; a detection
+  candidate within that radius of a hit slot of its class, or of a candidate born before it in
+  this frame, is not born. The radius is ``TRACK_DUPLICATE_M`` (the tracking metric's match
+  distance) or the kept box's width where that is smaller: two objects of one class whose
+  centres are closer than a box width would overlap (docs/RUNTIME.md, "Track lifecycle").
 - Detection candidates with score >= ``TRACK_NEW_SCORE`` take the free slots in descending
   score order (ties by query index), lowest slot index first, each with a new id
   (``next_track_id``, ids never repeat within a stream). When the slots are full, the lowest
@@ -20,7 +27,13 @@ from __future__ import annotations
 import numpy as np
 
 from service.stream_state import StreamState
-from uniad.conventions import TRACK_MISS_S, TRACK_NEW_SCORE, TRACK_OUTPUT_SCORE, BEVGrid
+from uniad.conventions import (
+    TRACK_DUPLICATE_M,
+    TRACK_MISS_S,
+    TRACK_NEW_SCORE,
+    TRACK_OUTPUT_SCORE,
+    BEVGrid,
+)
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -54,13 +67,28 @@ def update_tracks(
     live = state.track_mask.copy()
     slot_scores = scores[num_det : num_det + nt]
     hit = live & (slot_scores >= TRACK_OUTPUT_SCORE)
+    # the same object tracked twice: the younger slot goes (oldest id first)
+    anchors: list[int] = []  # candidate indices of the hit slots kept, then of the births
+    dup = np.zeros(nt, bool)
+    for s in sorted(np.flatnonzero(hit).tolist(), key=lambda s: int(state.track_ids[s])):
+        if _near_anchor(num_det + s, anchors, labels, boxes):
+            dup[s] = True
+        else:
+            anchors.append(num_det + s)
+    hit &= ~dup
     missed = np.where(hit, 0.0, state.track_missed_s + dt_s)
-    keep = live & (hit | (missed < TRACK_MISS_S))
+    keep = live & ~dup & (hit | (missed < TRACK_MISS_S))
 
     src = np.where(keep, num_det + slot_idx, -1).astype(np.int64)
     det_scores = scores[:num_det]
     cand = np.flatnonzero(det_scores >= TRACK_NEW_SCORE)
     cand = cand[np.argsort(-det_scores[cand], kind="stable")]
+    born_cands = []
+    for c in cand.tolist():  # best first; an object already tracked or just born is not born again
+        if not _near_anchor(c, anchors, labels, boxes):
+            anchors.append(c)
+            born_cands.append(c)
+    cand = np.asarray(born_cands, dtype=np.int64)
     free = slot_idx[~keep]
     n_new = min(len(cand), len(free))
     born = np.zeros(nt, bool)
@@ -83,6 +111,22 @@ def update_tracks(
     state.track_boxes = np.where(mask[:, None], boxes[safe], 0.0).astype(np.float32)
     state.track_mask = mask
     return src
+
+
+def duplicate_radius(width_m: float) -> float:
+    """Metres within which another track of the class is the same object as a kept track whose
+    box is ``width_m`` wide: ``TRACK_DUPLICATE_M`` or the width, whichever is smaller."""
+    return min(TRACK_DUPLICATE_M, max(float(width_m), 0.0))
+
+
+def _near_anchor(c: int, anchors: list[int], labels: np.ndarray, boxes: np.ndarray) -> bool:
+    """Candidate ``c`` lies within the duplicate radius of an anchor candidate of its class."""
+    for a in anchors:
+        if labels[a] == labels[c]:
+            gap = float(np.hypot(boxes[c, 0] - boxes[a, 0], boxes[c, 1] - boxes[a, 1]))
+            if gap < duplicate_radius(boxes[a, 3]):
+                return True
+    return False
 
 
 def output_mask(state: StreamState) -> np.ndarray:

@@ -149,6 +149,9 @@ PLAN_STEPS = 6  # T_p: 3 s of plan
 TRACK_NEW_SCORE = 0.4  # a new track id is born at this score
 TRACK_OUTPUT_SCORE = 0.35  # a track is reported at this score
 TRACK_MISS_S = 2.0  # a track is removed after this long without a detection
+#: two tracks (or a track and a new detection) of one class whose centres are closer than this,
+#: or than the kept track's width when that is smaller, are one object (the younger one goes)
+TRACK_DUPLICATE_M = 2.0
 RESET_MAX_GAP_S = 5.0  # a time jump larger than this resets a stream
 
 
@@ -384,4 +387,5 @@ def conventions_dict() -> dict[str, Any]:
         "track_new_score": TRACK_NEW_SCORE,
         "track_output_score": TRACK_OUTPUT_SCORE,
         "track_miss_s": TRACK_MISS_S,
+        "track_duplicate_m": TRACK_DUPLICATE_M,
     }

@@ -72,6 +72,54 @@ def test_hit_resets_missed_time_and_ids_never_repeat() -> None:
     assert st.track_ids[0] == 2  # a new id, not 1 again
 
 
+def _boxes(*rows: tuple[float, float, float]) -> np.ndarray:
+    """(N, 9) boxes from (x, y, width) rows (length 4.5 m, the rest 0)."""
+    b = np.zeros((len(rows), 9), np.float32)
+    for i, (x, y, w) in enumerate(rows):
+        b[i, [0, 1, 3, 4]] = x, y, w, 4.5
+    return b
+
+
+def test_an_object_already_tracked_or_just_born_is_not_born_again() -> None:
+    st = _state()
+    # frame 0: a car at (10, 0); a second detection of it 0.5 m off, scoring lower
+    far = (30.0, 0.0, 1.9)
+    boxes = _boxes((10.0, 0.0, 1.9), (10.5, 0.0, 1.9), far, *[(0.0, 0.0, 0.0)] * 4)
+    update_tracks(
+        st, np.array([0.9, 0.8, 0.0] + [0.0] * 4, np.float32), np.zeros(7, np.int64), boxes, 3, 0.0
+    )
+    assert st.track_ids.tolist() == [1, 0, 0, 0]  # one track for the car
+    # frame 1: the track holds the car (slot 0 at 10.2); detections 0.6 m off it (same class:
+    # not born), of another class at the same place (born) and 20 m away (born)
+    boxes = _boxes(
+        (10.8, 0.0, 1.9), (10.8, 0.0, 1.9), far, (10.2, 0.0, 1.9), *[(0.0, 0.0, 0.0)] * 3
+    )
+    labels = np.array([0, 1, 0, 0, 0, 0, 0])
+    scores = np.array([0.9, 0.9, 0.5, 0.8, 0.0, 0.0, 0.0], np.float32)
+    src = update_tracks(st, scores, labels, boxes, 3, 0.5)
+    assert src.tolist() == [3, 1, 2, -1]
+    assert st.track_ids.tolist() == [1, 2, 3, 0]
+
+
+def test_the_younger_of_two_tracks_on_one_object_goes_and_narrow_neighbours_stay() -> None:
+    st = _state()
+    # three pedestrians (0.6 m wide) born 0.8 m apart: all are born (farther than a width)
+    boxes = _boxes((5.0, 0.0, 0.6), (5.0, 0.8, 0.6), (5.0, 1.6, 0.6), *[(0.0, 0.0, 0.0)] * 4)
+    update_tracks(
+        st, np.array([0.9, 0.8, 0.7] + [0.0] * 4, np.float32), np.zeros(7, np.int64), boxes, 3, 0.0
+    )
+    assert st.track_ids.tolist() == [1, 2, 3, 0]
+    # next frame slot 2 (id 3) drifted onto slot 0's pedestrian (0.2 m) and scores higher: the
+    # younger track goes, id 1 stays; slot 1 (0.8 m away) stays
+    boxes = _boxes(
+        *[(0.0, 0.0, 0.0)] * 3, (5.0, 0.0, 0.6), (5.0, 0.8, 0.6), (5.0, 0.2, 0.6), (0.0, 0.0, 0.0)
+    )
+    scores = np.array([0.0] * 3 + [0.6, 0.6, 0.9, 0.0], np.float32)
+    update_tracks(st, scores, np.zeros(7, np.int64), boxes, 3, 0.5)
+    assert st.track_ids.tolist() == [1, 2, 0, 0]
+    assert st.track_mask.tolist() == [True, True, False, False]
+
+
 def test_capacity_is_fixed_lowest_scores_dropped() -> None:
     st = StreamState.empty("uniad-test", {**SYM, "Nt": 2})
     scores = np.array([0.5, 0.95, 0.7, 0.0, 0.0], np.float32)
