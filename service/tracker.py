@@ -68,13 +68,10 @@ def update_tracks(
     slot_scores = scores[num_det : num_det + nt]
     hit = live & (slot_scores >= TRACK_OUTPUT_SCORE)
     # the same object tracked twice: the younger slot goes (oldest id first)
-    anchors: list[int] = []  # candidate indices of the hit slots kept, then of the births
+    order = np.flatnonzero(hit)
+    order = order[np.argsort(state.track_ids[order], kind="stable")]
     dup = np.zeros(nt, bool)
-    for s in sorted(np.flatnonzero(hit).tolist(), key=lambda s: int(state.track_ids[s])):
-        if _near_anchor(num_det + s, anchors, labels, boxes):
-            dup[s] = True
-        else:
-            anchors.append(num_det + s)
+    dup[order[_greedy_duplicates(num_det + order, labels, boxes)]] = True
     hit &= ~dup
     missed = np.where(hit, 0.0, state.track_missed_s + dt_s)
     keep = live & ~dup & (hit | (missed < TRACK_MISS_S))
@@ -83,12 +80,10 @@ def update_tracks(
     det_scores = scores[:num_det]
     cand = np.flatnonzero(det_scores >= TRACK_NEW_SCORE)
     cand = cand[np.argsort(-det_scores[cand], kind="stable")]
-    born_cands = []
-    for c in cand.tolist():  # best first; an object already tracked or just born is not born again
-        if not _near_anchor(c, anchors, labels, boxes):
-            anchors.append(c)
-            born_cands.append(c)
-    cand = np.asarray(born_cands, dtype=np.int64)
+    # an object already tracked (a hit slot) or just born (a better candidate) is not born again
+    kept = num_det + order[~dup[order]]
+    cand = cand[~_near(cand, kept, labels, boxes).any(axis=1)]
+    cand = cand[~_greedy_duplicates(cand, labels, boxes)]
     free = slot_idx[~keep]
     n_new = min(len(cand), len(free))
     born = np.zeros(nt, bool)
@@ -119,14 +114,27 @@ def duplicate_radius(width_m: float) -> float:
     return min(TRACK_DUPLICATE_M, max(float(width_m), 0.0))
 
 
-def _near_anchor(c: int, anchors: list[int], labels: np.ndarray, boxes: np.ndarray) -> bool:
-    """Candidate ``c`` lies within the duplicate radius of an anchor candidate of its class."""
-    for a in anchors:
-        if labels[a] == labels[c]:
-            gap = float(np.hypot(boxes[c, 0] - boxes[a, 0], boxes[c, 1] - boxes[a, 1]))
-            if gap < duplicate_radius(boxes[a, 3]):
-                return True
-    return False
+def _near(
+    cands: np.ndarray, anchors: np.ndarray, labels: np.ndarray, boxes: np.ndarray
+) -> np.ndarray:
+    """(len(cands), len(anchors)) bool: the candidate lies within the duplicate radius of the
+    anchor (a kept track or candidate, whose box width sets the radius) of its class."""
+    gap = np.linalg.norm(boxes[cands, None, :2] - boxes[None, anchors, :2], axis=2)
+    radius = np.minimum(TRACK_DUPLICATE_M, np.maximum(boxes[anchors, 3], 0.0))
+    return (gap < radius[None, :]) & (labels[cands, None] == labels[None, anchors])
+
+
+def _greedy_duplicates(cands: np.ndarray, labels: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(len(cands),) bool: in the given order (first = kept first), each candidate that lies
+    within the duplicate radius of an earlier kept one."""
+    near = _near(cands, cands, labels, boxes)  # [i, j]: i is near kept j
+    later = np.triu(np.ones((len(cands), len(cands)), bool), k=1).T  # [i, j]: j before i
+    near &= later
+    dup = np.zeros(len(cands), bool)
+    for j in np.flatnonzero(near.any(axis=0)):  # only candidates that some later one is near
+        if not dup[j]:
+            dup |= near[:, j]
+    return dup
 
 
 def output_mask(state: StreamState) -> np.ndarray:

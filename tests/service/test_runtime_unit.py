@@ -101,6 +101,16 @@ def test_an_object_already_tracked_or_just_born_is_not_born_again() -> None:
     assert st.track_ids.tolist() == [1, 2, 3, 0]
 
 
+def test_a_detection_suppressed_as_a_duplicate_suppresses_nothing() -> None:
+    st = _state()
+    # cars at x = 0, 1.5, 3.0 (1.9 m wide), best first: 1.5 is 0's duplicate; 3.0 is 1.5 m from
+    # the suppressed one only, so it is born
+    boxes = _boxes((0.0, 0.0, 1.9), (1.5, 0.0, 1.9), (3.0, 0.0, 1.9), *[(0.0, 0.0, 0.0)] * 4)
+    scores = np.array([0.9, 0.8, 0.7] + [0.0] * 4, np.float32)
+    src = update_tracks(st, scores, np.zeros(7, np.int64), boxes, 3, 0.0)
+    assert src.tolist() == [0, 2, -1, -1]
+
+
 def test_the_younger_of_two_tracks_on_one_object_goes_and_narrow_neighbours_stay() -> None:
     st = _state()
     # three pedestrians (0.6 m wide) born 0.8 m apart: all are born (farther than a width)
