@@ -23,6 +23,7 @@ vehicle's motion (negative: behind it): whether tracks keep up with what they tr
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,23 @@ MATCH_M = 2.0
 #: a GT box faster than this (m/s) is moving
 MOVING_MPS = 1.0
 VEHICLES = ("car", "truck", "bus")
+
+
+def _by_age(
+    table: dict[int, list],
+    cols: int,
+    describe: Callable[[np.ndarray, int], str],
+    empty: Callable[[int], str] = lambda a: "",
+) -> None:
+    """One line per age bin of ``table`` (the last bin holds every older track)."""
+    last = max(table)
+    for age in range(last + 1):
+        rows = np.asarray(table[age]).reshape(-1, cols)
+        label = f"{age:>3d}" if age < last else f">={last}"
+        if not len(rows):
+            print(f"  age {label}: n=0{empty(age)}")
+        else:
+            print(f"  age {label}: n={len(rows):5d}  {describe(rows, age)}")
 
 
 def main() -> int:
@@ -126,29 +144,25 @@ def main() -> int:
             f"1-4 {(~near & (age >= 1) & (age <= 4)).mean():.2f}, >=5 {(~near & (age >= 5)).mean():.2f})"
         )
     print("tracks born within 2 m of a GT box, by age (frames since birth):")
-    for age in range(ages + 1):
-        rows = np.asarray(follow[age]).reshape(-1, 2)
-        label = f"{age:>3d}" if age < ages else f">={ages}"
-        if not len(rows):
-            print(f"  age {label}: n=0, after the instance left {orphaned[age]}")
-            continue
-        print(
-            f"  age {label}: n={len(rows):5d}  distance to its instance median "
-            f"{np.median(rows[:, 0]):.2f} m, within 2 m {np.mean(rows[:, 0] < MATCH_M):.2f}, "
-            f"score median {np.median(rows[:, 1]):.2f}; after the instance left {orphaned[age]}"
-        )
+    _by_age(
+        follow,
+        2,
+        lambda r, a: (
+            f"distance to its instance median {np.median(r[:, 0]):.2f} m, within 2 m "
+            f"{np.mean(r[:, 0] < MATCH_M):.2f}, score median {np.median(r[:, 1]):.2f}; after the "
+            f"instance left {orphaned[a]}"
+        ),
+        lambda a: f", after the instance left {orphaned[a]}",
+    )
     print(f"tracks of moving vehicles (GT speed > {MOVING_MPS:g} m/s) born on them, by age:")
-    for age in range(ages + 1):
-        rows = np.asarray(moving[age]).reshape(-1, 3)
-        label = f"{age:>3d}" if age < ages else f">={ages}"
-        if not len(rows):
-            print(f"  age {label}: n=0")
-            continue
-        print(
-            f"  age {label}: n={len(rows):5d}  GT speed median {np.median(rows[:, 0]):.2f} m/s, "
-            f"predicted {np.median(rows[:, 1]):.2f} m/s; offset along the motion median "
-            f"{np.median(rows[:, 2]):+.2f} m"
-        )
+    _by_age(
+        moving,
+        3,
+        lambda r, a: (
+            f"GT speed median {np.median(r[:, 0]):.2f} m/s, predicted "
+            f"{np.median(r[:, 1]):.2f} m/s; offset along the motion median {np.median(r[:, 2]):+.2f} m"
+        ),
+    )
     return 0
 
 
