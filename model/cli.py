@@ -126,6 +126,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "track slots and the BEV history carried from clip to clip (detached), so training tracks "
         "grow as old as the runtime's (default: independent clips, every one starting empty)",
     )
+    t.add_argument(
+        "--freeze-track",
+        dest="freeze_track",
+        action="store_true",
+        default=None,
+        help="stage 2 also freezes TrackFormer, the memory bank, QIM and MapFormer, training "
+        "motion, occupancy and planning on stage 1's tracks as they are (default: as the paper, "
+        "only the image and BEV encoders are frozen)",
+    )
     t.add_argument("--cache-dir", dest="cache_dir", default=None, help="decoded-frame cache")
     t.add_argument(
         "--init",

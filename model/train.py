@@ -61,6 +61,7 @@ class TrainSettings:
     background_dist: float = 0.0  # ... and is background in the loss this far off (0: never)
     false_births: float = 0.0  # unmatched detections at this score become false tracks (0: never)
     stream: bool = False  # back-to-back clips of a scene, the track slots carried between them
+    freeze_track: bool = False  # stage 2 leaves TrackFormer, memory bank, QIM and MapFormer as is
 
 
 class _Stop(Exception):
@@ -284,6 +285,7 @@ def run_training(args: argparse.Namespace) -> int:
             "background_dist",
             "false_births",
             "stream",
+            "freeze_track",
         ):
             if k in explicit:
                 continue
@@ -363,7 +365,7 @@ def run_training(args: argparse.Namespace) -> int:
     try:
         while progress["stage_idx"] < len(stages):
             stage, total = stages[progress["stage_idx"]]
-            model.freeze_for_stage(stage)
+            model.freeze_for_stage(stage, freeze_track=s.freeze_track)
             model.train()
             optimizer = torch.optim.AdamW(
                 [g for g in _param_groups(model, s) if g["params"]], weight_decay=s.weight_decay

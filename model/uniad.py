@@ -210,19 +210,23 @@ class UniAD(nn.Module):
         return {"agent_queries": agent_queries, "next_track_query": nxt, "memory_entry": entry}
 
     # --- training --------------------------------------------------------------------------
-    def freeze_for_stage(self, stage: int) -> None:
+    def freeze_for_stage(self, stage: int, freeze_track: bool = False) -> None:
         """Set ``requires_grad`` for a training stage.
 
         Stage 1: image encoder, BEV encoder, TrackFormer (+ memory bank, QIM) and MapFormer
         train; the motion, occupancy and planning heads are frozen (they get no loss).
         Stage 2: everything trains except the image encoder and the BEV encoder (paper Sec. 4).
-        With ``config.planner.plan_only`` (the planning-only ablation) stage 2 trains the
-        planning head alone.
+        ``freeze_track`` (stage 2 only, not in the paper) also freezes TrackFormer, the memory
+        bank, QIM and MapFormer: stage 2 then trains motion, occupancy and planning on stage 1's
+        tracks and map as they are. With ``config.planner.plan_only`` (the planning-only
+        ablation) stage 2 trains the planning head alone.
         """
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage!r}")
         self._stage = stage
         frozen = STAGE2_ONLY if stage == 1 else STAGE2_FROZEN
+        if stage == 2 and freeze_track:
+            frozen = STAGE1_MODULES
         if stage == 2 and self.config.planner.plan_only:
             frozen = tuple(n for n, _ in self.named_children() if n != "planning_head")
         for name, module in self.named_children():

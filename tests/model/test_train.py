@@ -140,3 +140,16 @@ def test_warm_start_keeps_the_motion_anchors_its_motion_head_was_trained_with(
     args = _args(small_world, warm, stage="1", steps1=1, seed=4, init=str(first / "final.pt"))
     assert run_training(args) == 0
     assert torch.equal(_weights(warm / "final.pt")["motion_head.kmeans_anchors"], anchors)
+
+
+def test_freeze_track_stage2_leaves_tracking_and_map_as_stage1_made_them(small_world, tmp_path):
+    first = tmp_path / "s1"
+    assert run_training(_args(small_world, first, stage="1")) == 0
+    second = tmp_path / "frozen"
+    args = _args(small_world, second, stage="2", init=str(first / "final.pt"), freeze_track=True)
+    assert run_training(args) == 0
+    before, after = _weights(first / "final.pt"), _weights(second / "final.pt")
+    changed = {
+        k.split(".")[0] for k in after if k in before and not torch.equal(before[k], after[k])
+    }
+    assert changed == {"motion_head", "occ_head", "planning_head"}, changed
