@@ -347,8 +347,9 @@ class Runtime:
             rt.get("map_query_score", MAP_QUERY_SCORE), "map_query_score", probability=False
         )
         self.motion_map_score = float(rt.get("motion_map_score", MAP_QUERY_SCORE))
-        thr = float(rt.get("occ_threshold", self.config["occ"]["mask_threshold"]))
-        self.occ_logit_threshold = float(np.log(thr / (1.0 - thr)))
+        # (T_o, 1, 1): one threshold per occupancy step (scripts/calibrate_occ.py)
+        occ_thr = occ_thresholds(rt, self.config, int(self.config["occ"]["steps"]))
+        self.occ_logit_threshold = np.array([_logit(p) for p in occ_thr], np.float32)[:, None, None]
         # map mask probabilities above which a cell belongs to a thing / the stuff class
         # (manifest "runtime"; scripts/calibrate_map.py picks them on training-seed scenes)
         self.map_mask_logits = np.array(
@@ -802,6 +803,32 @@ def per_thing_class(value: Any, key: str, probability: bool = True) -> np.ndarra
         ) from None
     if probability and not ((out > 0) & (out < 1)).all():
         raise ManifestError(f"a mask threshold must be a probability in (0, 1), got {value!r}")
+    return out
+
+
+def occ_thresholds(
+    runtime: Mapping[str, Any], config: Mapping[str, Any], steps: int
+) -> list[float]:
+    """The manifest's ``runtime.occ_threshold`` as one probability per occupancy step.
+
+    It is one number for every step or a list of ``steps`` numbers (now first); without it,
+    the config's ``occ.mask_threshold``.
+    """
+    value = runtime.get("occ_threshold", config["occ"]["mask_threshold"])
+    values = list(value) if isinstance(value, (list, tuple)) else [value] * steps
+    if len(values) != steps:
+        raise ManifestError(
+            f"runtime.occ_threshold must be one number or {steps} (one per occupancy step), "
+            f"got {len(values)}: {value!r}"
+        )
+    try:
+        out = [float(v) for v in values]
+    except (TypeError, ValueError):
+        raise ManifestError(
+            f"runtime.occ_threshold must be a number or a list of numbers, got {value!r}"
+        ) from None
+    if not all(0.0 < v < 1.0 for v in out):
+        raise ManifestError(f"runtime.occ_threshold must be probabilities in (0, 1), got {value!r}")
     return out
 
 

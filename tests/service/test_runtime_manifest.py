@@ -215,3 +215,32 @@ def test_overlapped_runtime_gives_the_sequential_results(small_world) -> None:
         np.testing.assert_allclose(a["plan"]["trajectory"], b["plan"]["trajectory"], atol=1e-3)
         assert a["occupancy"]["shape"] == b["occupancy"]["shape"]
     ovl.close()
+
+
+def test_occupancy_thresholds_can_be_given_per_step(model_copy: Path, small_world) -> None:
+    from metrics.occupancy import decode_occupancy
+    from tests.fixtures.models import scene_frames
+
+    frames, calib = scene_frames(small_world, 1)
+
+    def cells(threshold: object) -> np.ndarray:  # (T_o, H, W) bool
+        _edit_manifest(model_copy, lambda m: m["runtime"].update(occ_threshold=threshold))
+        rt = Runtime(model_copy, threads=1)
+        _, res = rt.step(rt.new_state(calib), frames[0])
+        return decode_occupancy(res["occupancy"])[0] > 0
+
+    base = cells(0.5)
+    steps = base.shape[0]
+    np.testing.assert_array_equal(cells([0.5] * steps), base)  # a list of equal values = the number
+    loose = cells(0.01)
+    # a loose first step and a strict second one, the rest as the single number
+    got = cells([0.01, 0.999999] + [0.5] * (steps - 2))
+    np.testing.assert_array_equal(got[0], loose[0])
+    assert not got[1].any() and loose[1].any()
+    np.testing.assert_array_equal(got[2:], base[2:])
+    with pytest.raises(ManifestError, match=f"one number or {steps}"):
+        cells([0.5] * (steps - 1))
+    with pytest.raises(ManifestError, match="probabilities in"):
+        cells([0.5] * (steps - 1) + [1.0])
+    with pytest.raises(ManifestError, match="a number or a list"):
+        cells("high")
