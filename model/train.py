@@ -172,8 +172,9 @@ def _plot_curves(log_path: Path, png_path: Path) -> None:
                 groups[g] = groups.get(g, 0.0) + float(v)
         r.update({f"task:{g}": v for g, v in groups.items()})
     keys = ["loss"] + sorted({k for r in rows for k in r if k.startswith("task:")})
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
-    for ax, stage in zip(axes, (1, 2), strict=True):
+    stages = sorted({int(r["stage"]) for r in rows})  # a panel per stage the log has
+    fig, axes = plt.subplots(1, len(stages), figsize=(6.5 * len(stages), 4.5), squeeze=False)
+    for ax, stage in zip(axes[0], stages, strict=True):
         rs = [r for r in rows if r["stage"] == stage]
         ax.set_title(f"stage {stage}")
         ax.set_xlabel("step")

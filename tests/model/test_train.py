@@ -153,3 +153,7 @@ def test_freeze_track_stage2_leaves_tracking_and_map_as_stage1_made_them(small_w
         k.split(".")[0] for k in after if k in before and not torch.equal(before[k], after[k])
     }
     assert changed == {"motion_head", "occ_head", "planning_head"}, changed
+    # a stage-2-only log plots one panel, not an empty stage-1 one beside it (two: 1170 px)
+    import cv2
+
+    assert cv2.imread(str(second / "loss_curves.png")).shape[1] < 800
