@@ -19,24 +19,21 @@ seed's ``val`` split, or scenes of a seed of their own (the shipped nano: ``data
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from metrics.evaluate import _calibration, _frame  # noqa: E402
+from metrics.evaluate import calibration_parser, replay  # noqa: E402
 from metrics.map_iou import MapAccumulator  # noqa: E402
-from service.manifest import MANIFEST_NAME  # noqa: E402
-from service.runtime import Frame, Runtime, per_thing_class  # noqa: E402
+from service.manifest import MANIFEST_NAME, update_runtime  # noqa: E402
+from service.runtime import Runtime, per_thing_class  # noqa: E402
 from uniad.conventions import MAP_CLASSES, MAP_THING_CLASSES  # noqa: E402
-from uniad.dataset import NuScenesDataset  # noqa: E402
 
 SCORES = [round(x, 2) for x in np.arange(0.10, 0.81, 0.05)]
 MASKS = [round(x, 2) for x in np.arange(0.10, 0.71, 0.05)]
@@ -51,37 +48,21 @@ def collect(
 ) -> list[dict[str, np.ndarray]]:
     """Per keyframe: thing class probabilities (M, C), thing / stuff mask probabilities, GT."""
     rt = Runtime(models, threads=threads, overlap=False)
-    ds = NuScenesDataset(data, split=split)
-    scenes = ds.scene_names()[:max_scenes] if max_scenes else ds.scene_names()
-    if not scenes:
-        raise SystemExit(f"split {split!r} of {data} has no scenes")
     out = []
-    total = sum(len(ds.scene_samples(s)) for s in scenes)
-    with tqdm(total=total, desc="replay", unit="frame") as bar:
-        for scene in scenes:
-            state = None
-            for tok in ds.scene_samples(scene):
-                sample = ds.load(tok, grid=rt.grid)
-                if state is None:
-                    state = rt.new_state(_calibration(sample))
-                trace: dict[str, Any] = {}
-                state, _ = rt.step(state, _frame(sample, Frame), trace=trace)
-                mp = trace["map"]["outputs"]
-                things = mp["map_thing_masks"][0]
-                gt = sample.map_masks
-                if gt.shape[-2:] != things.shape[-2:]:
-                    raise SystemExit(
-                        f"GT map {gt.shape} and prediction {things.shape} differ in grid"
-                    )
-                out.append(
-                    {
-                        "cls": sigmoid(mp["map_cls_logits"][0]),
-                        "things": sigmoid(things),
-                        "stuff": sigmoid(mp["map_stuff_masks"][0]),
-                        "gt": gt.astype(bool),
-                    }
-                )
-                bar.update(1)
+    for sample, _, trace in replay(rt, data, split, max_scenes):
+        mp = trace["map"]["outputs"]
+        things = mp["map_thing_masks"][0]
+        gt = sample.map_masks
+        if gt.shape[-2:] != things.shape[-2:]:
+            raise SystemExit(f"GT map {gt.shape} and prediction {things.shape} differ in grid")
+        out.append(
+            {
+                "cls": sigmoid(mp["map_cls_logits"][0]),
+                "things": sigmoid(things),
+                "stuff": sigmoid(mp["map_stuff_masks"][0]),
+                "gt": gt.astype(bool),
+            }
+        )
     return out
 
 
@@ -120,21 +101,13 @@ def _nearest(table: dict, s: float, m: float) -> tuple[float, float]:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--models", type=Path, default=ROOT / "models" / "uniad-nano")
-    p.add_argument("--data", type=Path, required=True, help="dataroot of calibration scenes")
-    p.add_argument("--split", default="val")
-    p.add_argument("--max-scenes", type=int, default=None)
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--write", action="store_true", help="write the thresholds into the manifest")
+    p = calibration_parser(__doc__, ROOT / "models" / "uniad-nano")
     args = p.parse_args()
 
     frames = collect(args.models, args.data, args.split, args.max_scenes, args.threads)
     res = sweep(frames)
     names = list(MAP_THING_CLASSES)
-    mpath = args.models / MANIFEST_NAME
-    manifest = json.loads(mpath.read_text())
-    rt = manifest.setdefault("runtime", {})
+    rt = json.loads((args.models / MANIFEST_NAME).read_text()).get("runtime", {})
     cur_s = per_thing_class(rt.get("map_query_score", 0.3), "map_query_score", probability=False)
     cur_m = per_thing_class(rt.get("map_mask_threshold", 0.5), "map_mask_threshold")
     cur_stuff = min(res["stuff"], key=lambda k: abs(k - float(rt.get("map_stuff_threshold", 0.5))))
@@ -153,23 +126,26 @@ def main() -> int:
         f"{res['stuff'][res['best_stuff']]:.3f}"
     )
     if args.write:
-        rt.update(
+        best = {n: res["best"][c] for c, n in enumerate(names)}
+        path = update_runtime(
+            args.models,
             {
-                "map_query_score": {n: res["best"][c][0] for c, n in enumerate(names)},
-                "map_mask_threshold": {n: res["best"][c][1] for c, n in enumerate(names)},
+                "map_query_score": {n: b[0] for n, b in best.items()},
+                "map_mask_threshold": {n: b[1] for n, b in best.items()},
                 "map_stuff_threshold": res["best_stuff"],
+            },
+            {
                 "map_calibration": {
                     "data": str(args.data),
                     "split": args.split,
                     "keyframes": len(frames),
-                    "iou_things": {n: res["table"][res["best"][c]][c] for c, n in enumerate(names)},
+                    "iou_things": {n: res["table"][best[n]][c] for c, n in enumerate(names)},
                     "iou_stuff": res["stuff"][res["best_stuff"]],
                     "script": "scripts/calibrate_map.py",
-                },
-            }
+                }
+            },
         )
-        mpath.write_text(json.dumps(manifest, indent=2) + "\n")
-        print(f"wrote the thresholds into {mpath}")
+        print(f"wrote the thresholds into {path}")
     return 0
 
 

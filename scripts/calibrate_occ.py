@@ -20,24 +20,20 @@ nano: ``data/calib``, seed 5000, docs/TRAINING.md).
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from metrics.evaluate import AGENT_CLASSES, _calibration, _frame, result_tracks  # noqa: E402
+from metrics.evaluate import AGENT_CLASSES, calibration_parser, replay, result_tracks  # noqa: E402
 from metrics.occupancy import OCC_RANGES, constant_velocity_occupancy, range_mask  # noqa: E402
-from service.manifest import MANIFEST_NAME  # noqa: E402
-from service.runtime import Frame, Runtime, occ_thresholds  # noqa: E402
+from service.manifest import update_runtime  # noqa: E402
+from service.runtime import Runtime, occ_thresholds  # noqa: E402
 from uniad.conventions import BEVGrid  # noqa: E402
-from uniad.dataset import NuScenesDataset  # noqa: E402
 
 THRESHOLDS = [round(x, 2) for x in np.arange(0.10, 0.81, 0.05)]
 
@@ -48,36 +44,22 @@ def collect(
     """Per scored keyframe: the agents' occupancy probabilities (Na, T_o, H, W) float16, the GT
     occupancy (T_o, H, W) bool and the box-extrapolation baseline (T_o, H, W) bool."""
     rt = Runtime(models, threads=threads, overlap=False)
-    ds = NuScenesDataset(data, split=split)
-    scenes = ds.scene_names()[:max_scenes] if max_scenes else ds.scene_names()
-    if not scenes:
-        raise SystemExit(f"split {split!r} of {data} has no scenes")
     out = []
-    total = sum(len(ds.scene_samples(s)) for s in scenes)
-    with tqdm(total=total, desc="replay", unit="frame") as bar:
-        for scene in scenes:
-            state = None
-            for tok in ds.scene_samples(scene):
-                sample = ds.load(tok, grid=rt.grid)
-                if state is None:
-                    state = rt.new_state(_calibration(sample))
-                trace: dict[str, Any] = {}
-                state, result = rt.step(state, _frame(sample, Frame), trace=trace)
-                bar.update(1)
-                if not np.all(sample.occupancy_valid):
-                    continue  # scene end: uniad eval skips it too
-                gt = np.asarray(sample.occupancy) > 0
-                n = int(np.asarray(trace["occ"]["inputs"]["agent_mask"])[0].sum())
-                logits = np.asarray(trace["occ"]["outputs"]["occ_logits"], np.float32)[0][:n]
-                if gt.shape != logits.shape[1:]:
-                    raise SystemExit(
-                        f"GT occupancy {gt.shape} and prediction {logits.shape[1:]} differ in grid"
-                    )
-                ids, labels, boxes = result_tracks(result)
-                agents = np.array([lab in AGENT_CLASSES for lab in labels], dtype=bool)
-                cv = constant_velocity_occupancy(boxes[agents], ids[agents], rt.grid) > 0
-                prob = 1.0 / (1.0 + np.exp(-logits.max(axis=0, initial=-30.0)))  # (T_o, H, W)
-                out.append({"prob": prob.astype(np.float16), "gt": gt, "cv": cv})
+    for sample, result, trace in replay(rt, data, split, max_scenes):
+        if not np.all(sample.occupancy_valid):
+            continue  # scene end: uniad eval skips it too
+        gt = np.asarray(sample.occupancy) > 0
+        n = int(np.asarray(trace["occ"]["inputs"]["agent_mask"])[0].sum())
+        logits = np.asarray(trace["occ"]["outputs"]["occ_logits"], np.float32)[0][:n]
+        if gt.shape != logits.shape[1:]:
+            raise SystemExit(
+                f"GT occupancy {gt.shape} and prediction {logits.shape[1:]} differ in grid"
+            )
+        ids, labels, boxes = result_tracks(result)
+        agents = np.array([lab in AGENT_CLASSES for lab in labels], dtype=bool)
+        cv = constant_velocity_occupancy(boxes[agents], ids[agents], rt.grid) > 0
+        prob = 1.0 / (1.0 + np.exp(-logits.max(axis=0, initial=-30.0)))  # (T_o, H, W)
+        out.append({"prob": prob.astype(np.float16), "gt": gt, "cv": cv})
     return out, rt
 
 
@@ -119,18 +101,12 @@ def best_thresholds(res: dict[str, Any], single: bool = True) -> list[int]:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--models", type=Path, default=ROOT / "models" / "uniad-nano")
-    p.add_argument("--data", type=Path, required=True, help="dataroot of calibration scenes")
-    p.add_argument("--split", default="val")
-    p.add_argument("--max-scenes", type=int, default=None)
-    p.add_argument("--threads", type=int, default=None)
+    p = calibration_parser(__doc__, ROOT / "models" / "uniad-nano")
     p.add_argument(
         "--per-step",
         action="store_true",
         help="a threshold for each step (default: one for every step, best pooled over them)",
     )
-    p.add_argument("--write", action="store_true", help="write the thresholds into the manifest")
     args = p.parse_args()
 
     frames, rt = collect(args.models, args.data, args.split, args.max_scenes, args.threads)
@@ -158,12 +134,11 @@ def main() -> int:
             f"box extrapolation {base:.3f}"
         )
     if args.write:
-        mpath = args.models / MANIFEST_NAME
-        manifest = json.loads(mpath.read_text())
         chosen = [THRESHOLDS[k] for k in best_k]
-        manifest.setdefault("runtime", {}).update(
+        path = update_runtime(
+            args.models,
+            {"occ_threshold": chosen if args.per_step else chosen[0]},
             {
-                "occ_threshold": chosen if args.per_step else chosen[0],
                 "occ_calibration": {
                     "data": str(args.data),
                     "split": args.split,
@@ -171,11 +146,10 @@ def main() -> int:
                     "iou_near": pooled(res, "near", best_k),
                     "iou_far": pooled(res, "far", best_k),
                     "script": "scripts/calibrate_occ.py",
-                },
-            }
+                }
+            },
         )
-        mpath.write_text(json.dumps(manifest, indent=2) + "\n")
-        print(f"wrote the thresholds into {mpath}")
+        print(f"wrote the thresholds into {path}")
     return 0
 
 

@@ -55,6 +55,17 @@ def bundled_models_dir() -> Path:
     return Path(__file__).resolve().parent.parent / "models" / "uniad-nano"
 
 
+def update_runtime(models_dir: str | Path, values: dict[str, Any], calibration: dict) -> Path:
+    """Merge ``values`` into a model directory's manifest ``runtime`` block, with a record of
+    how they were calibrated (``calibration``: ``{key: {data, split, keyframes, ...}}``); the
+    calibration scripts' ``--write``. Returns the manifest's path."""
+    path = Path(models_dir) / MANIFEST_NAME
+    manifest = json.loads(path.read_text())
+    manifest.setdefault("runtime", {}).update({**values, **calibration})
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return path
+
+
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     """Hex sha256 of a file, read in 1 MiB chunks."""
     h = hashlib.sha256()

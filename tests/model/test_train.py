@@ -35,6 +35,20 @@ def _weights(path):
     return torch.load(path, map_location="cpu", weights_only=False)["model"]
 
 
+def _stage2_after_stage1(data, tmp_path, **flags):
+    """A stage-1 run, then a stage-2 run warm-started from it with ``flags``: both out dirs."""
+    first, second = tmp_path / "s1", tmp_path / "s2"
+    assert run_training(_args(data, first, stage="1")) == 0
+    assert run_training(_args(data, second, stage="2", init=str(first / "final.pt"), **flags)) == 0
+    return first, second
+
+
+def _changed_modules(before_path, after_path) -> set[str]:
+    """Top-level modules with a tensor that differs between two checkpoints."""
+    before, after = _weights(before_path), _weights(after_path)
+    return {k.split(".")[0] for k in after if k in before and not torch.equal(before[k], after[k])}
+
+
 #: the runtime-lifecycle training flags (``uniad train --birth-score`` ...): a resumed run must
 #: keep them from its checkpoint when the resuming command does not repeat them
 #: (streaming training also carries the track slots from clip to clip: a resume must restore them)
@@ -104,23 +118,16 @@ def test_warm_start_loads_same_shape_tensors_grows_query_sets_and_names_the_rest
 
 
 def test_plan_only_stage2_trains_the_planner_alone(small_world, tmp_path):
-    first = tmp_path / "s1"
-    assert run_training(_args(small_world, first, stage="1")) == 0
-    ab = tmp_path / "plan_only"
-    args = _args(small_world, ab, stage="2", init=str(first / "final.pt"), plan_only=True)
-    assert run_training(args) == 0
+    first, ab = _stage2_after_stage1(small_world, tmp_path, plan_only=True)
     blob = torch.load(ab / "final.pt", map_location="cpu", weights_only=False)
     assert blob["config"]["planner"]["plan_only"] is True
     rows = [json.loads(x) for x in (ab / "log.jsonl").read_text().splitlines()]
     terms = {k for r in rows for k in r} - {"stage", "step", "epoch", "lr", "grad_norm"}
     terms -= {"step_s", "time_s", "loss"}
     assert terms and all(k.startswith("plan_") for k in terms), sorted(terms)
-    before, after = _weights(first / "final.pt"), blob["model"]
-    changed = {
-        k.split(".")[0] for k in after if k in before and not torch.equal(before[k], after[k])
-    }
+    changed = _changed_modules(first / "final.pt", ab / "final.pt")
     assert changed == {"planning_head"}, changed
-    assert "planning_head.plan_only_mode_queries" in after
+    assert "planning_head.plan_only_mode_queries" in blob["model"]
 
 
 def test_warm_start_keeps_the_motion_anchors_its_motion_head_was_trained_with(
@@ -143,15 +150,8 @@ def test_warm_start_keeps_the_motion_anchors_its_motion_head_was_trained_with(
 
 
 def test_freeze_track_stage2_leaves_tracking_and_map_as_stage1_made_them(small_world, tmp_path):
-    first = tmp_path / "s1"
-    assert run_training(_args(small_world, first, stage="1")) == 0
-    second = tmp_path / "frozen"
-    args = _args(small_world, second, stage="2", init=str(first / "final.pt"), freeze_track=True)
-    assert run_training(args) == 0
-    before, after = _weights(first / "final.pt"), _weights(second / "final.pt")
-    changed = {
-        k.split(".")[0] for k in after if k in before and not torch.equal(before[k], after[k])
-    }
+    first, second = _stage2_after_stage1(small_world, tmp_path, freeze_track=True)
+    changed = _changed_modules(first / "final.pt", second / "final.pt")
     assert changed == {"motion_head", "occ_head", "planning_head"}, changed
     # a stage-2-only log plots one panel, not an empty stage-1 one beside it (two: 1170 px)
     import cv2

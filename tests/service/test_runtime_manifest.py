@@ -244,3 +244,15 @@ def test_occupancy_thresholds_can_be_given_per_step(model_copy: Path, small_worl
         cells([0.5] * (steps - 1) + [1.0])
     with pytest.raises(ManifestError, match="a number or a list"):
         cells("high")
+
+
+def test_update_runtime_merges_values_and_their_calibration_record(tmp_path: Path) -> None:
+    from service.manifest import update_runtime
+
+    (tmp_path / "manifest.json").write_text(
+        json.dumps({"model": {"name": "x"}, "runtime": {"occ_threshold": 0.5, "keep": 1}})
+    )
+    path = update_runtime(tmp_path, {"occ_threshold": 0.4}, {"occ_calibration": {"keyframes": 3}})
+    m = json.loads(path.read_text())
+    assert m["model"] == {"name": "x"}
+    assert m["runtime"] == {"occ_threshold": 0.4, "keep": 1, "occ_calibration": {"keyframes": 3}}
