@@ -104,7 +104,10 @@ def main() -> int:
     p = calibration_parser(__doc__, ROOT / "models" / "uniad-nano")
     args = p.parse_args()
 
-    frames = collect(args.models, args.data, args.split, args.max_scenes, args.threads)
+    try:
+        frames = collect(args.models, args.data, args.split, args.max_scenes, args.threads)
+    except ValueError as e:  # a split without scenes: the message says which
+        raise SystemExit(f"calibrate_map: {e}") from None
     res = sweep(frames)
     names = list(MAP_THING_CLASSES)
     rt = json.loads((args.models / MANIFEST_NAME).read_text()).get("runtime", {})

@@ -109,7 +109,10 @@ def main() -> int:
     )
     args = p.parse_args()
 
-    frames, rt = collect(args.models, args.data, args.split, args.max_scenes, args.threads)
+    try:
+        frames, rt = collect(args.models, args.data, args.split, args.max_scenes, args.threads)
+    except ValueError as e:  # a split without scenes: the message says which
+        raise SystemExit(f"calibrate_occ: {e}") from None
     if not frames:
         raise SystemExit(f"no keyframe of {args.data} has valid occupancy for all steps")
     res = sweep(frames, rt.grid)
