@@ -365,11 +365,16 @@ def calibration_parser(doc: str, models_default: Path) -> Any:
 
 
 def replay(
-    rt: Any, data: str | os.PathLike[str], split: str, max_scenes: int | None = None
+    rt: Any,
+    data: str | os.PathLike[str],
+    split: str,
+    max_scenes: int | None = None,
+    rasters: bool = True,
 ) -> Iterator[tuple[Any, dict[str, Any], dict[str, Any]]]:
     """Every keyframe of ``split``'s scenes (the first ``max_scenes``) through runtime ``rt``,
     one stream state per scene: yields ``(sample, result, trace)`` in time order, the sample
-    on ``rt.grid``, under a progress bar (the calibration scripts' replay)."""
+    on ``rt.grid`` (without its map and occupancy rasters when ``rasters`` is False), under a
+    progress bar (the calibration scripts' replay)."""
     from tqdm import tqdm
 
     from service.runtime import Frame
@@ -385,7 +390,7 @@ def replay(
         for scene in scenes:
             state = None
             for tok in ds.scene_samples(scene):
-                sample = ds.load(tok, grid=rt.grid)
+                sample = ds.load(tok, grid=rt.grid, with_rasters=rasters)
                 if state is None:
                     state = rt.new_state(_calibration(sample))
                 trace: dict[str, Any] = {}

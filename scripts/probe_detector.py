@@ -50,7 +50,8 @@ def main() -> int:
             trace: dict = {}
             state, _ = rt.step(state, _frame(s, Frame), trace=trace)
             out = trace["track"]["outputs"]
-            score = (1.0 / (1.0 + np.exp(-out["cls_logits"][0, :nd]))).max(-1)
+            logits = (out["cls_logits"][0] + rt.track_logit_offset)[:nd]  # as the lifecycle
+            score = (1.0 / (1.0 + np.exp(-logits))).max(-1)
             xy = out["box_code"][0, :nd, :2]
             gt = s.gt_boxes[:, :2]
             if len(gt) == 0:

@@ -81,7 +81,8 @@ def main() -> int:
                 trace: dict = {}
                 state, res = rt.step(state, _frame(s, Frame), trace=trace)
                 out = trace["track"]["outputs"]
-                probs = sigmoid(out["cls_logits"][0][:nd])
+                # the scores the lifecycle reads (with the manifest's calibrated offsets)
+                probs = sigmoid((out["cls_logits"][0] + rt.track_logit_offset)[:nd])
                 score, label = probs.max(1), probs.argmax(1)
                 det_xy = decode_boxes(out["box_code"][0][:nd])[:, :2]
                 gt_xy = s.gt_boxes[:, :2]

@@ -32,7 +32,7 @@ from __future__ import annotations
 import gc
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,6 +80,7 @@ from service.validation import (
 from uniad.conventions import (
     BOX_VELOCITY,
     CAMERAS,
+    CLASSES,
     COMMANDS,
     MAP_THING_CLASSES,
     RESET_MAX_GAP_S,
@@ -347,6 +348,9 @@ class Runtime:
             rt.get("map_query_score", MAP_QUERY_SCORE), "map_query_score", probability=False
         )
         self.motion_map_score = float(rt.get("motion_map_score", MAP_QUERY_SCORE))
+        # (Nq, C): logit offsets of the detection-query rows, then the track-slot rows, applied
+        # before the lifecycle reads the scores (scripts/calibrate_tracks.py); zero by default
+        self.track_logit_offset = track_logit_offset(rt, self.sym["Nd"], self.sym["Nt"])
         # (T_o, 1, 1): one threshold per occupancy step (scripts/calibrate_occ.py)
         occ_thr = occ_thresholds(rt, self.config, int(self.config["occ"]["steps"]))
         self.occ_logit_threshold = np.array([_logit(p) for p in occ_thr], np.float32)[:, None, None]
@@ -507,7 +511,7 @@ class Runtime:
             trace,
         )
         t0 = time.perf_counter()
-        probs = sigmoid(tr["cls_logits"][0])  # (Nq, C)
+        probs = sigmoid(tr["cls_logits"][0] + self.track_logit_offset)  # (Nq, C)
         scores = probs.max(axis=1).astype(np.float32)
         labels = probs.argmax(axis=1).astype(np.int64)
         boxes = decode_boxes(tr["box_code"][0])  # (Nq, 9)
@@ -783,27 +787,72 @@ def per_thing_class(value: Any, key: str, probability: bool = True) -> np.ndarra
 
     ``value`` is a number (every thing class) or an object with one number per class name.
     """
+    return per_class(value, key, MAP_THING_CLASSES, probability=probability)
+
+
+def per_class(
+    value: Any,
+    key: str,
+    classes: Sequence[str],
+    probability: bool = True,
+    default: float | None = None,
+) -> np.ndarray:
+    """A manifest ``runtime`` value as one float32 per entry of ``classes``.
+
+    ``value`` is a number (every class) or an object with a number per class name: every
+    class when ``default`` is None, else the classes it leaves out take ``default``.
+    """
+    names = list(classes)
     if isinstance(value, Mapping):
-        names = list(MAP_THING_CLASSES)
         unknown = sorted(set(value) - set(names))
-        missing = [c for c in names if c not in value]
+        missing = [c for c in names if c not in value] if default is None else []
         if unknown or missing:
+            what = "name every class of" if default is None else "name classes of"
             raise ManifestError(
-                f"runtime.{key} must name every map thing class {names} exactly; "
-                f"unknown {unknown}, missing {missing}"
+                f"runtime.{key} must {what} {names}; unknown {unknown}, missing {missing}"
             )
-        values = [value[c] for c in names]
+        values = [value.get(c, default) for c in names]
     else:
-        values = [value] * len(MAP_THING_CLASSES)
+        values = [value] * len(names)
     try:
         out = np.array([float(v) for v in values], np.float32)
     except (TypeError, ValueError):
         raise ManifestError(
             f"runtime.{key} must be a number or {{class: number}}, got {value!r}"
         ) from None
+    if not np.isfinite(out).all():
+        raise ManifestError(f"runtime.{key} must be finite numbers, got {value!r}")
     if probability and not ((out > 0) & (out < 1)).all():
         raise ManifestError(f"a mask threshold must be a probability in (0, 1), got {value!r}")
     return out
+
+
+#: The two query kinds of ``runtime.track_logit_offset``: detection queries (candidates for a
+#: new track), then the track slots (live tracks); the track graph's candidates in that order.
+TRACK_OFFSET_KINDS = ("detection", "track")
+
+
+def track_logit_offset(runtime: Mapping[str, Any], num_det: int, num_slots: int) -> np.ndarray:
+    """The manifest's ``runtime.track_logit_offset`` as (Nd + Nt, C) float32, added to the
+    track graph's ``cls_logits`` before the sigmoid (a per-class score calibration,
+    ``scripts/calibrate_tracks.py``).
+
+    The value is ``{"detection": X, "track": X}`` (either may be left out: 0), each X a number
+    for every class or ``{class: number}`` (classes left out: 0); without it, no offset.
+    """
+    value = runtime.get("track_logit_offset", {})
+    if not isinstance(value, Mapping) or set(value) - set(TRACK_OFFSET_KINDS):
+        raise ManifestError(
+            "runtime.track_logit_offset must be an object with the keys "
+            f"{list(TRACK_OFFSET_KINDS)} (each a number or {{class: number}}), got {value!r}"
+        )
+    det, trk = (
+        per_class(
+            value.get(k, 0.0), f"track_logit_offset.{k}", CLASSES, probability=False, default=0.0
+        )
+        for k in TRACK_OFFSET_KINDS
+    )
+    return np.concatenate([np.tile(det, (num_det, 1)), np.tile(trk, (num_slots, 1))])
 
 
 def occ_thresholds(

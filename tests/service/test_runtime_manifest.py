@@ -256,3 +256,45 @@ def test_update_runtime_merges_values_and_their_calibration_record(tmp_path: Pat
     m = json.loads(path.read_text())
     assert m["model"] == {"name": "x"}
     assert m["runtime"] == {"occ_threshold": 0.4, "keep": 1, "occ_calibration": {"keyframes": 3}}
+
+
+def test_track_logit_offsets_move_the_scores_the_lifecycle_reads(
+    model_copy: Path, small_world
+) -> None:
+    from tests.fixtures.models import scene_frames
+
+    frames, calib = scene_frames(small_world, 2)
+
+    def run(offset: object) -> list[list[dict]]:  # the tracks of two frames
+        def edit(m: dict) -> None:
+            m["runtime"].pop("track_logit_offset", None)
+            if offset is not None:
+                m["runtime"]["track_logit_offset"] = offset
+
+        _edit_manifest(model_copy, edit)
+        rt = Runtime(model_copy, threads=1)
+        state, out = rt.new_state(calib), []
+        for f in frames:
+            state, res = rt.step(state, f)
+            out.append(res["tracks"])
+        return out
+
+    plain = run(None)
+    assert plain == run({"detection": 0.0, "track": {"car": 0.0}})  # zero = no offset
+    assert run({"detection": -30.0}) == [[], []]  # no detection query reaches the birth score
+    # every detection query is a sure car: what is born is a car of score 1
+    born = run({"detection": {"car": 30.0}})[0]
+    assert born and all(t["label"] == "car" and t["score"] == 1.0 for t in born)
+    # live tracks never hit again: the second frame reports only tracks born on it
+    first, second = run({"track": -30.0})
+    assert first == plain[0] and first
+    assert not {t["id"] for t in first} & {t["id"] for t in second}
+    for bad, match in [
+        ({"birth": 1.0}, "must be an object with the keys"),
+        (0.5, "must be an object with the keys"),
+        ({"detection": {"carr": 1.0}}, r"unknown \['carr'\]"),
+        ({"track": "high"}, "a number or"),
+        ({"track": float("nan")}, "finite"),
+    ]:
+        with pytest.raises(ManifestError, match=match):
+            run(bad)
