@@ -126,12 +126,10 @@ class Sweep:
         if key not in self._cache:
             self.rt.track_logit_offset = table
             sub = TrackingSubmission()
-            frames = 0
             frames_of = replay(self.rt, self.data, self.split, self.max_scenes, rasters=False)
             for sample, result, _ in frames_of:
                 sub.add(sample.sample_token, result.get("tracks") or [], sample.ego2global)
-                frames += 1
-            self.keyframes = frames
+            self.keyframes = len(sub.results)
             d = Path(self._tmp.name) / str(len(self._cache))
             path = sub.write(d / "tracking_submission.json")
             self._cache[key] = evaluate_tracking(self.data, path, self.scenes, d / "tracking")
@@ -173,8 +171,6 @@ def main() -> int:
     rt.backend = TracksOnly(rt.backend, rt.specs)
     try:
         sweep = Sweep(rt, args.data, args.split, args.max_scenes)
-        if not sweep.scenes:
-            raise ValueError(f"split {args.split!r} of {args.data} has no scenes")
         cur = current_offsets(rt.manifest.get("runtime", {}))
         base = sweep.run(cur)
     except ValueError as e:  # a split without scenes: the message says which
