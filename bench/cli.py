@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from service.providers import add_provider_arguments
+from uniad.runtime.providers import add_provider_arguments
 
 
 def register(subparsers: Any) -> None:
@@ -88,6 +88,6 @@ def register(subparsers: Any) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from bench.runner import run_bench
+    from uniad.bench.runner import run_bench
 
     return run_bench(args)

@@ -87,7 +87,7 @@ def _one_graph_session(
     import onnxruntime as ort
     from onnx import helper
 
-    from service.providers import session_providers
+    from uniad.runtime.providers import session_providers
 
     m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     m.ir_version = 8

@@ -64,7 +64,7 @@ def _versus_text(d: dict[str, Any]) -> str:
 
 def _bf16_graphs_text(report: dict[str, Any]) -> str:
     """How the served pass ran its graphs (``service.providers.describe_graph_precision``)."""
-    from service.providers import describe_graph_precision
+    from uniad.runtime.providers import describe_graph_precision
 
     return describe_graph_precision(report.get("graph_precision"))
 
@@ -326,7 +326,7 @@ def fp32_floor(report: dict[str, Any]) -> dict[str, float | None] | None:
     other stages (preprocessing, lifecycle, merge, optimizer, postprocessing) took their
     measured onnxruntime p50; and torch eager's / onnxruntime's p50 over it. None without
     FLOP counts, peaks or onnxruntime timings."""
-    from bench.machine import fp32_peak
+    from uniad.bench.machine import fp32_peak
 
     peak = fp32_peak(report.get("peaks") or {})
     # the all-fp32 pass where the served one runs graphs in bf16 (``onnxruntime_fp32``)

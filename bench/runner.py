@@ -26,102 +26,16 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from bench.machine import cpu_info, grid_sample_ms, measure_peaks, peak_rss_mib
-from bench.report import chart, fp32_floor, markdown, percentiles
-from uniad.conventions import CAMERAS, COMMANDS
-from uniad.geometry import matrix_to_quat
+from uniad.bench.machine import cpu_info, grid_sample_ms, measure_peaks, peak_rss_mib
+from uniad.bench.report import chart, fp32_floor, markdown, percentiles
+from uniad.frame import scene_frames
+from uniad.world.generate import open_scene
 
 
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def open_scene(
-    data: str | None, scene: str | None, n: int, size_wh: tuple[int, int], seed: int, tmp: Path
-):
-    """(dataroot, scene name) with at least ``n`` keyframes; generates one if none is given."""
-    from uniad.dataset import NuScenesDataset
-
-    if data is None:
-        from world.generate import generate_world
-
-        root = generate_world(
-            tmp / f"scene_{size_wh[0]}x{size_wh[1]}",
-            scenes=1,
-            seed=seed,
-            image_size_wh=size_wh,
-            frames=max(n, 4),
-            workers=1,
-            val_fraction=0.0,
-            progress=False,
-        )
-        data = str(root)
-    ds = NuScenesDataset(data)
-    names = ds.scene_names()
-    name = scene or names[0]
-    if name not in names:
-        raise SystemExit(f"uniad bench: scene {name!r} not in {data}; scenes: {', '.join(names)}")
-    return ds, name
-
-
-def _rig(s: Any) -> dict[str, Any]:
-    """A sample's camera rig in the runtime's calibration format."""
-    return {
-        cam: {
-            "intrinsic": np.asarray(s.intrinsics[i]).tolist(),
-            "translation": np.asarray(s.sensor2ego[i][:3, 3]).tolist(),
-            "rotation": matrix_to_quat(np.asarray(s.sensor2ego[i][:3, :3])).tolist(),
-        }
-        for i, cam in enumerate(CAMERAS)
-    }
-
-
-def runtime_frames(
-    ds: Any, scene: str, n: int, continue_scenes: bool = False
-) -> tuple[dict[str, Any], list[Any]]:
-    """(calibration, [service.runtime.Frame]) of the first ``n`` keyframes of a scene.
-
-    With ``continue_scenes``, a scene with fewer than ``n`` keyframes is followed by the next
-    scenes of the dataroot (in order, wrapping around) as one stream, the way a served stream
-    goes on: a scene change resets it (``Frame.scene``; ``reset`` where the same scene follows
-    itself), and a scene whose rig differs sends it inline (``Frame.calibration``).
-    """
-    from service.runtime import Frame
-
-    names = ds.scene_names()
-    i0 = names.index(scene)
-    order = names[i0:] + names[:i0] if continue_scenes else [scene]
-    frames: list[Any] = []
-    cal: dict[str, Any] = {}  # the stream's first rig
-    rig_now: dict[str, Any] = {}  # the rig the stream has at this point
-    passes = -(-n // max(1, min(len(ds.scene_samples(x)) for x in order)))  # enough to wrap
-    for k in range(len(order) * passes if continue_scenes else 1):
-        name = order[k % len(order)]
-        tokens = ds.scene_samples(name)[: n - len(frames)]
-        if not tokens:  # done, or a scene without keyframes
-            continue
-        rig = _rig(ds.load(tokens[0]))  # one rig per scene
-        follows = bool(frames)  # this scene follows another part of the stream
-        cal = cal or rig
-        for j, t in enumerate(tokens):
-            s = ds.load(t)
-            start = follows and j == 0
-            frames.append(
-                Frame(
-                    images={cam: s.images[i] for i, cam in enumerate(CAMERAS)},
-                    timestamp_us=int(s.timestamp_us),
-                    command=COMMANDS[int(s.command)],
-                    ego_translation=np.asarray(s.ego2global[:3, 3]),
-                    ego_rotation=matrix_to_quat(np.asarray(s.ego2global[:3, :3])),
-                    scene=name,
-                    reset=start and frames[-1].scene == name,
-                    calibration=rig if start and rig != rig_now else None,
-                )
-            )
-        rig_now = rig
-    return cal, frames
 
 
 def time_runtime(
@@ -136,7 +50,7 @@ def time_runtime(
     (``results``, when given, receives each timed frame's ``result_digest``). The heap is
     frozen after the warm-up (``service.runtime.freeze_heap``, as ``uniad serve`` does once
     loaded)."""
-    from service.runtime import freeze_heap
+    from uniad.runtime.orchestrator import freeze_heap
 
     state = rt.new_state(cal)
     stages: dict[str, list[float]] = {}
@@ -179,7 +93,7 @@ def time_paired(
     sides alike. ``pause_s`` before every step lets the other side's worker threads go idle
     (OpenMP and TBB workers spin for a while after a parallel region). Returns both sides'
     percentiles, the ratio of their p50s (b over a) and the median of the per-frame ratios."""
-    from service.runtime import freeze_heap
+    from uniad.runtime.orchestrator import freeze_heap
 
     states = [rt_a.new_state(cal), rt_b.new_state(cal)]
     rts = (rt_a, rt_b)
@@ -208,7 +122,7 @@ def graph_gflops(backend: Any, cfg: Any) -> dict[str, float]:
     """FLOPs of every task graph (torch's FlopCounterMode on the graph modules), GFLOPs."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from model.graphs import example_inputs
+    from uniad.model.graphs import example_inputs
 
     out = {}
     for name, module in backend.graphs.items():
@@ -296,8 +210,8 @@ def _service_run(
     label: str,
 ) -> dict[str, Any]:
     """``streams`` clients, each sending ``frames`` in order on its own stream (closed loop)."""
-    from clients.http_client import HttpClient
-    from clients.zenoh_client import ZenohClient
+    from uniad.clients.http_client import HttpClient
+    from uniad.clients.zenoh_client import ZenohClient
 
     lat: list[float] = []
     decode: list[float] = []
@@ -358,12 +272,12 @@ def service_bench(
     provider: str = "auto",
     precision: str = "fp32",
 ) -> dict[str, Any]:
-    from clients.replay import scene_frames
+    from uniad.clients.replay import replay_frames
 
     runs = []
     with _Server(models_dir, threads, max(streams), provider, precision) as server:
         for label, (ds, name) in scenes.items():
-            cal, it, _ = scene_frames(ds.dataroot, name, max_frames=n)
+            cal, it, _ = replay_frames(ds.dataroot, name, max_frames=n)
             frames = list(it)
             for transport in ("http", "zenoh"):
                 for k in streams:
@@ -466,7 +380,7 @@ def time_sequential_and_overlapped(
     openvino the service runs them one after another, the first pass). The sessions are freed after each pass (their arenas
     keep the peak activations; base's torch pass reached 20-22 GB RSS with them alive).
     ``provider`` / ``precision``: the execution provider of both passes (service.providers)."""
-    from service.runtime import Runtime
+    from uniad.runtime.orchestrator import Runtime
 
     kw = {"provider": provider, "precision": precision}
     rt = Runtime(models_dir, threads=threads, overlap=False, **kw)
@@ -500,7 +414,7 @@ def int8_bench(
     time it like the fp32 one on onnxruntime's CPU provider (its int8 kernels; OpenVINO ran
     the nano int8 graphs no faster than its fp32 ones); keys ``onnxruntime_int8`` (+
     ``_overlapped``)."""
-    from export.quantize import SCHEMES, quantize_export
+    from uniad.export.quantize import SCHEMES, quantize_export
 
     qdir = tmp / "int8"
     calib = frames[: max(1, min(calibration_frames, len(frames)))]
@@ -527,7 +441,7 @@ def run_bench(args: argparse.Namespace) -> int:
     tmp_ctx = tempfile.TemporaryDirectory(prefix="uniad-bench-")
     tmp = Path(tmp_ctx.name)
     threads = int(args.threads)
-    from service.providers import check_precision, resolve_provider
+    from uniad.runtime.providers import check_precision, resolve_provider
 
     provider = resolve_provider(getattr(args, "provider", "auto"))
     precision = check_precision(provider, getattr(args, "precision", "auto"))
@@ -542,21 +456,21 @@ def run_bench(args: argparse.Namespace) -> int:
 
     model = cfg = None
     if args.config:
-        from export.cli import load_model
-        from export.exporter import export_model
+        from uniad.export.exporter import export_model
+        from uniad.model.checkpoint import load_model
 
         model, cfg, _ = load_model(None, args.config, seed=args.seed)
         models_dir = tmp / f"uniad-{args.config}"
         export_model(model, cfg, models_dir, progress=True)
         report["weights"] = f"random init (seed {args.seed})"
     else:
-        from service.runtime import bundled_models_dir
+        from uniad.runtime.orchestrator import bundled_models_dir
 
         models_dir = Path(args.models) if args.models else bundled_models_dir()
         report["weights"] = str(models_dir)
 
-    from service.manifest import load_manifest
-    from service.runtime import Runtime
+    from uniad.runtime.manifest import load_manifest
+    from uniad.runtime.orchestrator import Runtime
 
     manifest = load_manifest(models_dir, verify_files=False)
     model_config = manifest["config"]
@@ -564,7 +478,7 @@ def run_bench(args: argparse.Namespace) -> int:
     hi, wi = model_config["image_size_hw"]
     n = args.warmup + args.frames
     ds, scene = open_scene(args.data, args.scene, n, (int(wi), int(hi)), args.seed, tmp)
-    cal, frames = runtime_frames(ds, scene, n, continue_scenes=True)
+    cal, frames = scene_frames(ds, scene, n, continue_scenes=True)
     scenes = list(dict.fromkeys(f.scene for f in frames))
     report.update({"scene": scene, "scenes": scenes, "frames": args.frames, "warmup": args.warmup})
     if len(frames) <= args.warmup:
@@ -576,8 +490,8 @@ def run_bench(args: argparse.Namespace) -> int:
         f"onnxruntime ({provider} provider, {precision}, {threads} threads), {len(frames)} "
         f"frames of {scene} ..."
     )
-    from service.providers import graph_precisions
     from uniad.graph_spec import GRAPHS
+    from uniad.runtime.providers import graph_precisions
 
     report["graph_precision"] = graph_precisions(manifest, provider, precision, GRAPHS)
     served_results: list[dict[str, Any]] = []
@@ -659,7 +573,7 @@ def run_bench(args: argparse.Namespace) -> int:
 
     report["gflops"] = {}
     if not args.no_torch:
-        from export.torch_backend import TorchBackend
+        from uniad.export.torch_backend import TorchBackend
 
         if model is None:
             ckpt = Path(args.checkpoint) if args.checkpoint else models_dir / "checkpoint.pt"
@@ -713,7 +627,7 @@ def run_bench(args: argparse.Namespace) -> int:
                 torch_results, torch_bf16_results, ("fp32", "bf16")
             )
             tb.close()
-        from model.config import UniADConfig
+        from uniad.model.config import UniADConfig
 
         report["gflops"] = graph_gflops(backend, cfg_obj or UniADConfig.from_dict(model_config))
         o, t = (
@@ -771,11 +685,13 @@ def run_bench(args: argparse.Namespace) -> int:
             models_dir, sizes, streams, args.service_frames, threads, provider, precision
         )
 
-    (out / "bench.json").write_text(json.dumps(report, indent=2, allow_nan=False))
+    (out / "uniad.bench.json").write_text(json.dumps(report, indent=2, allow_nan=False))
     md = markdown(report)
-    (out / "bench.md").write_text(md)
+    (out / "uniad.bench.md").write_text(md)
     chart(report, out / "latency_breakdown.png")
     print(md)
-    print(f"wrote {out / 'bench.json'}, {out / 'bench.md'}, {out / 'latency_breakdown.png'}")
+    print(
+        f"wrote {out / 'uniad.bench.json'}, {out / 'uniad.bench.md'}, {out / 'latency_breakdown.png'}"
+    )
     tmp_ctx.cleanup()
     return 0

@@ -43,20 +43,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import os
 
-    from clients.replay import StreamClient, replay
-    from clients.wire import ClientError
+    from uniad.clients.replay import StreamClient, replay
+    from uniad.wire import ClientError
 
     stream_id = args.stream_id or args.scene
     try:
         if args.http:
-            from clients.http_client import HttpClient
+            from uniad.clients.http_client import HttpClient
 
             client: StreamClient = HttpClient(
                 args.http, stream_id, api_key=args.api_key or os.environ.get("UNIAD_API_KEY")
             )
         else:
-            from clients.zenoh_client import ZenohClient
-            from service.settings import check_endpoint
+            from uniad.clients.zenoh_client import ZenohClient
+            from uniad.wire import check_endpoint
 
             client = ZenohClient(
                 check_endpoint(args.zenoh),

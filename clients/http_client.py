@@ -19,7 +19,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from clients.wire import ClientError, encode_images
+from uniad.wire import ClientError, encode_images
 
 
 def calibration_json(calibration: Mapping[str, Any]) -> dict[str, Any]:

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from uniad.conventions import CAMERAS, COMMANDS, KEYFRAME_HZ
-from uniad.geometry import matrix_to_quat
+from uniad.frame import pose_json, sample_calibration
 
 
 class StreamClient(Protocol):
@@ -41,21 +41,7 @@ class ReplayFrame:
     meta: dict[str, Any]
 
 
-def _pose_json(m: np.ndarray) -> dict[str, list[float]]:
-    return {"translation": m[:3, 3].tolist(), "rotation": matrix_to_quat(m[:3, :3]).tolist()}
-
-
-def scene_calibration(dataset: Any, sample_token: str) -> dict[str, dict[str, Any]]:
-    """camera -> {intrinsic, translation, rotation} of a keyframe, for its images on disk."""
-    s = dataset.load_annotations(sample_token)
-    out = {}
-    for i, cam in enumerate(CAMERAS):
-        pose = _pose_json(np.asarray(s.sensor2ego[i], dtype=np.float64))
-        out[cam] = {"intrinsic": np.asarray(s.intrinsics[i], dtype=np.float64).tolist(), **pose}
-    return out
-
-
-def scene_frames(
+def replay_frames(
     dataroot: str | Path, scene: str, max_frames: int | None = None
 ) -> tuple[dict[str, dict[str, Any]], Iterator[ReplayFrame], int]:
     """(calibration, frames, count) of a scene; the frames are read lazily, in time order.
@@ -75,7 +61,7 @@ def scene_frames(
         tokens = tokens[: max(0, int(max_frames))]
     if not tokens:
         raise DatasetError(f"scene {scene!r} of {dataroot} has no keyframes")
-    calibration = scene_calibration(ds, tokens[0])
+    calibration = sample_calibration(ds.load_annotations(tokens[0]))
     root = Path(ds.dataroot)
 
     def frames() -> Iterator[ReplayFrame]:
@@ -88,7 +74,7 @@ def scene_frames(
             meta = {
                 "timestamp": int(s.timestamp_us),
                 "command": COMMANDS[int(s.command)],
-                "ego_pose": _pose_json(np.asarray(s.ego2global, dtype=np.float64)),
+                "ego_pose": pose_json(s.ego2global),
                 "scene": scene,
             }
             yield ReplayFrame(i, token, images, meta)
@@ -145,11 +131,11 @@ def replay(
     """
     from tqdm import tqdm
 
-    from clients.render import render_bev
+    from uniad.render import render_bev
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    calibration, frames, count = scene_frames(dataroot, scene, max_frames)
+    calibration, frames, count = replay_frames(dataroot, scene, max_frames)
     client.register_stream(calibration)
     sink = VideoSink(out) if render else None
     results: list[dict[str, Any]] = []

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from clients.http_client import calibration_json
-from clients.wire import ClientError, dumps_json, encode_frame, key, zenoh_config
+from uniad.clients.http_client import calibration_json
+from uniad.wire import ClientError, dumps_json, encode_frame, key, zenoh_config
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _OCTET = zenoh.Encoding.APPLICATION_OCTET_STREAM

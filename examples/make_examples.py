@@ -19,9 +19,9 @@ HERE = Path(__file__).resolve().parent
 
 
 def main() -> None:
-    from clients.replay import scene_frames
+    from uniad.clients.replay import replay_frames
     from uniad.conventions import CAMERAS, default_rig
-    from world.generate import generate_world
+    from uniad.world.generate import generate_world
 
     rig = default_rig(IMAGE_SIZE_WH)
     (HERE / "calibration.json").write_text(
@@ -32,7 +32,7 @@ def main() -> None:
             Path(tmp) / "world", scenes=1, seed=0, image_size_wh=IMAGE_SIZE_WH, frames=2,
             workers=1, progress=False,
         )  # fmt: skip
-        _, frames, _ = scene_frames(root, "scene-0000", 1)
+        _, frames, _ = replay_frames(root, "scene-0000", 1)
         first = next(frames)
         out = HERE / "frame"
         shutil.rmtree(out, ignore_errors=True)

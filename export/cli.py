@@ -72,54 +72,9 @@ def register(subparsers: Any) -> None:
     q.set_defaults(func=run_quantize)
 
 
-def load_model(
-    checkpoint: Path | None = None, config_name: str | None = None, seed: int = 0
-) -> tuple[Any, Any, dict[str, Any] | None]:
-    """``(model, cfg, training_info)`` from a checkpoint or a seeded random init (eval mode).
-
-    A checkpoint carries its own config; ``config_name``, when given, must match it.
-    """
-    import torch
-
-    from model.config import get_config
-
-    if checkpoint is not None:
-        from model.checkpoint import load_checkpoint
-        from model.config import UniADConfig
-        from model.uniad import build_uniad
-
-        ckpt = load_checkpoint(Path(checkpoint))  # FileNotFoundError / ValueError, with the fix
-        cfg = UniADConfig.from_dict(ckpt["config"])
-        if config_name is not None and cfg.name != config_name:
-            raise ValueError(
-                f"--config {config_name} but {checkpoint} holds a {cfg.name!r} model; pass "
-                f"--config {cfg.name}"
-            )
-        model = build_uniad(cfg)
-        model.load_state_dict(ckpt["model"])
-        info = {k: ckpt[k] for k in ("train_info", "progress", "train_settings") if k in ckpt}
-        info = _json_safe(info) or None
-    else:
-        from model.uniad import build_uniad
-
-        cfg = get_config(config_name or "nano")
-        torch.manual_seed(seed)
-        model = build_uniad(cfg)
-        info = None
-    model.eval()
-    return model, cfg, info
-
-
-def _json_safe(x: Any) -> Any:
-    try:
-        json.dumps(x)
-        return x
-    except TypeError:
-        return json.loads(json.dumps(x, default=str))
-
-
 def run_export(args: argparse.Namespace) -> int:
-    from export.exporter import ExportError, export_model, parse_bf16_graphs
+    from uniad.export.exporter import ExportError, export_model, parse_bf16_graphs
+    from uniad.model.checkpoint import load_model
 
     t0 = time.perf_counter()
     try:
@@ -153,8 +108,8 @@ def run_export(args: argparse.Namespace) -> int:
     for g in manifest["graphs"].values():
         print(f"  {g['file']:<22} {g['size_bytes'] / 1e6:9.2f} MB  sha256 {g['sha256'][:12]}")
     if args.parity_frames > 0:
-        from export.parity import synthetic_parity
-        from export.torch_backend import TorchBackend
+        from uniad.export.parity import synthetic_parity
+        from uniad.export.torch_backend import TorchBackend
 
         report = synthetic_parity(
             args.out, TorchBackend.from_model(model, cfg), frames=args.parity_frames
@@ -167,9 +122,10 @@ def run_export(args: argparse.Namespace) -> int:
 def run_quantize(args: argparse.Namespace) -> int:
     import tempfile
 
-    from bench.runner import open_scene, runtime_frames
-    from export.quantize import quantize_export
-    from service.manifest import ManifestError, bundled_models_dir, load_manifest
+    from uniad.export.quantize import quantize_export
+    from uniad.frame import scene_frames
+    from uniad.runtime.manifest import ManifestError, bundled_models_dir, load_manifest
+    from uniad.world.generate import open_scene
 
     src = args.models or bundled_models_dir()
     try:
@@ -186,7 +142,7 @@ def run_quantize(args: argparse.Namespace) -> int:
         ds, scene = open_scene(
             args.data, args.scene, args.frames, (int(wi), int(hi)), args.seed, Path(tmp)
         )
-        cal, frames = runtime_frames(ds, scene, args.frames)
+        cal, frames = scene_frames(ds, scene, args.frames)
         where = f"{args.data or 'generated'} {scene}" + ("" if args.data else f" seed {args.seed}")
         try:
             m = quantize_export(

@@ -29,7 +29,7 @@ import torch
 from onnx import TensorProto, helper
 from tqdm import tqdm
 
-from export.manifest import build_manifest, write_manifest
+from uniad.export.manifest import build_manifest, write_manifest
 from uniad.graph_spec import GRAPHS, graph_specs
 
 log = logging.getLogger(__name__)
@@ -200,7 +200,7 @@ def export_model(
     ``opset`` must be >= 17 (LayerNormalization, GridSample). ``simplify`` runs onnxscript's
     optimizer on each graph after export. Raises :class:`ExportError` naming the failing graph.
     """
-    from model.graphs import build_graphs, example_inputs
+    from uniad.model.graphs import build_graphs, example_inputs
 
     if opset < 17:
         raise ExportError(f"opset {opset} is too old; GridSample and LayerNormalization need >= 17")
@@ -325,7 +325,7 @@ OVERHEAD_BOUND_GFLOPS = 1.0
 def overlap_split_threads(cfg: Any) -> bool:
     """Whether the runtime should split its threads between graphs that run side by side
     (``service.runtime.overlap_threads``): when each of them is overhead-bound."""
-    from model.flops import model_info
+    from uniad.model.flops import model_info
 
     mods = model_info(cfg)["modules"]
     return all(mods[m]["gflops"] < OVERHEAD_BOUND_GFLOPS for m in ("track", "map", "planner"))

@@ -14,16 +14,22 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from service.manifest import (
+from uniad.conventions import (
+    CLASSES,
+    COMMANDS,
+    MAP_CLASSES,
+    MAP_QUERY_SCORE,
+    BEVGrid,
+    conventions_dict,
+)
+from uniad.graph_spec import GRAPHS, graph_specs
+from uniad.runtime.manifest import (
     MANIFEST_FORMAT,
     MANIFEST_NAME,
     MANIFEST_VERSION,
-    MAP_QUERY_SCORE,
     io_entries,
     sha256_file,
 )
-from uniad.conventions import CLASSES, COMMANDS, MAP_CLASSES, BEVGrid, conventions_dict
-from uniad.graph_spec import GRAPHS, graph_specs
 
 
 def package_version() -> str:

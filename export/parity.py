@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from service.result import rle_decode
-from service.runtime import Backend, Frame, Runtime
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import yaw_to_quat
+from uniad.runtime.orchestrator import Backend, Frame, Runtime
+from uniad.wire import rle_decode
 
 
 def max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:

@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from service.manifest import load_manifest, sha256_file
 from uniad.graph_spec import GRAPHS
+from uniad.runtime.manifest import load_manifest, sha256_file
 
 #: operator types that can be quantized and the scheme each gets
 SCHEMES = {"Conv": "static", "MatMul": "dynamic"}
@@ -45,7 +45,7 @@ def record_graph_inputs(
 ) -> dict[str, list[dict[str, np.ndarray]]]:
     """Run ``frames`` (``service.runtime.Frame``) through the fp32 runtime as one stream and
     return, per graph, the inputs it was called with (one dict per call)."""
-    from service.runtime import Runtime
+    from uniad.runtime.orchestrator import Runtime
 
     rt = Runtime(models_dir, threads=threads, overlap=False, precision="fp32")
     seen: dict[str, list[dict[str, np.ndarray]]] = {g: [] for g in GRAPHS}
@@ -162,7 +162,7 @@ def quantize_export(
     ``SCHEMES``). The manifest is the source's with new file hashes, a new model version and a
     ``precision`` block naming what was quantized and how.
     """
-    from export.manifest import content_version, write_manifest
+    from uniad.export.manifest import content_version, write_manifest
 
     ops = list(ops)
     bad = [op for op in ops if op not in SCHEMES]

@@ -56,7 +56,7 @@ class TorchBackend:
         cls, model: torch.nn.Module, cfg: Any, threads: int | None = None
     ) -> TorchBackend:
         """Wrap an assembled model (``model.uniad.build_uniad``) and its UniADConfig."""
-        from model.graphs import build_graphs
+        from uniad.model.graphs import build_graphs
 
         model.eval()
         return cls(build_graphs(model), cfg.to_dict(), threads)
@@ -64,7 +64,7 @@ class TorchBackend:
     @classmethod
     def from_checkpoint(cls, path: str | Path, threads: int | None = None) -> TorchBackend:
         """Load a training checkpoint (``model.checkpoint.load_checkpoint``) and wrap it."""
-        from export.cli import load_model
+        from uniad.model.checkpoint import load_model
 
         model, cfg, _ = load_model(checkpoint=Path(path))
         return cls.from_model(model, cfg, threads)

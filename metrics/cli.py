@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from service.providers import add_provider_arguments
+from uniad.runtime.providers import add_provider_arguments
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -40,8 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from metrics.evaluate import evaluate_split, write_json
-    from metrics.report import markdown_report, write_plots
+    from uniad.metrics.evaluate import evaluate_split, write_json
+    from uniad.metrics.report import markdown_report, write_plots
 
     if not args.data.is_dir():
         print(
@@ -66,13 +66,13 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:  # DatasetError, ManifestError and bad arguments
         print(f"error: {e}", file=sys.stderr)
         return 2
-    write_json(metrics, args.out / "metrics.json")
+    write_json(metrics, args.out / "uniad.metrics.json")
     text = markdown_report(metrics)
-    (args.out / "metrics.md").write_text(text)
+    (args.out / "uniad.metrics.md").write_text(text)
     plots = write_plots(metrics, args.out)
     print(text)
     print(
-        f"wrote {args.out / 'metrics.json'}, {args.out / 'metrics.md'}, "
+        f"wrote {args.out / 'uniad.metrics.json'}, {args.out / 'uniad.metrics.md'}, "
         + ", ".join(p.name for p in plots)
     )
     return 0

@@ -30,23 +30,24 @@ from typing import Any
 
 import numpy as np
 
-from metrics.map_iou import MapAccumulator, decode_map
-from metrics.motion import (
+from uniad.conventions import CLASSES, PLAN_STEPS, STATIC_CLASSES, BEVGrid
+from uniad.frame import sample_calibration, sample_frame
+from uniad.geometry import apply_2d, invert, yaw_of
+from uniad.metrics.map_iou import MapAccumulator, decode_map
+from uniad.metrics.motion import (
     MotionAccumulator,
     constant_position_forecast,
     constant_velocity_forecast,
 )
-from metrics.occupancy import (
+from uniad.metrics.occupancy import (
     OccupancyAccumulator,
     constant_velocity_occupancy,
     decode_occupancy,
     grid_of,
 )
-from metrics.planning import PlanningAccumulator, constant_velocity_plan
-from metrics.tracking import TrackingSubmission
-from service.result import rle_decode, rle_encode
-from uniad.conventions import CAMERAS, CLASSES, COMMANDS, PLAN_STEPS, STATIC_CLASSES, BEVGrid
-from uniad.geometry import apply_2d, invert, matrix_to_quat, yaw_of
+from uniad.metrics.planning import PlanningAccumulator, constant_velocity_plan
+from uniad.metrics.tracking import TrackingSubmission
+from uniad.wire import rle_decode, rle_encode
 
 #: Classes whose future boxes are obstacles for the planning collision rate and whose boxes
 #: form the occupancy (vehicles and pedestrians, as UniAD's occupancy / planning targets).
@@ -325,30 +326,6 @@ def noisy_images(images: Any, sigma: float, rng: np.random.Generator) -> np.ndar
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
-def _frame(sample: Any, frame_cls: type, images: Any = None) -> Any:
-    e2g = sample.ego2global
-    images = sample.images if images is None else images
-    return frame_cls(
-        images={cam: images[i] for i, cam in enumerate(CAMERAS)},
-        timestamp_us=int(sample.timestamp_us),
-        command=COMMANDS[int(sample.command)],
-        ego_translation=np.asarray(e2g[:3, 3], dtype=np.float64),
-        ego_rotation=matrix_to_quat(e2g[:3, :3]),
-        scene=sample.scene_name,
-    )
-
-
-def _calibration(sample: Any) -> dict[str, dict[str, Any]]:
-    return {
-        cam: {
-            "intrinsic": np.asarray(sample.intrinsics[i]).tolist(),
-            "translation": np.asarray(sample.sensor2ego[i][:3, 3]).tolist(),
-            "rotation": matrix_to_quat(sample.sensor2ego[i][:3, :3]).tolist(),
-        }
-        for i, cam in enumerate(CAMERAS)
-    }
-
-
 def calibration_parser(doc: str, models_default: Path) -> Any:
     """The calibration scripts' shared arguments (``--models --data --split --max-scenes
     --threads --write``); each script adds its own."""
@@ -377,7 +354,6 @@ def replay(
     progress bar (the calibration scripts' replay)."""
     from tqdm import tqdm
 
-    from service.runtime import Frame
     from uniad.dataset import NuScenesDataset
 
     ds = NuScenesDataset(data, split=split)
@@ -392,9 +368,9 @@ def replay(
             for tok in ds.scene_samples(scene):
                 sample = ds.load(tok, grid=rt.grid, with_rasters=rasters)
                 if state is None:
-                    state = rt.new_state(_calibration(sample))
+                    state = rt.new_state(sample_calibration(sample))
                 trace: dict[str, Any] = {}
-                state, result = rt.step(state, _frame(sample, Frame), include_map=True, trace=trace)
+                state, result = rt.step(state, sample_frame(sample), include_map=True, trace=trace)
                 yield sample, result, trace
                 bar.update(1)
 
@@ -422,9 +398,9 @@ def evaluate_split(
     """
     from tqdm import tqdm
 
-    from metrics.tracking import evaluate_tracking
-    from service.runtime import Frame, Runtime
     from uniad.dataset import NuScenesDataset
+    from uniad.metrics.tracking import evaluate_tracking
+    from uniad.runtime.orchestrator import Runtime
 
     out_dir = Path(out_dir)
     ds = NuScenesDataset(Path(data), split=split)
@@ -456,10 +432,10 @@ def evaluate_split(
         for tok in tokens:
             sample = ds.load(tok, grid=occ_grid or rt.grid)
             if state is None:
-                state = rt.new_state(_calibration(sample))
+                state = rt.new_state(sample_calibration(sample))
             trace: dict[str, Any] = {}
             images = noisy_images(sample.images, image_noise, rng) if image_noise > 0 else None
-            frame = _frame(sample, Frame, images)
+            frame = sample_frame(sample, images)
             state, result = rt.step(state, frame, include_map=True, trace=trace)
             occ = result.get("occupancy")
             if occ is not None:

@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from metrics.occupancy import grid_of
-from service.result import rle_decode
 from uniad.conventions import MAP_CLASSES, BEVGrid
+from uniad.metrics.occupancy import grid_of
+from uniad.wire import rle_decode
 
 
 def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:

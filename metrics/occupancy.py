@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from service.result import rle_decode
 from uniad.conventions import OCC_FAR_HALF_M, OCC_NEAR_HALF_M, OCC_STEPS, STEP_S, BEVGrid
 from uniad.geometry import box_footprint
 from uniad.map_raster import draw_polygon
+from uniad.wire import rle_decode
 
 #: Evaluation ranges: name -> half side length (metres).
 OCC_RANGES: dict[str, float] = {"near": OCC_NEAR_HALF_M, "far": OCC_FAR_HALF_M}

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from model.config import UniADConfig
+from uniad.model.config import UniADConfig
 
 _BLOCKS = {
     18: ("basic", (2, 2, 2, 2)),

@@ -23,14 +23,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.backbone import build_backbone
-from model.config import UniADConfig
-from model.deformable_attention import (
+from uniad.model.backbone import build_backbone
+from uniad.model.config import UniADConfig
+from uniad.model.deformable_attention import (
     MSDeformableAttention3D,
     MultiScaleDeformableAttention,
     SpatialShapes,
 )
-from model.fpn import build_neck
+from uniad.model.fpn import build_neck
 
 NUM_CAMS = 6
 EPS = 1e-5

@@ -19,6 +19,7 @@ docs/MODEL.md, "Checkpoint mapping".
 from __future__ import annotations
 
 import ast
+import json
 import os
 import re
 import tempfile
@@ -29,7 +30,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from model.config import UniADConfig
+from uniad.model.config import UniADConfig
 
 CHECKPOINT_FORMAT = "uniad-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -84,7 +85,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> nn.Module:
     """Rebuild the UniAD of a checkpoint from its stored config and load its weights."""
-    from model.uniad import build_uniad
+    from uniad.model.uniad import build_uniad
 
     ckpt = load_checkpoint(path, map_location)
     model = build_uniad(UniADConfig.from_dict(ckpt["config"]))
@@ -154,7 +155,7 @@ UNMAPPED_OFFICIAL: list[tuple[str, str]] = [
 
 def _prediction_tables() -> tuple[dict[str, str], dict[str, str], dict[str, str]]:
     """(unmapped official, copied-from-official, ours-only) prefixes of the prediction heads."""
-    from model import motion_former as mf
+    from uniad.model import motion_former as mf
 
     return (
         dict(getattr(mf, "UNMAPPED_OFFICIAL_PREDICTION", {})),
@@ -306,8 +307,8 @@ def convert_official_state_dict(
     k-means anchors) are left out (load with ``strict=False`` or set them afterwards). With
     ``strict``, a missing official tensor or a shape mismatch raises, naming the tensor.
     """
-    from model.config import base
-    from model.uniad import build_uniad
+    from uniad.model.config import base
+    from uniad.model.uniad import build_uniad
 
     with torch.device("meta"):
         model = build_uniad(cfg or base())
@@ -333,3 +334,45 @@ def convert_official_state_dict(
             f"the base config?): " + "; ".join(problems[:5])
         )
     return out
+
+
+def load_model(
+    checkpoint: Path | None = None, config_name: str | None = None, seed: int = 0
+) -> tuple[Any, Any, dict[str, Any] | None]:
+    """``(model, cfg, training_info)`` from a checkpoint or a seeded random init (eval mode).
+
+    A checkpoint carries its own config; ``config_name``, when given, must match it.
+    """
+    from uniad.model.config import get_config
+
+    if checkpoint is not None:
+        from uniad.model.uniad import build_uniad
+
+        ckpt = load_checkpoint(Path(checkpoint))  # FileNotFoundError / ValueError, with the fix
+        cfg = UniADConfig.from_dict(ckpt["config"])
+        if config_name is not None and cfg.name != config_name:
+            raise ValueError(
+                f"--config {config_name} but {checkpoint} holds a {cfg.name!r} model; pass "
+                f"--config {cfg.name}"
+            )
+        model = build_uniad(cfg)
+        model.load_state_dict(ckpt["model"])
+        info = {k: ckpt[k] for k in ("train_info", "progress", "train_settings") if k in ckpt}
+        info = _json_safe(info) or None
+    else:
+        from uniad.model.uniad import build_uniad
+
+        cfg = get_config(config_name or "nano")
+        torch.manual_seed(seed)
+        model = build_uniad(cfg)
+        info = None
+    model.eval()
+    return model, cfg, info
+
+
+def _json_safe(x: Any) -> Any:
+    try:
+        json.dumps(x)
+        return x
+    except TypeError:
+        return json.loads(json.dumps(x, default=str))

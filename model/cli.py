@@ -8,8 +8,8 @@ import sys
 
 
 def _info(args: argparse.Namespace) -> int:
-    from model.config import CONFIGS
-    from model.flops import model_info
+    from uniad.model.config import CONFIGS
+    from uniad.model.flops import model_info
 
     if args.config not in CONFIGS:
         print(
@@ -30,7 +30,7 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from model.train import run_training
+    from uniad.model.train import run_training
 
     if args.steps is not None:  # --steps N sets both stages unless given separately
         args.steps1 = args.steps if args.steps1 is None else args.steps1

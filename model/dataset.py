@@ -62,10 +62,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from model.config import UniADConfig
-from service.preprocess import normalize_image
-from uniad.conventions import BEVGrid
+from uniad.conventions import BEVGrid, normalize_image
 from uniad.dataset import DatasetError, NuScenesDataset
+from uniad.model.config import UniADConfig
 
 #: Bump when the cached arrays change meaning; old cache folders are then ignored.
 CACHE_VERSION = 1

@@ -20,9 +20,9 @@ import torch
 from torch import Tensor, nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from model.config import UniADConfig, get_config
-from model.graphs import build_graphs, example_inputs
-from model.uniad import UniAD, build_uniad
+from uniad.model.config import UniADConfig, get_config
+from uniad.model.graphs import build_graphs, example_inputs
+from uniad.model.uniad import UniAD, build_uniad
 
 MODULES: tuple[str, ...] = (
     "backbone",

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.config import UniADConfig
+from uniad.model.config import UniADConfig
 
 
 class ConvModule(nn.Module):

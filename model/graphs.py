@@ -17,11 +17,11 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from model.config import UniADConfig
-from model.uniad import UniAD
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import ego2img, transform
 from uniad.graph_spec import GRAPHS, graph_specs
+from uniad.model.config import UniADConfig
+from uniad.model.uniad import UniAD
 
 
 class BEVEncoderGraph(nn.Module):

@@ -28,10 +28,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.attention_fold import folded_scores, folded_values
-from model.bev_encoder import FFN
-from model.config import UniADConfig
-from model.deformable_attention import MultiScaleDeformableAttention, project_channels_first
+from uniad.model.attention_fold import folded_scores, folded_values
+from uniad.model.bev_encoder import FFN
+from uniad.model.config import UniADConfig
+from uniad.model.deformable_attention import MultiScaleDeformableAttention, project_channels_first
 
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:

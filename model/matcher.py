@@ -42,8 +42,8 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from model.losses.common import focal_cost
 from uniad.conventions import TRACK_OUTPUT_SCORE
+from uniad.model.losses.common import focal_cost
 
 
 @torch.no_grad()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.track_former import MultiheadAttention
+from uniad.model.track_former import MultiheadAttention
 
 
 class MemoryBank(nn.Module):

@@ -31,16 +31,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.anchors import MOTION_CLASS_GROUPS, class_to_group, default_anchors
-from model.attention_fold import folded_scores, folded_values
-from model.config import UniADConfig
-from model.deformable_attention import (
+from uniad.conventions import BEVGrid
+from uniad.model.anchors import MOTION_CLASS_GROUPS, class_to_group, default_anchors
+from uniad.model.attention_fold import folded_scores, folded_values
+from uniad.model.config import UniADConfig
+from uniad.model.deformable_attention import (
     init_deformable_projections,
     ms_deform_attn,
     offset_scale,
     project_channels_first,
 )
-from uniad.conventions import BEVGrid
 
 #: Added to the attention scores of masked keys (exp underflows to exactly 0 in float32).
 MASK_NEG = 1e9

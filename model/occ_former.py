@@ -25,9 +25,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.config import UniADConfig
-from model.motion_former import FFN, MLP, MultiheadAttention, embedding_mlp, pos2posemb2d
 from uniad.conventions import BEVGrid
+from uniad.model.config import UniADConfig
+from uniad.model.motion_former import FFN, MLP, MultiheadAttention, embedding_mlp, pos2posemb2d
 
 #: Occupancy logit of invalid agent slots (sigmoid ~ 2e-9).
 INVALID_LOGIT = -20.0

@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.config import UniADConfig
-from model.motion_former import TransformerDecoderLayer
+from uniad.model.config import UniADConfig
+from uniad.model.motion_former import TransformerDecoderLayer
 
 
 class LearnedPositionalEncoding(nn.Module):

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.track_former import MultiheadAttention
+from uniad.model.track_former import MultiheadAttention
 
 
 class QueryInteractionModule(nn.Module):

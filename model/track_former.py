@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.deformable_attention import MultiScaleDeformableAttention
+from uniad.model.deformable_attention import MultiScaleDeformableAttention
 
 #: Detection-query initialisations (see the module docstring).
 QUERY_INITS = ("learned", "bev_heatmap")

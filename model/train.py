@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.config import UniADConfig, get_config
+from uniad.model.config import UniADConfig, get_config
 
 #: Parameter-name prefixes that get the backbone learning rate (x backbone_lr_mult).
 BACKBONE_PREFIXES = ("img_backbone.", "image_encoder.backbone.", "backbone.")
@@ -238,10 +238,10 @@ def run_training(args: argparse.Namespace) -> int:
     """Entry point of ``uniad train`` (flags: see model/cli.py)."""
     from tqdm import tqdm
 
-    from model.checkpoint import load_checkpoint, save_checkpoint
-    from model.dataset import ClipDataset, clip_indices, stream_indices
-    from model.uniad import StreamCarry, build_uniad
     from uniad.dataset import NuScenesDataset
+    from uniad.model.checkpoint import load_checkpoint, save_checkpoint
+    from uniad.model.dataset import ClipDataset, clip_indices, stream_indices
+    from uniad.model.uniad import StreamCarry, build_uniad
 
     s = _settings_from_args(args)
     out = Path(s.out)

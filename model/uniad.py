@@ -26,21 +26,21 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.bev_encoder import build_bev_encoder, build_image_encoder
-from model.config import UniADConfig
-from model.losses.track_loss import TrackLoss
-from model.matcher import assign_targets, next_slots
-from model.memory_bank import MemoryBank
-from model.query_interaction import QueryInteractionModule
-from model.track_former import TrackFormer, compensate_refs
-from service.manifest import MAP_QUERY_SCORE
 from uniad.conventions import (
     BOX_CODE_VELOCITY,
+    MAP_QUERY_SCORE,
     MAP_THING_CLASSES,
     class_index,
     decode_boxes,
     encode_boxes,
 )
+from uniad.model.bev_encoder import build_bev_encoder, build_image_encoder
+from uniad.model.config import UniADConfig
+from uniad.model.losses.track_loss import TrackLoss
+from uniad.model.matcher import assign_targets, next_slots
+from uniad.model.memory_bank import MemoryBank
+from uniad.model.query_interaction import QueryInteractionModule
+from uniad.model.track_former import TrackFormer, compensate_refs
 
 #: Stage-1 modules (tracking + mapping, with the image and BEV encoders).
 STAGE1_MODULES = (
@@ -241,7 +241,7 @@ class UniAD(nn.Module):
 
         trajectories (N, T, 2) in each agent's own frame, labels (N,) class indices.
         """
-        from model.anchors import compute_kmeans_anchors
+        from uniad.model.anchors import compute_kmeans_anchors
 
         anchors = compute_kmeans_anchors(
             trajectories, labels, num_modes=self.config.motion.num_modes, seed=seed
@@ -496,7 +496,7 @@ class UniAD(nn.Module):
 
     def _map_losses(self, map_out: dict[str, Any], fr: dict[str, Any]) -> dict[str, Tensor]:
         """MapFormer losses (``model.losses.map_loss``); zero when the sample has no map."""
-        from model.losses.map_loss import map_loss
+        from uniad.model.losses.map_loss import map_loss
 
         if not bool(_scalar(fr.get("has_map", True))):
             return {"map_cls": map_out["map_cls_logits"].sum() * 0.0}
@@ -527,8 +527,8 @@ class UniAD(nn.Module):
         labels (no gradient), the live-slot mask, map queries with score >= ``MAP_SCORE``.
         Targets come from the GT instance each slot follows (``plan.gt_ids``).
         """
-        from model.losses.motion_loss import motion_loss
-        from model.losses.occ_loss import occ_loss
+        from uniad.model.losses.motion_loss import motion_loss
+        from uniad.model.losses.occ_loss import occ_loss
 
         dev = bev.device
         nt = self.track_capacity
@@ -602,7 +602,7 @@ class UniAD(nn.Module):
 
     def _planning_loss(self, plan: Tensor, fr: dict[str, Any]) -> dict[str, Tensor]:
         """Planning losses of the plan (T_p, 2) against the frame's ego future and GT agents."""
-        from model.losses.planning_loss import planning_loss
+        from uniad.model.losses.planning_loss import planning_loss
 
         tp = self.config.planner.steps
         g = fr["gt_instance_ids"].numel()
@@ -669,10 +669,10 @@ def build_track_head(cfg: UniADConfig) -> TrackFormer:
 
 def build_uniad(cfg: UniADConfig) -> UniAD:
     """The full model of a config (the only place that reads the config)."""
-    from model.map_former import build_map_former
-    from model.motion_former import build_motion_head
-    from model.occ_former import build_occ_head
-    from model.planner import build_planning_head
+    from uniad.model.map_former import build_map_former
+    from uniad.model.motion_former import build_motion_head
+    from uniad.model.occ_former import build_occ_head
+    from uniad.model.planner import build_planning_head
 
     d, t = cfg.embed_dims, cfg.track
     if cfg.max_agents != t.track_capacity:

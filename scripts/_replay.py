@@ -23,7 +23,7 @@ def probe_parser(doc: str, scenes: int | None = None) -> argparse.ArgumentParser
 
 def open_replay(args: argparse.Namespace) -> tuple[Any, Any]:
     """(dataset over every scene of ``args.data``, a one-thread Runtime of ``args.models``)."""
-    from service.runtime import Runtime
     from uniad.dataset import NuScenesDataset
+    from uniad.runtime.orchestrator import Runtime
 
     return NuScenesDataset(args.data, split="all"), Runtime(args.models, threads=1)

@@ -29,11 +29,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from metrics.evaluate import calibration_parser, replay  # noqa: E402
-from metrics.map_iou import MapAccumulator  # noqa: E402
-from service.manifest import MANIFEST_NAME, update_runtime  # noqa: E402
-from service.runtime import Runtime, per_thing_class  # noqa: E402
 from uniad.conventions import MAP_CLASSES, MAP_THING_CLASSES  # noqa: E402
+from uniad.metrics.evaluate import calibration_parser, replay  # noqa: E402
+from uniad.metrics.map_iou import MapAccumulator  # noqa: E402
+from uniad.runtime.manifest import MANIFEST_NAME, update_runtime  # noqa: E402
+from uniad.runtime.orchestrator import Runtime, per_thing_class  # noqa: E402
 
 SCORES = [round(x, 2) for x in np.arange(0.10, 0.81, 0.05)]
 MASKS = [round(x, 2) for x in np.arange(0.10, 0.71, 0.05)]

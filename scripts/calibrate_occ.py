@@ -29,11 +29,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from metrics.evaluate import AGENT_CLASSES, calibration_parser, replay, result_tracks  # noqa: E402
-from metrics.occupancy import OCC_RANGES, constant_velocity_occupancy, range_mask  # noqa: E402
-from service.manifest import update_runtime  # noqa: E402
-from service.runtime import Runtime, occ_thresholds  # noqa: E402
 from uniad.conventions import BEVGrid  # noqa: E402
+from uniad.metrics.evaluate import AGENT_CLASSES, calibration_parser, replay, result_tracks  # noqa: E402
+from uniad.metrics.occupancy import OCC_RANGES, constant_velocity_occupancy, range_mask  # noqa: E402
+from uniad.runtime.manifest import update_runtime  # noqa: E402
+from uniad.runtime.orchestrator import Runtime, occ_thresholds  # noqa: E402
 
 THRESHOLDS = [round(x, 2) for x in np.arange(0.10, 0.81, 0.05)]
 

@@ -39,11 +39,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from metrics.evaluate import calibration_parser, replay  # noqa: E402
-from metrics.tracking import TrackingSubmission, evaluate_tracking  # noqa: E402
-from service.manifest import update_runtime  # noqa: E402
-from service.runtime import TRACK_OFFSET_KINDS, Runtime, track_logit_offset  # noqa: E402
 from uniad.conventions import CLASSES  # noqa: E402
+from uniad.metrics.evaluate import calibration_parser, replay  # noqa: E402
+from uniad.metrics.tracking import TrackingSubmission, evaluate_tracking  # noqa: E402
+from uniad.runtime.manifest import update_runtime  # noqa: E402
+from uniad.runtime.orchestrator import TRACK_OFFSET_KINDS, Runtime, track_logit_offset  # noqa: E402
 
 DET_OFFSETS = (-0.6, -0.45, -0.3, -0.15, 0.0, 0.15)
 TRACK_OFFSETS = (-0.15, 0.0, 0.15, 0.3)

@@ -34,8 +34,8 @@ def main() -> int:
     ap.add_argument("--auc-frames", type=int, default=10, help="keyframes per scene for the AUC")
     args = ap.parse_args()
 
-    from metrics.evaluate import _calibration, _frame
-    from service.runtime import Frame
+    from uniad.metrics.evaluate import _calibration, _frame
+    from uniad.runtime.orchestrator import Frame
 
     ds, rt = open_replay(args)
     nd = rt.sym["Nd"]

@@ -37,9 +37,9 @@ EDITS = {
 
 def gt_centres(data: Path) -> tuple[dict[str, list[tuple[str, np.ndarray]]], list[str]]:
     """Per sample token, the (tracking class, global xy) of its GT boxes; the scene names."""
-    from metrics.tracking import TRACKING_NAMES
     from uniad.conventions import CLASSES
     from uniad.dataset import NuScenesDataset
+    from uniad.metrics.tracking import TRACKING_NAMES
 
     ds = NuScenesDataset(data, split="all")
     out: dict[str, list[tuple[str, np.ndarray]]] = {}
@@ -86,7 +86,7 @@ def edit(
 def main() -> int:
     import argparse
 
-    from metrics.tracking import evaluate_tracking
+    from uniad.metrics.tracking import evaluate_tracking
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="the dataroot the submission is of")

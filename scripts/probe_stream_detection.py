@@ -57,10 +57,10 @@ def _covered(gt: np.ndarray, points: np.ndarray) -> np.ndarray:
 def main() -> int:
     args = probe_parser(__doc__, scenes=6).parse_args()
 
-    from metrics.evaluate import _calibration, _frame
-    from service.runtime import Frame
-    from service.tracker import sigmoid
     from uniad.conventions import CLASSES, TRACK_NEW_SCORE, decode_boxes
+    from uniad.metrics.evaluate import _calibration, _frame
+    from uniad.runtime.orchestrator import Frame
+    from uniad.runtime.tracker import sigmoid
 
     ds, rt = open_replay(args)
     nd = rt.sym["Nd"]

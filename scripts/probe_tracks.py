@@ -59,9 +59,9 @@ def _by_age(
 def main() -> int:
     args = probe_parser(__doc__, scenes=6).parse_args()
 
-    from metrics.evaluate import _calibration, _frame
-    from service.runtime import Frame
     from uniad.conventions import CLASSES
+    from uniad.metrics.evaluate import _calibration, _frame
+    from uniad.runtime.orchestrator import Frame
 
     ds, rt = open_replay(args)
     bins: dict[str, list[tuple[float, float, float, float, float]]] = {

@@ -34,9 +34,9 @@ def record(models: Path, data: Path, out: Path, frames: int, scene: str | None) 
     """Run ``frames`` keyframes of ``scene`` (default: the first) through the runtime; write
     ``out/GRAPH.npz`` with each graph's inputs of the last frame. Returns the graph names."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from bench.runner import runtime_frames
-    from service.runtime import Runtime
+    from uniad.bench.runner import runtime_frames
     from uniad.dataset import NuScenesDataset
+    from uniad.runtime.orchestrator import Runtime
 
     ds = NuScenesDataset(str(data))
     name = scene or ds.scene_names()[0]

@@ -39,16 +39,15 @@ def main() -> int:
         "config's)",
     )
     args = ap.parse_args()
-    from export.exporter import ExportError, export_model, parse_bf16_graphs
+    from uniad.export.exporter import ExportError, export_model, parse_bf16_graphs
 
     try:
         bf16 = parse_bf16_graphs(args.bf16_graphs)
     except ExportError as e:
         ap.error(f"--bf16-graphs: {e}")
 
-    from export.cli import load_model
-    from model.checkpoint import load_checkpoint, save_checkpoint
-    from model.config import CONFIGS
+    from uniad.model.checkpoint import load_checkpoint, load_model, save_checkpoint
+    from uniad.model.config import CONFIGS
 
     model, cfg, info = load_model(args.checkpoint)
     ckpt = load_checkpoint(args.checkpoint)

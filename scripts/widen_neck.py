@@ -50,8 +50,8 @@ def main() -> int:
 
     import torch
 
-    from model.config import CONFIGS
-    from model.uniad import build_uniad
+    from uniad.model.config import CONFIGS
+    from uniad.model.uniad import build_uniad
 
     own = build_uniad(CONFIGS[args.config]()).state_dict()
     blob = torch.load(args.checkpoint, map_location="cpu", weights_only=False)

@@ -18,11 +18,11 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.engine import Engine
-from service.errors import ServiceError, error_body
-from service.routers import frames, health, metrics, models, state, streams, viewer
-from service.schemas import FrameMeta
-from service.settings import Settings
+from uniad.service.engine import Engine
+from uniad.service.errors import ServiceError, error_body
+from uniad.service.routers import frames, health, metrics, models, state, streams, viewer
+from uniad.service.schemas import FrameMeta
+from uniad.service.settings import Settings
 
 #: Error codes of plain HTTP errors (unknown route, wrong method, ...).
 _HTTP_CODES = {

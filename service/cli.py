@@ -10,7 +10,7 @@ import argparse
 import logging
 import sys
 
-from service.providers import add_provider_arguments
+from uniad.runtime.providers import add_provider_arguments
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -55,7 +55,7 @@ def settings_from_args(args: argparse.Namespace):  # -> Settings (imported lazil
     """Settings from the environment, overridden by the flags that were given."""
     from pydantic import ValidationError
 
-    from service.settings import Settings
+    from uniad.service.settings import Settings
 
     overrides = {
         "models_dir": args.models,
@@ -82,7 +82,7 @@ def settings_from_args(args: argparse.Namespace):  # -> Settings (imported lazil
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.server import Service
+    from uniad.service.server import Service
 
     settings = settings_from_args(args)
     logging.basicConfig(

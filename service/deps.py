@@ -9,11 +9,11 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Header, Path, Request
 
-from service.engine import Engine
-from service.errors import ServiceError
-from service.metrics import Metrics
-from service.schemas import STREAM_ID_PATTERN
-from service.settings import Settings
+from uniad.service.engine import Engine
+from uniad.service.errors import ServiceError
+from uniad.service.metrics import Metrics
+from uniad.service.schemas import STREAM_ID_PATTERN
+from uniad.service.settings import Settings
 
 
 def get_settings(request: Request) -> Settings:

@@ -36,12 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from service.errors import FRAME_ERROR_STATUS, ServiceError, overloaded, unknown_stream
-from service.metrics import Metrics
-from service.providers import describe_graph_precision
-from service.schemas import FrameMeta, StreamCreate
-from service.settings import Settings
 from uniad.conventions import CAMERAS
+from uniad.runtime.providers import describe_graph_precision
+from uniad.service.errors import FRAME_ERROR_STATUS, ServiceError, overloaded, unknown_stream
+from uniad.service.metrics import Metrics
+from uniad.service.schemas import FrameMeta, StreamCreate
+from uniad.service.settings import Settings
 
 log = logging.getLogger("uniad.service")
 
@@ -70,7 +70,7 @@ def decode_image_bytes(
     reduced scale and the returned image is smaller than the size sent. The pixel limit is
     checked on the header's size before decoding when the header can be read.
     """
-    from service.runtime import decode_image, encoded_image_size
+    from uniad.runtime.orchestrator import decode_image, encoded_image_size
 
     if not data:
         raise ServiceError(400, "bad_image", f"image part {camera!r} is empty; send a JPEG or PNG")
@@ -222,7 +222,7 @@ class Engine:
 
     def _load(self) -> None:
         try:
-            from service.runtime import Runtime, freeze_heap
+            from uniad.runtime.orchestrator import Runtime, freeze_heap
 
             self._runtime = Runtime(
                 models_dir=self.settings.models_dir,
@@ -411,7 +411,7 @@ class Engine:
         """Queue one frame (encoded images as received). -> result dict (with ``stream_id``)."""
         rt = self.runtime
         check_cameras(images)
-        from service.runtime import Frame
+        from uniad.runtime.orchestrator import Frame
 
         def run(stream: _Stream) -> dict[str, Any]:
             if stream.state is None:

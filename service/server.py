@@ -18,10 +18,10 @@ from typing import Any
 
 import uvicorn
 
-from service.app import create_app
-from service.engine import Engine
-from service.settings import Settings
-from service.zenoh_server import ZenohServer
+from uniad.service.app import create_app
+from uniad.service.engine import Engine
+from uniad.service.settings import Settings
+from uniad.service.zenoh_server import ZenohServer
 
 log = logging.getLogger("uniad.service")
 

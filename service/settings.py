@@ -15,25 +15,11 @@ from typing import Annotated
 from pydantic import Field, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.providers import PRECISIONS, PROVIDER_CHOICES
+from uniad.runtime.providers import PRECISIONS, PROVIDER_CHOICES
+from uniad.wire import check_endpoint
 
-#: ``proto/host:port`` as zenoh locators spell them (IPv6 hosts in brackets).
-_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
 #: A zenoh key-expression prefix: chunks of ``[A-Za-z0-9_\-.]`` separated by ``/``, no wildcards.
 _PREFIX_RE = re.compile(r"^[A-Za-z0-9_\-.]+(/[A-Za-z0-9_\-.]+)*$")
-
-
-def check_endpoint(value: str) -> str:
-    """Return ``value`` if it is a zenoh endpoint ``proto/host:port``; raise ValueError otherwise."""
-    m = _ENDPOINT_RE.match(value.strip())
-    if not m:
-        raise ValueError(
-            f"invalid zenoh endpoint {value!r}: expected PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
-        )
-    port = int(m.group(3))
-    if not 0 <= port <= 65535:
-        raise ValueError(f"invalid port {port} in zenoh endpoint {value!r}: expected 0..65535")
-    return value.strip()
 
 
 def _split_list(value: object) -> object:

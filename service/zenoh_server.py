@@ -32,11 +32,11 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
-from clients.wire import decode_frame, dumps_json, error_object, key, zenoh_config
-from service.engine import Engine
-from service.errors import ServiceError
-from service.schemas import STREAM_ID_PATTERN, FrameMeta, StreamCreate
-from service.settings import Settings
+from uniad.service.engine import Engine
+from uniad.service.errors import ServiceError
+from uniad.service.schemas import STREAM_ID_PATTERN, FrameMeta, StreamCreate
+from uniad.service.settings import Settings
+from uniad.wire import decode_frame, dumps_json, error_object, key, zenoh_config
 
 log = logging.getLogger("uniad.zenoh")
 _STREAM_RE = re.compile(STREAM_ID_PATTERN)

@@ -44,7 +44,7 @@ def run_bench(
     scenes: int, frames: int, workers: int, sizes: list[tuple[int, int]], seed: int = 0
 ) -> dict[str, Any]:
     """Time ``scenes`` scenes of ``frames`` keyframes for each image size; return the figures."""
-    from world.generate import generate_world
+    from uniad.world.generate import generate_world
 
     out: dict[str, Any] = {
         "machine": _machine(),
@@ -96,7 +96,7 @@ def run_bench(
 
 
 def main(args: Any) -> int:
-    from world.generate import parse_image_size
+    from uniad.world.generate import parse_image_size
 
     try:
         sizes = [parse_image_size(s) for s in args.sizes.split(",") if s]

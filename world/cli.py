@@ -7,7 +7,7 @@ import sys
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from world.generate import generate_world, parse_image_size
+    from uniad.world.generate import generate_world, parse_image_size
 
     try:
         size = parse_image_size(args.image_size)
@@ -30,7 +30,7 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _show(args: argparse.Namespace) -> int:
-    from world.show import ShowError, show
+    from uniad.world.show import ShowError, show
 
     try:
         out = show(
@@ -49,7 +49,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from world.bench import main
+    from uniad.world.bench import main
 
     return main(args)
 

@@ -29,9 +29,9 @@ from uniad.conventions import (
     default_rig,
 )
 from uniad.geometry import transform, yaw_to_quat
-from world.render import Appearance, Part, Renderer, RenderObject, object_parts, paint_ground
-from world.sim import EGO_SIZE, simulate
-from world.town import build_town
+from uniad.world.render import Appearance, Part, Renderer, RenderObject, object_parts, paint_ground
+from uniad.world.sim import EGO_SIZE, simulate
+from uniad.world.town import build_town
 
 #: Agents within this distance (m) of the ego are annotated (contiguously over the scene).
 ANNOTATION_RANGE_M = 60.0
@@ -526,3 +526,31 @@ def generate_world(
     }
     (root / "world_info.json").write_text(json.dumps(info, indent=1))
     return root
+
+
+def open_scene(
+    data: str | None, scene: str | None, n: int, size_wh: tuple[int, int], seed: int, tmp: Path
+):
+    """(dataroot, scene name) with at least ``n`` keyframes; generates one if none is given."""
+    from uniad.dataset import NuScenesDataset
+
+    if data is None:
+        from uniad.world.generate import generate_world
+
+        root = generate_world(
+            tmp / f"scene_{size_wh[0]}x{size_wh[1]}",
+            scenes=1,
+            seed=seed,
+            image_size_wh=size_wh,
+            frames=max(n, 4),
+            workers=1,
+            val_fraction=0.0,
+            progress=False,
+        )
+        data = str(root)
+    ds = NuScenesDataset(data)
+    names = ds.scene_names()
+    name = scene or names[0]
+    if name not in names:
+        raise SystemExit(f"scene {name!r} not in {data}; scenes: {', '.join(names)}")
+    return ds, name

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from uniad.conventions import STEP_S
-from world.town import HALF_ROAD, LANE_W, SIDEWALK_W, Town
+from uniad.world.town import HALF_ROAD, LANE_W, SIDEWALK_W, Town
 
 DT = 0.1
 WARMUP_S = 2.0

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from model.losses.common import (
+from uniad.model.losses.common import (
     dice_cost,
     dice_loss,
     focal_cost,

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch.nn.functional as F
 from torch import Tensor
 
-from model.losses.common import dice_loss
+from uniad.model.losses.common import dice_loss
 
 
 @dataclass

@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from model.losses.common import sigmoid_focal_loss
+from uniad.model.losses.common import sigmoid_focal_loss
 
 
 class TrackLoss(nn.Module):

@@ -16,11 +16,11 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 
-from service.deps import ApiKey, EngineDep, SettingsDep, StreamId, await_job
-from service.errors import ServiceError
-from service.multipart import MultipartError, boundary_of, parse_multipart
-from service.schemas import ErrorPublic, FrameMeta, ResultPublic
 from uniad.conventions import CAMERAS
+from uniad.service.deps import ApiKey, EngineDep, SettingsDep, StreamId, await_job
+from uniad.service.errors import ServiceError
+from uniad.service.multipart import MultipartError, boundary_of, parse_multipart
+from uniad.service.schemas import ErrorPublic, FrameMeta, ResultPublic
 
 router = APIRouter(prefix="/v1/streams", tags=["frames"], dependencies=ApiKey)
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
-from service.deps import EngineDep, SettingsDep
-from service.errors import error_body
-from service.schemas import ErrorPublic, HealthPublic
+from uniad.service.deps import EngineDep, SettingsDep
+from uniad.service.errors import error_body
+from uniad.service.schemas import ErrorPublic, HealthPublic
 
 router = APIRouter(tags=["health"])
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from service.deps import ApiKey, MetricsDep
+from uniad.service.deps import ApiKey, MetricsDep
 
 router = APIRouter(tags=["metrics"], dependencies=ApiKey)
 

@@ -6,8 +6,8 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from service.deps import ApiKey, EngineDep
-from service.schemas import ErrorPublic, ModelsPublic
+from uniad.service.deps import ApiKey, EngineDep
+from uniad.service.schemas import ErrorPublic, ModelsPublic
 
 router = APIRouter(prefix="/v1", tags=["models"], dependencies=ApiKey)
 

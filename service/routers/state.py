@@ -6,9 +6,9 @@ from typing import Any
 
 from fastapi import APIRouter, Request, Response
 
-from service.deps import ApiKey, EngineDep, SettingsDep, StreamId, await_job
-from service.errors import ServiceError
-from service.schemas import ErrorPublic, StateRestoredPublic
+from uniad.service.deps import ApiKey, EngineDep, SettingsDep, StreamId, await_job
+from uniad.service.errors import ServiceError
+from uniad.service.schemas import ErrorPublic, StateRestoredPublic
 
 router = APIRouter(prefix="/v1/streams", tags=["state"], dependencies=ApiKey)
 

@@ -6,8 +6,8 @@ from typing import Any
 
 from fastapi import APIRouter, Response
 
-from service.deps import ApiKey, EngineDep, SettingsDep, StreamId, await_job
-from service.schemas import ErrorPublic, StreamCreate, StreamListPublic, StreamPublic
+from uniad.service.deps import ApiKey, EngineDep, SettingsDep, StreamId, await_job
+from uniad.service.schemas import ErrorPublic, StreamCreate, StreamListPublic, StreamPublic
 
 router = APIRouter(prefix="/v1/streams", tags=["streams"], dependencies=ApiKey)
 

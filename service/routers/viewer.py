@@ -15,11 +15,11 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.responses import HTMLResponse
 
-from service.deps import ApiKey, EngineDep, StreamId
-from service.engine import image_media_type
-from service.errors import ServiceError
-from service.schemas import ErrorPublic
 from uniad.conventions import CAMERAS
+from uniad.service.deps import ApiKey, EngineDep, StreamId
+from uniad.service.engine import image_media_type
+from uniad.service.errors import ServiceError
+from uniad.service.schemas import ErrorPublic
 
 page_router = APIRouter(tags=["viewer"])
 data_router = APIRouter(prefix="/v1/streams", tags=["viewer"], dependencies=ApiKey)
@@ -28,7 +28,7 @@ _cache_lock = threading.Lock()
 
 
 def _static(name: str) -> str:
-    return resources.files("service.static").joinpath(name).read_text(encoding="utf-8")
+    return resources.files("uniad.service.static").joinpath(name).read_text(encoding="utf-8")
 
 
 @page_router.get("/viewer", response_class=HTMLResponse)
@@ -57,7 +57,7 @@ def get_bev(
     size: Annotated[int, Query(ge=64, le=2048, description="image side in pixels")] = 512,
 ) -> Response:
     """The latest result of the stream drawn as a BEV image (tracks, forecasts, occupancy, plan)."""
-    from clients.render import encode_png, render_bev
+    from uniad.render import encode_png, render_bev
 
     version, result, _ = engine.latest(stream_id)
     cache: dict = request.app.state.__dict__.setdefault("bev_cache", {})

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from bench.report import fp32_floor, markdown
+from uniad.bench.report import fp32_floor, markdown
 
 
 def _report() -> dict:
@@ -75,7 +75,7 @@ def test_no_floor_without_flop_counts_or_peaks() -> None:
 
 
 def test_paired_pass_alternates_the_runtimes_and_keeps_their_states(monkeypatch) -> None:
-    import bench.runner as runner
+    import uniad.bench.runner as runner
 
     clock = [0.0]
     calls: list[tuple[str, int]] = []
@@ -121,7 +121,7 @@ def test_paired_pass_alternates_the_runtimes_and_keeps_their_states(monkeypatch)
 def test_the_heap_is_frozen_after_the_warm_up_on_both_timed_paths() -> None:
     import gc
 
-    import bench.runner as runner
+    import uniad.bench.runner as runner
 
     seen: list[int] = []
 
@@ -175,7 +175,7 @@ class _Dataset:
 
 
 def test_frames_go_on_into_the_next_scenes_as_one_stream() -> None:
-    from bench.runner import runtime_frames
+    from uniad.bench.runner import runtime_frames
 
     ds = _Dataset(["s0", "s1", "s2"])
     cal, frames = runtime_frames(ds, "s1", 8, continue_scenes=True)
@@ -204,7 +204,7 @@ def test_the_report_names_every_scene_of_the_stream() -> None:
 def test_results_are_kept_as_digests_and_compared() -> None:
     import numpy as np
 
-    from bench.runner import compare_results, result_digest
+    from uniad.bench.runner import compare_results, result_digest
 
     def res(plan_y: float, centers: list[list[float]]) -> dict:
         tracks = [{"center": [x, y, 0.5], "id": i} for i, (x, y) in enumerate(centers)]
@@ -222,7 +222,7 @@ def test_results_are_kept_as_digests_and_compared() -> None:
 
 
 def test_bf16_rows_set_each_precision_against_its_eager_counterpart() -> None:
-    from bench.runner import best_versus_best
+    from uniad.bench.runner import best_versus_best
 
     ms = lambda p50: {"p50": p50, "p90": p50, "p99": p50, "mean": p50, "n": 1}  # noqa: E731
     r = _report()  # onnxruntime openvino fp32 26 ms, torch fp32 52 ms
@@ -266,7 +266,7 @@ def test_bf16_rows_set_each_precision_against_its_eager_counterpart() -> None:
 
 
 def test_a_served_pass_with_bf16_graphs_is_set_beside_the_all_fp32_one() -> None:
-    from bench.runner import best_versus_best
+    from uniad.bench.runner import best_versus_best
 
     ms = lambda p50: {"p50": p50, "p90": p50, "p99": p50, "mean": p50, "n": 1}  # noqa: E731
     r = _report()  # the served pass: 26 ms; torch fp32 52 ms

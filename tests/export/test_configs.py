@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.config import get_config
-from service.result import rle_decode
-from service.runtime import Frame, Runtime
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import yaw_to_quat
+from uniad.model.config import get_config
+from uniad.runtime.orchestrator import Frame, Runtime
+from uniad.wire import rle_decode
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -12,14 +12,14 @@ import pytest
 import torch
 from onnx import TensorProto, helper
 
-from export.exporter import ExportError, _export_one, conform_io, non_standard_ops
-from model.config import nano
-from service.manifest import load_manifest, sha256_file
-from service.providers import ProviderError, available_providers
-from service.runtime import OnnxBackend, Runtime
 from uniad.cli import main
 from uniad.conventions import BEVGrid, conventions_dict
+from uniad.export.exporter import ExportError, _export_one, conform_io, non_standard_ops
 from uniad.graph_spec import GRAPHS, graph_specs
+from uniad.model.config import nano
+from uniad.runtime.manifest import load_manifest, sha256_file
+from uniad.runtime.orchestrator import OnnxBackend, Runtime
+from uniad.runtime.providers import ProviderError, available_providers
 
 _DT = {"float32": TensorProto.FLOAT, "int64": TensorProto.INT64}
 
@@ -107,7 +107,7 @@ def test_unused_inputs_are_restored_and_mismatches_raise(tmp_path: Path) -> None
 def test_cli_export_from_checkpoint_with_simplify(nano_export, tmp_path: Path) -> None:
     """``uniad export --checkpoint CKPT --simplify --parity-frames 2`` gives graphs that compute
     what the fixture's plain export computes (same weights) and a parity report."""
-    from model.graphs import example_inputs
+    from uniad.model.graphs import example_inputs
 
     models_dir, ckpt = nano_export
     out = tmp_path / "simplified"
@@ -162,8 +162,8 @@ def test_cli_refuses_a_checkpoint_of_another_config(nano_export, tmp_path: Path,
 def test_plan_only_planner_exports_with_the_contract_inputs(tmp_path: Path) -> None:
     # the ablation's planner ignores its two query inputs; the file still takes all four, so
     # the runtime serves it unchanged
-    from model.graphs import build_graph, example_inputs
-    from model.uniad import build_uniad
+    from uniad.model.graphs import build_graph, example_inputs
+    from uniad.model.uniad import build_uniad
 
     cfg = nano()
     cfg.planner.plan_only = True
@@ -187,8 +187,8 @@ def test_plan_only_planner_exports_with_the_contract_inputs(tmp_path: Path) -> N
 
 
 def test_the_manifest_says_whether_side_by_side_graphs_split_the_threads(nano_export) -> None:
-    from export.exporter import overlap_split_threads
-    from model.config import tiny
+    from uniad.export.exporter import overlap_split_threads
+    from uniad.model.config import tiny
 
     # nano's graphs are overhead-bound (< 1 GFLOP each), tiny's are not (docs/BENCHMARKS.md)
     assert overlap_split_threads(nano()) is True and overlap_split_threads(tiny()) is False
@@ -199,7 +199,7 @@ def test_the_manifest_says_whether_side_by_side_graphs_split_the_threads(nano_ex
 def test_each_config_names_its_bf16_graphs_and_the_flag_overrides_them() -> None:
     """nano: occ + planner (its other graphs are no faster in bf16); tiny and base: every
     graph (docs/BENCHMARKS.md, session 10); a config without an entry: none."""
-    from export.exporter import default_bf16_graphs, parse_bf16_graphs
+    from uniad.export.exporter import default_bf16_graphs, parse_bf16_graphs
 
     assert default_bf16_graphs("nano") == ("occ", "planner")
     assert default_bf16_graphs("tiny") == default_bf16_graphs("base") == GRAPHS

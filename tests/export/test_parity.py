@@ -19,12 +19,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from export.parity import compare_runs
-from export.torch_backend import TorchBackend
-from service.providers import PROVIDERS, available_providers, session_providers
-from service.runtime import Runtime
 from tests.fixtures.models import scene_frames
+from uniad.export.parity import compare_runs
+from uniad.export.torch_backend import TorchBackend
 from uniad.graph_spec import GRAPHS
+from uniad.runtime.orchestrator import Runtime
+from uniad.runtime.providers import PROVIDERS, available_providers, session_providers
 
 GRAPH_RTOL = 1e-4
 METRES_TOL = 1e-3
@@ -46,8 +46,8 @@ def test_graph_parity_on_example_inputs(
     every execution provider this onnxruntime build offers."""
     if provider not in available_providers():
         pytest.skip(f"onnxruntime here has no {provider} provider")
-    from model.config import nano
-    from model.graphs import example_inputs
+    from uniad.model.config import nano
+    from uniad.model.graphs import example_inputs
 
     models_dir, _ = nano_export
     spec = torch_backend.specs[graph]
@@ -106,7 +106,7 @@ def test_end_to_end_parity_on_a_small_world_scene(
 
 
 def test_runtime_rejects_a_backend_of_another_config(nano_export) -> None:
-    from model.config import tiny
+    from uniad.model.config import tiny
 
     class Other:
         config = tiny().to_dict()
@@ -114,7 +114,7 @@ def test_runtime_rejects_a_backend_of_another_config(nano_export) -> None:
         def run(self, graph, inputs):  # pragma: no cover - never reached
             raise AssertionError
 
-    from service.manifest import ManifestError
+    from uniad.runtime.manifest import ManifestError
 
     with pytest.raises(ManifestError, match="differs from the manifest"):
         Runtime(nano_export[0], backend=Other())

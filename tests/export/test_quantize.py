@@ -36,7 +36,7 @@ def int8_export(nano_export, small_world, tmp_path_factory):
 
 
 def test_int8_export_has_int8_kernels_and_only_standard_operators(int8_export):
-    from service.manifest import load_manifest
+    from uniad.runtime.manifest import load_manifest
 
     m = load_manifest(int8_export)  # verifies every file's sha256 and size
     on_disk = json.loads((int8_export / "manifest.json").read_text())
@@ -58,8 +58,8 @@ def test_int8_export_has_int8_kernels_and_only_standard_operators(int8_export):
 
 
 def test_int8_export_serves_and_stays_close_to_fp32(int8_export, nano_export, small_world):
-    from service.manifest import load_manifest
-    from service.runtime import Runtime
+    from uniad.runtime.manifest import load_manifest
+    from uniad.runtime.orchestrator import Runtime
 
     frames, calib = scene_frames(small_world, 4)
     fp32 = Runtime(nano_export[0], threads=1, overlap=False)
@@ -81,7 +81,7 @@ def test_int8_export_serves_and_stays_close_to_fp32(int8_export, nano_export, sm
 
 
 def test_quantize_rejects_bad_requests(nano_export, tmp_path):
-    from export.quantize import quantize_export
+    from uniad.export.quantize import quantize_export
 
     with pytest.raises(ValueError, match="supported operator types"):
         quantize_export(nano_export[0], tmp_path / "q", {}, [], ops=["Gemm"])

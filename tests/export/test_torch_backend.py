@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from export.torch_backend import TorchBackend
+from uniad.export.torch_backend import TorchBackend
 
 #: bf16 keeps 8 bits of mantissa (relative step 2 ** -8 = 0.4 %); a few layers compound it.
 #: Measured on the bundled nano, example inputs: mean |bf16 - fp32| / mean |fp32| 1.6 % (BEV),
@@ -21,8 +21,8 @@ def fp32(nano_export) -> TorchBackend:
 
 @pytest.mark.parametrize("graph", ["bev_encoder", "planner"])
 def test_bf16_autocast_gives_the_graph_contract_close_to_fp32(fp32, graph: str) -> None:
-    from model.config import nano
-    from model.graphs import example_inputs
+    from uniad.model.config import nano
+    from uniad.model.graphs import example_inputs
 
     spec = fp32.specs[graph]
     args = example_inputs(nano(), graph, seed=1)

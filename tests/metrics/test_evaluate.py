@@ -11,9 +11,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from metrics.evaluate import MOTION_KEYS, OCC_KEYS, Evaluator
-from service.result import occupancy_json, rle_encode
 from uniad.conventions import CLASSES, MAP_CLASSES, BEVGrid
+from uniad.metrics.evaluate import MOTION_KEYS, OCC_KEYS, Evaluator
+from uniad.runtime.result import occupancy_json
+from uniad.wire import rle_encode
 
 #: A coarse grid keeps the rasters cheap (50 x 50 cells of 2.048 m).
 GRID = BEVGrid().downsample(4)
@@ -170,7 +171,7 @@ def test_uniad_eval_end_to_end(
     printed = capsys.readouterr().out
     assert rc == 0
     assert "AMOTA" in printed and "minADE" in printed and "avg L2" in printed
-    m = json.loads((out / "metrics.json").read_text())
+    m = json.loads((out / "uniad.metrics.json").read_text())
     leaves = _leaves(_contract_keys(), m)
     assert len(leaves) == 4 + 4 + 4 + 4 + 8 + 4 + 4 + 8 + 8 + 4
     for path, block, v in leaves:
@@ -183,15 +184,15 @@ def test_uniad_eval_end_to_end(
             assert isinstance(v, int | float) and math.isfinite(v), f"{path} = {v!r}"
     assert m["meta"]["frames"] == 16 and m["meta"]["split"] == "val"
     assert m["planning"]["num_samples"] > 0
-    assert (out / "metrics.md").read_text().startswith("# UniAD evaluation")
+    assert (out / "uniad.metrics.md").read_text().startswith("# UniAD evaluation")
     for name in ("motion_ade_per_step", "planning_l2_per_step", "planning_collision_per_step"):
         assert (out / f"{name}.png").stat().st_size > 1000
     assert (out / "tracking_submission.json").exists()
 
 
 def test_occupancy_instances_from_the_occ_trace() -> None:
-    from metrics.evaluate import _check_instances, occupancy_instances
-    from service.result import rle_decode
+    from uniad.metrics.evaluate import _check_instances, occupancy_instances
+    from uniad.wire import rle_decode
 
     h = w = 8
     logits = np.full((1, 3, 5, h, w), -5.0, dtype=np.float32)  # (1, Na, To, H, W), 2 live rows
@@ -229,7 +230,7 @@ def test_occupancy_instances_from_the_occ_trace() -> None:
 
 
 def test_report_and_plots(gt_samples: list[list[Any]], tmp_path: Path) -> None:
-    from metrics.report import markdown_report, write_plots
+    from uniad.metrics.report import markdown_report, write_plots
 
     m = _evaluate(gt_samples, shift_y=1.0)
     m["tracking"] = {"amota": 0.25, "amotp": 1.5, "recall": 0.5, "ids": 3.0, "per_class": {}}
@@ -269,8 +270,8 @@ def test_uniad_eval_reports_bad_arguments(small_world: Path, tmp_path: Path, cap
 def test_image_noise_is_seeded_grey_levels_kept_in_uint8(small_world: Path, tmp_path: Path) -> None:
     """``uniad eval --image-noise``: noise of SIGMA grey levels, rounded, clipped, reproducible;
     a negative SIGMA is refused before anything runs."""
-    from metrics.evaluate import noisy_images
     from uniad.cli import main
+    from uniad.metrics.evaluate import noisy_images
 
     img = np.full((6, 40, 50, 3), 128, np.uint8)
     img[0, :, :10] = 0
@@ -289,9 +290,9 @@ def test_image_noise_is_seeded_grey_levels_kept_in_uint8(small_world: Path, tmp_
 def test_uniad_eval_feeds_the_noisy_images_to_the_runtime(
     small_world: Path, nano_export, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from service.runtime import Runtime
     from uniad.cli import main
     from uniad.dataset import NuScenesDataset
+    from uniad.runtime.orchestrator import Runtime
 
     seen: list[np.ndarray] = []
     step = Runtime.step
@@ -306,7 +307,7 @@ def test_uniad_eval_feeds_the_noisy_images_to_the_runtime(
                str(nano_export[0]), "--out", str(out), "--threads", "1", "--no-progress",
                "--max-scenes", "1", "--image-noise", "3", "--noise-seed", "7"])  # fmt: skip
     assert rc == 0
-    meta = json.loads((out / "metrics.json").read_text())["meta"]
+    meta = json.loads((out / "uniad.metrics.json").read_text())["meta"]
     assert meta["image_noise"] == {"sigma": 3.0, "seed": 7}
     ds = NuScenesDataset(small_world, split="val")
     clean = ds.load(ds.scene_samples(meta["scenes"][0])[0]).images[0]

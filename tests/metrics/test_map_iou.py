@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from metrics.map_iou import MapAccumulator, decode_map, mask_iou
-from service.result import map_json
 from uniad.conventions import MAP_CLASSES, BEVGrid
+from uniad.metrics.map_iou import MapAccumulator, decode_map, mask_iou
+from uniad.runtime.result import map_json
 
 GRID = BEVGrid(-10.0, 10.0, -10.0, 10.0, 20, 20)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from metrics.motion import (
+from uniad.metrics.motion import (
     MotionAccumulator,
     constant_position_forecast,
     constant_velocity_forecast,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from metrics.occupancy import (
+from uniad.conventions import BEVGrid
+from uniad.metrics.occupancy import (
     OccupancyAccumulator,
     constant_velocity_occupancy,
     decode_occupancy,
@@ -13,8 +14,8 @@ from metrics.occupancy import (
     range_mask,
     vpq_counts,
 )
-from service.result import occupancy_json, rle_encode
-from uniad.conventions import BEVGrid
+from uniad.runtime.result import occupancy_json
+from uniad.wire import rle_encode
 
 #: 1 m cells over [-40, 40] m: the near range (|x|, |y| < 15 m) is the central 30 x 30 cells.
 GRID = BEVGrid(-40.0, 40.0, -40.0, 40.0, 80, 80)

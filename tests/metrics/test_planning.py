@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from metrics.planning import (
+from uniad.metrics.planning import (
     PlanningAccumulator,
     box_polygon,
     collisions,

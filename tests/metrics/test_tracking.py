@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 from nuscenes.eval.common.config import config_factory
 
-from metrics.tracking import (
+from uniad.conventions import CLASSES
+from uniad.geometry import quat_to_yaw, transform, yaw_to_quat
+from uniad.metrics.tracking import (
     EVAL_SET,
     TRACKING_CONFIG,
     TrackingSubmission,
@@ -17,8 +19,6 @@ from metrics.tracking import (
     evaluate_tracking,
     submission_box,
 )
-from uniad.conventions import CLASSES
-from uniad.geometry import quat_to_yaw, transform, yaw_to_quat
 
 
 def test_submission_box_is_in_the_global_frame() -> None:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.anchors import (
+from uniad.conventions import CLASSES, class_index
+from uniad.model.anchors import (
     MOTION_CLASS_GROUPS,
     class_to_group,
     compute_kmeans_anchors,
     default_anchors,
 )
-from uniad.conventions import CLASSES, class_index
 
 T = 12
 

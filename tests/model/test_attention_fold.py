@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.attention_fold import folded_scores, folded_values
+from uniad.model.attention_fold import folded_scores, folded_values
 
 
 def _setup(seed: int, b: int = 2, h: int = 4, nq: int = 3, d: int = 32, s: int = 50):

@@ -8,9 +8,9 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from model.backbone import ResNet, build_backbone
-from model.config import base, nano
-from model.fpn import FPN, build_neck
+from uniad.model.backbone import ResNet, build_backbone
+from uniad.model.config import base, nano
+from uniad.model.fpn import FPN, build_neck
 
 TSV = pathlib.Path(__file__).resolve().parents[2] / "model/reference/uniad_base_e2e_state_dict.tsv"
 

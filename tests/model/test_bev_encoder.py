@@ -9,11 +9,11 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from model.bev_encoder import BEVEncoder, build_bev_encoder, build_image_encoder
-from model.config import base, nano
 from tests.fixtures.onnx_export import export_checked
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import ego2img, transform
+from uniad.model.bev_encoder import BEVEncoder, build_bev_encoder, build_image_encoder
+from uniad.model.config import base, nano
 
 CFG = nano()
 H, W, D = CFG.bev.bev_h, CFG.bev.bev_w, CFG.embed_dims

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.checkpoint import (
+from uniad.model.checkpoint import (
     OFFICIAL_ALIASES,
     convert_official_state_dict,
     coverage_report,
@@ -16,8 +16,8 @@ from model.checkpoint import (
     read_official_tsv,
     save_checkpoint,
 )
-from model.config import UniADConfig, base, nano
-from model.uniad import build_uniad
+from uniad.model.config import UniADConfig, base, nano
+from uniad.model.uniad import build_uniad
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from model.flops import MODULES
 from uniad.cli import main
+from uniad.model.flops import MODULES
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -26,8 +26,8 @@ def test_info_json_nano(capsys):
     for name, m in info["modules"].items():
         assert m["params"] > 0 and m["gflops"] > 0, name
 
-    from model.config import nano
-    from model.uniad import build_uniad
+    from uniad.model.config import nano
+    from uniad.model.uniad import build_uniad
 
     model = build_uniad(nano())
     assert info["total_params"] == sum(p.numel() for p in model.parameters())
@@ -58,7 +58,7 @@ def _train_parser():
 
 
 def test_train_flags_reach_the_trainer(monkeypatch, tmp_path):
-    import model.train as train
+    import uniad.model.train as train
 
     seen = {}
 

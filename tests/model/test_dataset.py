@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from model.config import nano
-from model.dataset import ClipDataset, clip_indices, collate_clips, stream_indices
 from uniad.conventions import IMAGE_MEAN_RGB, IMAGE_STD_RGB, MAP_CLASSES
 from uniad.dataset import DatasetError, NuScenesDataset
+from uniad.model.config import nano
+from uniad.model.dataset import ClipDataset, clip_indices, collate_clips, stream_indices
 
 EXPECTED = {  # key: (dtype, shape with None for the box / map-instance count)
     "images": (torch.float32, (6, 3, 128, 224)),

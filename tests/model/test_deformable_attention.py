@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from model.deformable_attention import (
+from uniad.model.deformable_attention import (
     MSDeformableAttention3D,
     MultiScaleDeformableAttention,
     ms_deform_attn,
@@ -127,7 +127,7 @@ def test_pillar_anchors_share_points():
 
 @pytest.mark.parametrize("shapes", [[(4, 6)], [(5, 7), (3, 2), (1, 1)]])
 def test_channels_first_value_gives_the_token_layout_result(shapes):
-    from model.deformable_attention import project_channels_first
+    from uniad.model.deformable_attention import project_channels_first
 
     value, loc, wts = _random_inputs(shapes)
     tokens = ms_deform_attn(value, shapes, loc, wts, logits=True)
@@ -175,7 +175,7 @@ def test_modules_take_a_channels_first_value():
 
 
 def test_projections_with_the_transpose_folded_in():
-    from model.deformable_attention import linear_from_channels_first, project_channels_first
+    from uniad.model.deformable_attention import linear_from_channels_first, project_channels_first
 
     torch.manual_seed(4)
     lin = torch.nn.Linear(6, 4)

@@ -7,11 +7,11 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from model.config import nano
-from model.graphs import build_graph, build_graphs, example_inputs, rig_ego2img
-from model.uniad import build_uniad
 from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import GRAPHS, graph_specs
+from uniad.model.config import nano
+from uniad.model.graphs import build_graph, build_graphs, example_inputs, rig_ego2img
+from uniad.model.uniad import build_uniad
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -7,12 +7,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from model.config import base, nano
-from model.losses.common import dice_loss, generalized_box_iou, sigmoid_focal_loss
-from model.losses.map_loss import hungarian_match, map_loss, masks_to_boxes
-from model.map_former import MapFormer, build_map_former
 from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
+from uniad.model.config import base, nano
+from uniad.model.losses.common import dice_loss, generalized_box_iou, sigmoid_focal_loss
+from uniad.model.losses.map_loss import hungarian_match, map_loss, masks_to_boxes
+from uniad.model.map_former import MapFormer, build_map_former
 
 CFG = nano()
 HW, D = CFG.bev.bev_h * CFG.bev.bev_w, CFG.embed_dims
@@ -184,7 +184,7 @@ def _official_mask_attention(att, query, memory):
 
 @pytest.mark.parametrize("queries", [1, 3, 8])  # 4 heads x N < 16 dims: the folded form
 def test_mask_attention_equals_the_official_math(queries):
-    from model.map_former import MaskAttention
+    from uniad.model.map_former import MaskAttention
 
     torch.manual_seed(queries)
     att = MaskAttention(16, 4)

@@ -9,10 +9,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from model.config import base, nano
-from model.deformable_attention import ms_deform_attn_naive
-from model.losses.motion_loss import bivariate_gaussian_nll, motion_loss
-from model.motion_former import (
+from tests.fixtures.onnx_export import export_checked
+from uniad.graph_spec import graph_specs
+from uniad.model.config import base, nano
+from uniad.model.deformable_attention import ms_deform_attn_naive
+from uniad.model.losses.motion_loss import bivariate_gaussian_nll, motion_loss
+from uniad.model.motion_former import (
     COPIED_FROM_OFFICIAL,
     OURS_ONLY_PREDICTION,
     UNMAPPED_OFFICIAL_PREDICTION,
@@ -22,8 +24,6 @@ from model.motion_former import (
     official_name_map_prediction,
     pos2posemb2d,
 )
-from tests.fixtures.onnx_export import export_checked
-from uniad.graph_spec import graph_specs
 
 CFG = nano()
 NA, M, D, K, T = CFG.max_agents, CFG.map.num_thing_queries, CFG.embed_dims, 6, 12
@@ -337,7 +337,11 @@ def test_onnx_export_and_onnxruntime_parity(head: torch.nn.Module) -> None:
 def test_base_parameters_have_the_official_shapes() -> None:
     from importlib import resources
 
-    text = resources.files("model").joinpath("reference/uniad_base_e2e_state_dict.tsv").read_text()
+    text = (
+        resources.files("uniad.model")
+        .joinpath("reference/uniad_base_e2e_state_dict.tsv")
+        .read_text()
+    )
     official = dict(line.split("\t") for line in text.splitlines() if line.strip())
     ours = {f"motion_head.{k}": v for k, v in build_motion_head(base()).state_dict().items()}
     mapping = official_name_map_prediction(list(ours))

@@ -7,12 +7,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from model.config import OccConfig, base, nano
-from model.losses.occ_loss import occ_loss
-from model.motion_former import UNMAPPED_OFFICIAL_PREDICTION, official_name_map_prediction
-from model.occ_former import INVALID_LOGIT, OccHead, build_occ_head
 from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
+from uniad.model.config import OccConfig, base, nano
+from uniad.model.losses.occ_loss import occ_loss
+from uniad.model.motion_former import UNMAPPED_OFFICIAL_PREDICTION, official_name_map_prediction
+from uniad.model.occ_former import INVALID_LOGIT, OccHead, build_occ_head
 
 CFG = nano()
 NA, D, K, TO = CFG.max_agents, CFG.embed_dims, CFG.motion.num_modes, CFG.occ.steps
@@ -169,7 +169,11 @@ def test_onnx_export_and_onnxruntime_parity(head: OccHead) -> None:
 def test_base_parameters_have_the_official_shapes() -> None:
     from importlib import resources
 
-    text = resources.files("model").joinpath("reference/uniad_base_e2e_state_dict.tsv").read_text()
+    text = (
+        resources.files("uniad.model")
+        .joinpath("reference/uniad_base_e2e_state_dict.tsv")
+        .read_text()
+    )
     official = dict(line.split("\t") for line in text.splitlines() if line.strip())
     ours = {f"occ_head.{k}": v for k, v in build_occ_head(base()).state_dict().items()}
     mapping = official_name_map_prediction(list(ours))

@@ -7,17 +7,17 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from model.config import base, nano
-from model.losses.planning_loss import (
+from tests.fixtures.onnx_export import export_checked
+from uniad.graph_spec import graph_specs
+from uniad.model.config import base, nano
+from uniad.model.losses.planning_loss import (
     COLLISION_TERMS,
     collision_overlap,
     heading_from_trajectory,
     planning_loss,
 )
-from model.motion_former import official_name_map_prediction
-from model.planner import PlanningHead, build_planning_head
-from tests.fixtures.onnx_export import export_checked
-from uniad.graph_spec import graph_specs
+from uniad.model.motion_former import official_name_map_prediction
+from uniad.model.planner import PlanningHead, build_planning_head
 
 CFG = nano()
 D, K, TP = CFG.embed_dims, CFG.motion.num_modes, CFG.planner.steps
@@ -176,7 +176,11 @@ def test_onnx_export_and_onnxruntime_parity(head: PlanningHead) -> None:
 def test_base_parameters_have_the_official_shapes() -> None:
     from importlib import resources
 
-    text = resources.files("model").joinpath("reference/uniad_base_e2e_state_dict.tsv").read_text()
+    text = (
+        resources.files("uniad.model")
+        .joinpath("reference/uniad_base_e2e_state_dict.tsv")
+        .read_text()
+    )
     official = dict(line.split("\t") for line in text.splitlines() if line.strip())
     ours = {f"planning_head.{k}": v for k, v in build_planning_head(base()).state_dict().items()}
     mapping = official_name_map_prediction(list(ours))

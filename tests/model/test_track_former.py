@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.matcher import assign_targets, hungarian_match, next_slots
-from model.memory_bank import MemoryBank
-from model.query_interaction import QueryInteractionModule
-from model.track_former import MultiheadAttention, TrackFormer, compensate_refs
+from uniad.model.matcher import assign_targets, hungarian_match, next_slots
+from uniad.model.memory_bank import MemoryBank
+from uniad.model.query_interaction import QueryInteractionModule
+from uniad.model.track_former import MultiheadAttention, TrackFormer, compensate_refs
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -370,7 +370,7 @@ def test_bev_query_selection_ranks_like_the_reference_on_a_base_sized_grid():
     cell: the int32 key must not overflow on 200 x 200 cells with logits far outside +-64."""
     import numpy as np
 
-    from model.track_former import LOGIT_CLAMP
+    from uniad.model.track_former import LOGIT_CLAMP
 
     torch.manual_seed(0)
     h = w = 200

@@ -8,7 +8,7 @@ import json
 import pytest
 import torch
 
-from model.train import run_training
+from uniad.model.train import run_training
 
 
 def _args(data, out, **kw) -> argparse.Namespace:
@@ -84,10 +84,10 @@ def test_resume_is_exact(small_world, tmp_path, flags):
 def test_warm_start_loads_same_shape_tensors_grows_query_sets_and_names_the_rest(tmp_path, capsys):
     import pytest
 
-    from model.checkpoint import save_checkpoint
-    from model.config import nano
-    from model.train import _warm_start
-    from model.uniad import build_uniad
+    from uniad.model.checkpoint import save_checkpoint
+    from uniad.model.config import nano
+    from uniad.model.train import _warm_start
+    from uniad.model.uniad import build_uniad
 
     torch.manual_seed(0)
     old_cfg = nano()

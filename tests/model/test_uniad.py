@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.config import nano
-from model.graphs import rig_ego2img
-from model.uniad import STAGE1_MODULES, STAGE2_FROZEN, STAGE2_ONLY, build_uniad
 from uniad.conventions import MAP_CLASSES
 from uniad.graph_spec import symbols
+from uniad.model.config import nano
+from uniad.model.graphs import rig_ego2img
+from uniad.model.uniad import STAGE1_MODULES, STAGE2_FROZEN, STAGE2_ONLY, build_uniad
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -210,7 +210,7 @@ def test_track_ids_are_carried_from_frame_to_frame(stage1, cfg):
 def test_slot_reference_points_take_the_velocity_step(cfg, monkeypatch, velocity_update):
     import copy
 
-    import model.uniad as uniad_mod
+    import uniad.model.uniad as uniad_mod
 
     calls = []
     real = uniad_mod.compensate_refs
@@ -386,7 +386,7 @@ def test_bad_stage_is_rejected(cfg):
 @pytest.mark.slow  # generates the small_world dataroot (shared, session-scoped)
 def test_real_clip_from_small_world(small_dataset, cfg):
     """The ClipDataset's real frames go through both stages with finite losses."""
-    from model.dataset import ClipDataset
+    from uniad.model.dataset import ClipDataset
 
     clips = ClipDataset(small_dataset, cfg, split="all", clip_len=3)
     assert len(clips) > 0

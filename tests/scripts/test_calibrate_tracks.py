@@ -35,8 +35,8 @@ def test_current_offsets_read_the_manifest_value(load_script) -> None:
 def test_the_tracks_only_backend_reports_the_served_tracks(
     load_script, nano_export, small_world
 ) -> None:
-    from service.runtime import Runtime
     from tests.fixtures.models import scene_frames
+    from uniad.runtime.orchestrator import Runtime
 
     ct = load_script("calibrate_tracks")
     frames, calib = scene_frames(small_world, 4)

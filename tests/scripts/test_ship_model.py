@@ -11,9 +11,9 @@ import pytest
 def test_ship_writes_a_servable_export_with_its_bf16_graphs(
     load_script, nano_export, tmp_path, monkeypatch
 ) -> None:
-    from service.providers import graph_precisions
-    from service.runtime import Runtime
     from uniad.graph_spec import GRAPHS
+    from uniad.runtime.orchestrator import Runtime
+    from uniad.runtime.providers import graph_precisions
 
     ship = load_script("ship_model")
     _, ckpt = nano_export

@@ -7,8 +7,8 @@ import torch
 
 
 def test_c4_lateral_moves_up_and_the_new_c3_lateral_starts_at_zero(load_script) -> None:
-    from model.config import nano
-    from model.uniad import build_uniad
+    from uniad.model.config import nano
+    from uniad.model.uniad import build_uniad
 
     wn = load_script("widen_neck")
     own = build_uniad(nano()).state_dict()

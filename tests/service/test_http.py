@@ -8,8 +8,8 @@ import threading
 import httpx
 import pytest
 
-from clients.http_client import HttpClient, calibration_json
 from tests.fixtures.service import SCENE_FRAMES, SHORT, strip_timing
+from uniad.clients.http_client import HttpClient, calibration_json
 
 
 def _replay(url: str, stream_id: str, calibration: dict, frames: list) -> list[dict]:

@@ -12,8 +12,8 @@ from typing import Any
 import httpx
 import pytest
 
-from clients.http_client import HttpClient, calibration_json
 from tests.fixtures.service import strip_timing
+from uniad.clients.http_client import HttpClient, calibration_json
 
 
 def _files(images: dict[str, bytes], meta: Any, extra: list | None = None) -> list:
@@ -162,8 +162,8 @@ class GatedRuntime:
 @pytest.fixture()
 def tight_service(nano_runtime) -> Iterator[Any]:
     """A second service (HTTP only) with tiny limits and a gated runtime."""
-    from service.server import Service
-    from service.settings import Settings
+    from uniad.service.server import Service
+    from uniad.service.settings import Settings
 
     settings = Settings(
         port=0, zenoh_enabled=False, max_concurrent_streams=1, max_queue_per_stream=1,
@@ -263,8 +263,8 @@ def test_overload_is_503_with_retry_after_and_every_accepted_frame_answers(
 
 
 def test_api_key_guards_everything_but_health(nano_runtime, service_scene) -> None:
-    from service.server import Service
-    from service.settings import Settings
+    from uniad.service.server import Service
+    from uniad.service.settings import Settings
 
     calibration, frames = service_scene
     settings = Settings(port=0, zenoh_enabled=False, api_key="s3cret", log_level="warning")
@@ -284,8 +284,8 @@ def test_api_key_guards_everything_but_health(nano_runtime, service_scene) -> No
 def test_idle_streams_expire(nano_runtime, service_scene) -> None:
     import time
 
-    from service.server import Service
-    from service.settings import Settings
+    from uniad.service.server import Service
+    from uniad.service.settings import Settings
 
     calibration, _ = service_scene
     settings = Settings(port=0, zenoh_enabled=False, stream_idle_s=0.3, log_level="warning")
@@ -303,7 +303,7 @@ def test_idle_streams_expire(nano_runtime, service_scene) -> None:
 def test_settings_validate(tmp_path) -> None:
     from pydantic import ValidationError
 
-    from service.settings import Settings
+    from uniad.service.settings import Settings
 
     s = Settings()
     assert s.host == "127.0.0.1" and s.zenoh_listen == ["tcp/127.0.0.1:7447"] and s.api_key is None
@@ -322,7 +322,7 @@ def test_settings_validate(tmp_path) -> None:
 
 
 def test_settings_from_environment(monkeypatch) -> None:
-    from service.settings import Settings
+    from uniad.service.settings import Settings
 
     monkeypatch.setenv("UNIAD_API_KEY", "k1")
     monkeypatch.setenv("UNIAD_ZENOH_LISTEN", "tcp/127.0.0.1:7001,tcp/127.0.0.1:7002")

@@ -13,8 +13,8 @@ import time
 import httpx
 import pytest
 
-from clients.zenoh_client import ZenohClient
 from tests.fixtures.service import free_port
+from uniad.clients.zenoh_client import ZenohClient
 
 pytestmark = pytest.mark.slow
 

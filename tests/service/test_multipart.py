@@ -11,7 +11,7 @@ import pytest
 from starlette.datastructures import Headers, UploadFile
 from starlette.formparsers import MultiPartParser
 
-from service.multipart import MultipartError, boundary_of, parse_multipart
+from uniad.service.multipart import MultipartError, boundary_of, parse_multipart
 
 
 def _body(files: list) -> tuple[bytes, str]:

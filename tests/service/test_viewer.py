@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from clients.http_client import HttpClient
+from uniad.clients.http_client import HttpClient
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 #: Offline, sandbox-free flags (the browser must stay off the network; see docs/SERVICE.md).

@@ -12,10 +12,10 @@ import cbor2
 import pytest
 import zenoh
 
-from clients.http_client import HttpClient, calibration_json
-from clients.wire import ClientError, encode_frame, zenoh_config
-from clients.zenoh_client import ZenohClient
 from tests.fixtures.service import SCENE_FRAMES, strip_timing
+from uniad.clients.http_client import HttpClient, calibration_json
+from uniad.clients.zenoh_client import ZenohClient
+from uniad.wire import ClientError, encode_frame, zenoh_config
 
 
 def _endpoint(svc: Any) -> str:

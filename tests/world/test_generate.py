@@ -11,8 +11,8 @@ import pytest
 
 from uniad.conventions import CAMERAS, CATEGORY_OF_CLASS, STEP_S, WORLD_CLASSES, class_from_category
 from uniad.geometry import quat_to_yaw
-from world.cli import register
-from world.generate import generate_world, parse_image_size
+from uniad.world.cli import register
+from uniad.world.generate import generate_world, parse_image_size
 
 VERSION = "v1.0-synth"
 
@@ -178,8 +178,8 @@ def test_splits(small_world: Path) -> None:
 
 def test_all_three_commands_occur_in_a_small_set(tmp_path: Path) -> None:
     from uniad.conventions import command_from_future
-    from world.sim import simulate
-    from world.town import build_town
+    from uniad.world.sim import simulate
+    from uniad.world.town import build_town
 
     seen = set()
     for i in range(6):
@@ -268,7 +268,7 @@ def test_written_annotations_project_onto_the_rendered_agents(small_world: Path)
     from nuscenes.utils.geometry_utils import view_points
 
     from tests.fixtures.world import SMALL_WORLD
-    from world.generate import SceneWorld, token
+    from uniad.world.generate import SceneWorld, token
 
     nus = NuScenes(version=VERSION, dataroot=str(small_world), verbose=False)
     scene = next(s for s in nus.scene if s["name"] == "scene-0000")
@@ -313,7 +313,7 @@ def test_devkit_velocities_match_the_simulated_speeds(small_world: Path) -> None
     from nuscenes.nuscenes import NuScenes
 
     from tests.fixtures.world import SMALL_WORLD
-    from world.generate import SceneWorld, token
+    from uniad.world.generate import SceneWorld, token
 
     nus = NuScenes(version=VERSION, dataroot=str(small_world), verbose=False)
     sc = SceneWorld.build(

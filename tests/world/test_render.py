@@ -8,8 +8,8 @@ import pytest
 
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import box_corners, ego2img, invert, transform
-from world.generate import SceneWorld
-from world.render import Appearance, Part, Renderer, RenderObject, clip_polygon
+from uniad.world.generate import SceneWorld
+from uniad.world.render import Appearance, Part, Renderer, RenderObject, clip_polygon
 
 SIZE = (224, 128)
 

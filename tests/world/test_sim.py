@@ -8,8 +8,8 @@ from shapely.geometry import Point, Polygon
 from shapely.ops import unary_union
 
 from uniad.geometry import box_footprint
-from world.sim import EGO_SIZE, Recording, simulate
-from world.town import Town, build_town
+from uniad.world.sim import EGO_SIZE, Recording, simulate
+from uniad.world.town import Town, build_town
 
 VEHICLES = ("car", "truck", "bus", "bicycle")
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.losses.track_loss import bev_heatmap_target, heatmap_focal_loss
+from uniad.model.losses.track_loss import bev_heatmap_target, heatmap_focal_loss
 
 PC = torch.tensor([-51.2, -51.2, -5.0, 51.2, 51.2, 3.0])
 
@@ -54,7 +54,7 @@ def test_focal_loss_is_lower_for_the_right_heatmap_and_normalised_by_peaks():
 def _optimal_score(alpha: float, positive_rate: float) -> float:
     """The score that minimises TrackLoss's classification term for a query that is a true
     positive in ``positive_rate`` of the samples (found by gradient descent on one logit)."""
-    from model.losses.track_loss import TrackLoss
+    from uniad.model.losses.track_loss import TrackLoss
 
     crit = TrackLoss(num_classes=1, alpha=alpha)
     logit = torch.zeros(1, requires_grad=True)
@@ -77,8 +77,8 @@ def test_focal_alpha_sets_where_an_ambiguous_query_scores_against_the_birth_scor
 
 
 def test_nano_criterion_uses_the_configured_focal_alpha():
-    from model.config import get_config
-    from model.uniad import build_uniad
+    from uniad.model.config import get_config
+    from uniad.model.uniad import build_uniad
 
     cfg = get_config("nano")
     assert cfg.track.focal_alpha == 0.5

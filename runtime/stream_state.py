@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from service.validation import CameraCalibration, FrameError
 from uniad.conventions import CAMERAS
+from uniad.runtime.validation import CameraCalibration, FrameError
 
 STATE_MAGIC = b"UNIADSS1"
 STATE_FORMAT = "uniad-stream-state"

@@ -16,7 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from service.result import rle_decode  # the result's RLE, defined once (numpy only)
+from uniad.wire import rle_decode  # the result's RLE, defined once (numpy only)
 
 #: BGR colour per detection class.
 CLASS_COLORS: dict[str, tuple[int, int, int]] = {

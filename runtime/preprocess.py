@@ -12,12 +12,9 @@ from collections.abc import Mapping
 import cv2
 import numpy as np
 
-from service.validation import CameraCalibration
-from uniad.conventions import CAMERAS, IMAGE_MEAN_RGB, IMAGE_STD_RGB
+from uniad.conventions import CAMERAS, normalize_image
 from uniad.geometry import ego2img, transform
-
-_MEAN = np.asarray(IMAGE_MEAN_RGB, dtype=np.float32)
-_STD = np.asarray(IMAGE_STD_RGB, dtype=np.float32)
+from uniad.runtime.validation import CameraCalibration
 
 
 def resize_image(img: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
@@ -28,27 +25,6 @@ def resize_image(img: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
         return img
     interp = cv2.INTER_AREA if (h > hi and w > wi) else cv2.INTER_LINEAR
     return cv2.resize(np.ascontiguousarray(img), (wi, hi), interpolation=interp)
-
-
-#: ``(x - mean) / std`` as ``x * _SCALE + _BIAS`` per channel, shaped for a (3, H, W) result
-_SCALE = (1.0 / _STD).astype(np.float32)[:, None, None]
-_BIAS = (-_MEAN / _STD).astype(np.float32)[:, None, None]
-
-
-def normalize_image(img: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """(H, W, 3) uint8 RGB -> (3, H, W) float32, ``(x - IMAGE_MEAN_RGB) / IMAGE_STD_RGB``.
-
-    Written into ``out`` (a (3, H, W) float32 array, e.g. one camera of the graph input) when
-    given: one multiply from the transposed view and one add, 0.06 ms for a 224 x 128 image
-    against 0.29 ms for subtract, divide and a transposing copy (build machine, scratch timing);
-    the values agree to 2.4e-7.
-    """
-    h, w = img.shape[:2]
-    if out is None:
-        out = np.empty((3, h, w), np.float32)
-    np.multiply(img.transpose(2, 0, 1), _SCALE, out=out)
-    out += _BIAS
-    return out
 
 
 def scaled_intrinsic(k: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:

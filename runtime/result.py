@@ -1,10 +1,7 @@
 """Conversion of decoded model outputs into the result schema of ARCHITECTURE.md (numpy only).
 
-Occupancy and map masks use one run-length encoding (``encoding: "rle"``): the binary array is
-flattened row-major (C order) over its shape (``[T, H, W]`` for occupancy, ``[H, W]`` for a
-map mask) and ``data`` lists the lengths of alternating runs, **starting with a run of
-zeros** (which is 0 when the first cell is occupied). The run lengths sum to the number of
-cells. ``rle_decode(rle_encode(m), m.shape)`` returns ``m``. Grid indexing is that of
+Occupancy and map masks use the run-length encoding of ``uniad.wire`` (``encoding: "rle"``,
+``rle_encode``). Grid indexing is that of
 ``uniad.conventions.BEVGrid``: ``[iy, ix]``, cell centre ``x = x_min + (ix + 0.5) * res_x``.
 """
 
@@ -15,32 +12,7 @@ from typing import Any
 import numpy as np
 
 from uniad.conventions import CLASSES, MAP_STUFF_CLASSES, MAP_THING_CLASSES, STEP_S, BEVGrid
-
-
-def rle_encode(mask: np.ndarray) -> list[int]:
-    """Run lengths of a binary array, row-major, alternating, starting with zeros."""
-    flat = np.asarray(mask, dtype=bool).ravel()
-    if flat.size == 0:
-        return []
-    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    bounds = np.concatenate([[0], change, [flat.size]])
-    runs = np.diff(bounds).tolist()
-    if flat[0]:
-        runs = [0, *runs]
-    return [int(r) for r in runs]
-
-
-def rle_decode(runs: list[int], shape: tuple[int, ...] | list[int]) -> np.ndarray:
-    """Inverse of :func:`rle_encode`: bool array of ``shape``; raises if the runs do not fit."""
-    n = int(np.prod(shape))
-    r = np.asarray(runs, dtype=np.int64)
-    if np.any(r < 0) or int(r.sum()) != n:
-        raise ValueError(
-            f"run lengths sum to {int(r.sum())}, the shape {list(shape)} has {n} cells"
-        )
-    values = (np.arange(len(r)) % 2).astype(bool)
-    return np.repeat(values, r).reshape(tuple(shape))
-
+from uniad.wire import rle_encode
 
 #: Decimals of the result's numbers: 0.1 mm for positions, sizes and trajectories, 1e-5 for
 #: scores, probabilities and angles. float32 model outputs carry ~7 significant digits; their

@@ -13,13 +13,13 @@ import sys
 
 #: Packages that register subcommands, in the order they appear in ``--help``.
 _COMMAND_MODULES = (
-    "world.cli",  # world generate, world show
-    "model.cli",  # train, info
-    "export.cli",  # export
-    "metrics.cli",  # eval
-    "service.cli",  # serve
-    "clients.cli",  # replay
-    "bench.cli",  # bench
+    "uniad.world.cli",  # world generate, world show
+    "uniad.model.cli",  # train, info
+    "uniad.export.cli",  # export
+    "uniad.metrics.cli",  # eval
+    "uniad.service.cli",  # serve
+    "uniad.clients.cli",  # replay
+    "uniad.bench.cli",  # bench
 )
 
 

@@ -7,8 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from service.runtime import Runtime
 from tests.fixtures.models import scene_frames
+from uniad.runtime.orchestrator import Runtime
 
 REPO = Path(__file__).resolve().parents[2]
 FRAMES, SPLIT = 10, 5
@@ -22,7 +22,7 @@ sys.path.insert(0, repo)
 spec = importlib.util.spec_from_file_location("fixture_models", Path(repo) / "tests/fixtures/models.py")
 fm = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(fm)
-from service.runtime import Runtime, StreamState
+from uniad.runtime.orchestrator import Runtime, StreamState
 
 rt = Runtime(models_dir, threads=1)
 frames, _ = fm.scene_frames(Path(dataroot), int(sys.argv[6]))

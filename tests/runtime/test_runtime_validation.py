@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.runtime import Frame, FrameError, decode_image
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import yaw_to_quat
+from uniad.runtime.orchestrator import Frame, FrameError, decode_image
 
 T0 = 1_600_000_000_000_000
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from clients.render import CLASS_COLORS, BevCanvas, box_corners_xy, render_bev
-from service.result import occupancy_json
 from uniad.conventions import BEVGrid
+from uniad.render import CLASS_COLORS, BevCanvas, box_corners_xy, render_bev
+from uniad.runtime.result import occupancy_json
 
 SIZE = 400
 

@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from clients.wire import (
+from uniad.conventions import CAMERAS
+from uniad.wire import (
     FRAME_FORMAT,
     decode_frame,
     encode_frame,
@@ -18,7 +19,6 @@ from clients.wire import (
     key,
     zenoh_config,
 )
-from uniad.conventions import CAMERAS
 
 META = {
     "timestamp": 1_600_000_000_000_000,

@@ -21,11 +21,18 @@ objects travel as UTF-8 JSON. Error objects are ``{"error": {"code", "message"}}
 zenoh, ``status`` (the HTTP status of the same error), ``stream_id``, ``source`` (the verb that
 failed) and ``timestamp`` (of the frame, if known) so that a subscriber can match them to what
 it sent.
+
+Masks (occupancy, map) use one run-length encoding (``encoding: "rle"``): the binary array is
+flattened row-major (C order) over its shape (``[T, H, W]`` for occupancy, ``[H, W]`` for a map
+mask) and ``data`` lists the lengths of alternating runs, **starting with a run of zeros** (which
+is 0 when the first cell is occupied). The run lengths sum to the number of cells.
+``rle_decode(rle_encode(m), m.shape)`` returns ``m``.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -33,6 +40,8 @@ import cbor2
 import cv2
 import numpy as np
 
+#: ``proto/host:port`` as zenoh locators spell them (IPv6 hosts in brackets).
+_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
 FRAME_FORMAT = "uniad-frame"
 FRAME_VERSION = 1
 
@@ -163,3 +172,41 @@ def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = No
     conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
     return conf
+
+
+def check_endpoint(value: str) -> str:
+    """Return ``value`` if it is a zenoh endpoint ``proto/host:port``; raise ValueError otherwise."""
+    m = _ENDPOINT_RE.match(value.strip())
+    if not m:
+        raise ValueError(
+            f"invalid zenoh endpoint {value!r}: expected PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
+        )
+    port = int(m.group(3))
+    if not 0 <= port <= 65535:
+        raise ValueError(f"invalid port {port} in zenoh endpoint {value!r}: expected 0..65535")
+    return value.strip()
+
+
+def rle_encode(mask: np.ndarray) -> list[int]:
+    """Run lengths of a binary array, row-major, alternating, starting with zeros."""
+    flat = np.asarray(mask, dtype=bool).ravel()
+    if flat.size == 0:
+        return []
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    bounds = np.concatenate([[0], change, [flat.size]])
+    runs = np.diff(bounds).tolist()
+    if flat[0]:
+        runs = [0, *runs]
+    return [int(r) for r in runs]
+
+
+def rle_decode(runs: list[int], shape: tuple[int, ...] | list[int]) -> np.ndarray:
+    """Inverse of :func:`rle_encode`: bool array of ``shape``; raises if the runs do not fit."""
+    n = int(np.prod(shape))
+    r = np.asarray(runs, dtype=np.int64)
+    if np.any(r < 0) or int(r.sum()) != n:
+        raise ValueError(
+            f"run lengths sum to {int(r.sum())}, the shape {list(shape)} has {n} cells"
+        )
+    values = (np.arange(len(r)) % 2).astype(bool)
+    return np.repeat(values, r).reshape(tuple(shape))

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.manifest import MODELS_ENV, ManifestError, bundled_models_dir, sha256_file
-from service.runtime import Runtime
+from uniad.runtime.manifest import MODELS_ENV, ManifestError, bundled_models_dir, sha256_file
+from uniad.runtime.orchestrator import Runtime
 
 
 @pytest.fixture()
@@ -92,8 +92,8 @@ def test_models_env_overrides_the_bundled_dir(nano_export, monkeypatch, tmp_path
 
 
 def test_map_mask_thresholds_come_from_the_manifest(model_copy: Path, small_world) -> None:
-    from metrics.map_iou import decode_map
     from tests.fixtures.models import scene_frames
+    from uniad.metrics.map_iou import decode_map
 
     frames, calib = scene_frames(small_world, 1)
 
@@ -115,9 +115,9 @@ def test_map_mask_thresholds_come_from_the_manifest(model_copy: Path, small_worl
 
 
 def test_map_thresholds_can_be_given_per_thing_class(model_copy: Path, small_world) -> None:
-    from metrics.map_iou import decode_map
     from tests.fixtures.models import scene_frames
     from uniad.conventions import MAP_THING_CLASSES
+    from uniad.metrics.map_iou import decode_map
 
     frames, calib = scene_frames(small_world, 1)
 
@@ -195,8 +195,8 @@ def test_the_map_output_score_does_not_change_what_motion_attends(
 
 def test_overlapped_runtime_gives_the_sequential_results(small_world) -> None:
     # overlap (side thread + per-graph threads of overlap_threads) changes the wall time only
-    from service.runtime import SIDE_BY_SIDE, overlap_threads
     from tests.fixtures.models import scene_frames
+    from uniad.runtime.orchestrator import SIDE_BY_SIDE, overlap_threads
 
     assert overlap_threads(2) == {g: 1 for g in SIDE_BY_SIDE}
     assert overlap_threads(1) == {g: 1 for g in SIDE_BY_SIDE}
@@ -218,8 +218,8 @@ def test_overlapped_runtime_gives_the_sequential_results(small_world) -> None:
 
 
 def test_occupancy_thresholds_can_be_given_per_step(model_copy: Path, small_world) -> None:
-    from metrics.occupancy import decode_occupancy
     from tests.fixtures.models import scene_frames
+    from uniad.metrics.occupancy import decode_occupancy
 
     frames, calib = scene_frames(small_world, 1)
 
@@ -247,7 +247,7 @@ def test_occupancy_thresholds_can_be_given_per_step(model_copy: Path, small_worl
 
 
 def test_update_runtime_merges_values_and_their_calibration_record(tmp_path: Path) -> None:
-    from service.manifest import update_runtime
+    from uniad.runtime.manifest import update_runtime
 
     (tmp_path / "manifest.json").write_text(
         json.dumps({"model": {"name": "x"}, "runtime": {"occ_threshold": 0.5, "keep": 1}})

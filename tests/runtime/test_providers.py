@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from service.providers import (
+from tests.fixtures.models import scene_frames
+from uniad.runtime.orchestrator import Runtime
+from uniad.runtime.providers import (
     PROVIDERS,
     ProviderError,
     available_providers,
@@ -16,10 +18,8 @@ from service.providers import (
     resolve_provider,
     session_providers,
 )
-from service.result import rle_decode
-from service.runtime import Runtime
-from service.settings import Settings
-from tests.fixtures.models import scene_frames
+from uniad.service.settings import Settings
+from uniad.wire import rle_decode
 
 HAVE_OPENVINO = "openvino" in available_providers()
 needs_openvino = pytest.mark.skipif(not HAVE_OPENVINO, reason="no OpenVINO provider here")
@@ -145,7 +145,7 @@ def test_bf16_takes_effect_and_stays_near_fp32_on_the_trained_model(small_world)
     the BEV encoder ranked and counted its visible queries in integers, bf16 gathered them to
     the wrong cells and moved the tracks a median 6-7 m (docs/BENCHMARKS.md, session 10); now
     ~0.2-0.4 m, as little as one grey level of image noise moves them."""
-    from service.providers import cpu_has_amx_bf16
+    from uniad.runtime.providers import cpu_has_amx_bf16
 
     frames, calib = scene_frames(small_world, 8)
     a = _run(Runtime(provider="openvino", threads=1, precision="fp32"), frames, calib)
@@ -172,7 +172,7 @@ GRAPHS7 = ("bev_encoder", "track", "track_update", "map", "motion", "occ", "plan
 
 
 def test_auto_precision_takes_the_exports_bf16_graphs_only_on_openvino_with_amx():
-    from service.providers import graph_precisions
+    from uniad.runtime.providers import graph_precisions
 
     m = {"runtime": {"graph_precision": {"occ": "bf16", "planner": "bf16"}}}
     auto = graph_precisions(m, "openvino", "auto", GRAPHS7, amx_bf16=True)
@@ -194,7 +194,7 @@ def test_auto_precision_takes_the_exports_bf16_graphs_only_on_openvino_with_amx(
 
 
 def test_amx_flag_is_read_from_cpuinfo(tmp_path):
-    from service.providers import cpu_has_amx_bf16
+    from uniad.runtime.providers import cpu_has_amx_bf16
 
     f = tmp_path / "cpuinfo"
     f.write_text("processor\t: 0\nflags\t\t: fpu avx512f amx_bf16 amx_tile\n")
@@ -211,7 +211,7 @@ def test_bundled_model_runs_occ_and_planner_in_bf16_by_default_with_fp32_results
     and the results stay close to fp32's: the same tracks and forecasts (those graphs run
     fp32), plans within 5 cm, occupancy equal on >= 99 % of the cells (measured 99.7 %: cells
     on the edge of a threshold)."""
-    from service.providers import cpu_has_amx_bf16
+    from uniad.runtime.providers import cpu_has_amx_bf16
 
     rt = Runtime(provider="openvino", threads=1)
     bf = sorted(g for g, p in rt.backend.graph_precision.items() if p == "bf16")
@@ -230,7 +230,7 @@ def test_bundled_model_runs_occ_and_planner_in_bf16_by_default_with_fp32_results
 
 
 def test_auto_keeps_int8_and_simplified_exports_on_the_cpu_provider():
-    from service.providers import default_provider
+    from uniad.runtime.providers import default_provider
 
     assert default_provider({"precision": {"name": "int8"}}, "auto") == "cpu"
     assert default_provider({"simplified": True}, None) == "cpu"
@@ -243,7 +243,7 @@ def test_auto_keeps_int8_and_simplified_exports_on_the_cpu_provider():
 
 
 def test_graph_precision_in_words():
-    from service.providers import describe_graph_precision
+    from uniad.runtime.providers import describe_graph_precision
 
     mixed = {"track": "fp32", "occ": "bf16", "planner": "bf16"}
     assert describe_graph_precision(mixed) == "occ, planner in bf16, the other graphs fp32"

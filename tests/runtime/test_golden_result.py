@@ -7,7 +7,7 @@ plain CPU execution provider in fp32, so the pin does not depend on OpenVINO or 
 
 Regenerate (only when a change is meant to move the result)::
 
-    python tests/service/test_golden_result.py --write
+    python tests/runtime/test_golden_result.py --write
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ OCC_FLIPS = 0.002
 def _example_results() -> list[dict[str, Any]]:
     import cv2
 
-    from service.runtime import Frame, Runtime
     from uniad.conventions import CAMERAS
+    from uniad.runtime.orchestrator import Frame, Runtime
 
     ex = ROOT / "examples"
     calibration = json.loads((ex / "calibration.json").read_text())["cameras"]
@@ -88,7 +88,7 @@ def _skeleton(obj: Any) -> Any:
 
 
 def _compare(got: dict[str, Any], want: dict[str, Any]) -> None:
-    from service.result import rle_decode
+    from uniad.wire import rle_decode
 
     got_occ, want_occ = got.pop("occupancy"), want.pop("occupancy")
     got_map, want_map = got.pop("map"), want.pop("map")

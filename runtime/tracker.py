@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.stream_state import StreamState
 from uniad.conventions import (
     TRACK_DUPLICATE_M,
     TRACK_MISS_S,
@@ -34,6 +33,7 @@ from uniad.conventions import (
     TRACK_OUTPUT_SCORE,
     BEVGrid,
 )
+from uniad.runtime.stream_state import StreamState
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:

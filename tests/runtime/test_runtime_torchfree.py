@@ -23,7 +23,7 @@ sys.meta_path.insert(0, NoTorch())
 sys.path.insert(0, sys.argv[2])
 
 import numpy as np
-from service.runtime import Frame, Runtime
+from uniad.runtime.orchestrator import Frame, Runtime
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import yaw_to_quat
 

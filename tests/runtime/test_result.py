@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.result import METRE_DECIMALS, UNIT_DECIMALS, forecasts_json, tracks_json
 from uniad.conventions import CLASSES
+from uniad.runtime.result import METRE_DECIMALS, UNIT_DECIMALS, forecasts_json, tracks_json
 
 
 def test_tracks_take_their_fields_from_the_box_columns_rounded() -> None:

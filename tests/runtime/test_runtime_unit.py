@@ -8,13 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from service.result import rle_decode, rle_encode
-from service.runtime import freeze_heap
-from service.stream_state import StateError, StreamState
-from service.tracker import compensate_refs, output_mask, push_memory, sigmoid, update_tracks
-from service.validation import FrameError, decode_image, parse_calibration
 from uniad.conventions import CAMERAS, BEVGrid, default_rig
 from uniad.geometry import transform, yaw_to_quat
+from uniad.runtime.orchestrator import freeze_heap
+from uniad.runtime.stream_state import StateError, StreamState
+from uniad.runtime.tracker import compensate_refs, output_mask, push_memory, sigmoid, update_tracks
+from uniad.runtime.validation import FrameError, decode_image, parse_calibration
+from uniad.wire import rle_decode, rle_encode
 
 SYM = {"Nt": 4, "D": 8, "L": 3, "H": 5, "W": 5, "Nd": 3}
 
@@ -268,9 +268,9 @@ def test_parse_calibration_errors_name_the_camera() -> None:
 
 
 def test_preprocess_scales_intrinsics_and_normalises() -> None:
-    from service.preprocess import preprocess_cameras
     from uniad.conventions import IMAGE_MEAN_RGB, IMAGE_STD_RGB
     from uniad.geometry import project
+    from uniad.runtime.preprocess import preprocess_cameras
 
     rig = parse_calibration(default_rig((64, 36)))
     # a non-contiguous view (every other column of a wider image) of constant colour
@@ -311,7 +311,7 @@ def _scene_image(h: int, w: int) -> np.ndarray:
 
 
 def test_encoded_image_size_reads_jpeg_and_png_headers() -> None:
-    from service.validation import encoded_image_size
+    from uniad.runtime.validation import encoded_image_size
 
     img = _scene_image(90, 160)
     assert encoded_image_size(_jpeg(img)) == (90, 160)
@@ -323,7 +323,7 @@ def test_encoded_image_size_reads_jpeg_and_png_headers() -> None:
 
 
 def test_jpeg_reduction_keeps_at_least_the_model_size() -> None:
-    from service.validation import jpeg_reduction
+    from uniad.runtime.validation import jpeg_reduction
 
     assert jpeg_reduction((900, 1600), (128, 224)) == 4  # 225 x 400; 1/8 would be 113 rows
     assert jpeg_reduction((900, 1600), (900, 1600)) == 1
@@ -335,7 +335,7 @@ def test_jpeg_reduction_keeps_at_least_the_model_size() -> None:
 
 def test_reduced_jpeg_decode_matches_full_decode_after_the_resize() -> None:
     """Decoding at 1/4 in the DCT domain, then the model resize, ~= full decode then resize."""
-    from service.preprocess import preprocess_cameras
+    from uniad.runtime.preprocess import preprocess_cameras
 
     img = _scene_image(900, 1600)
     data = _jpeg(img)
@@ -376,7 +376,7 @@ def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
 
 
 def test_decode_ignores_exif_orientation_so_the_size_matches_the_intrinsics() -> None:
-    from service.validation import encoded_image_size
+    from uniad.runtime.validation import encoded_image_size
 
     img = _scene_image(900, 1600)
     data = _with_exif_orientation(_jpeg(img), 6)  # "rotate 90 degrees clockwise to display"
@@ -389,7 +389,7 @@ def test_decode_ignores_exif_orientation_so_the_size_matches_the_intrinsics() ->
 
 
 def test_runtime_checks_image_sizes() -> None:
-    from service.validation import check_image_sizes
+    from uniad.runtime.validation import check_image_sizes
 
     imgs = {c: np.zeros((225, 400, 3), np.uint8) for c in CAMERAS}
     assert check_image_sizes(None, imgs) is None
@@ -409,7 +409,7 @@ def test_runtime_checks_image_sizes() -> None:
 
 
 def test_config_differences_names_the_keys_and_ignores_fields_one_side_lacks() -> None:
-    from service.runtime import config_differences
+    from uniad.runtime.orchestrator import config_differences
 
     a = {"name": "nano", "track": {"num_det_queries": 96, "query_init": "bev_heatmap"}, "x": [1, 2]}
     b = {"name": "nano", "track": {"num_det_queries": 64}, "x": (1, 2)}
@@ -419,8 +419,7 @@ def test_config_differences_names_the_keys_and_ignores_fields_one_side_lacks() -
 
 
 def test_normalize_image_matches_the_convention_in_place_or_not() -> None:
-    from service.preprocess import normalize_image
-    from uniad.conventions import IMAGE_MEAN_RGB, IMAGE_STD_RGB
+    from uniad.conventions import IMAGE_MEAN_RGB, IMAGE_STD_RGB, normalize_image
 
     img = np.random.default_rng(0).integers(0, 256, (9, 13, 3), dtype=np.uint8)
     want = (img.astype(np.float64) - IMAGE_MEAN_RGB) / IMAGE_STD_RGB

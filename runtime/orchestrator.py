@@ -34,21 +34,35 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-from service.manifest import (
+from uniad.conventions import (
+    BOX_VELOCITY,
+    CAMERAS,
+    CLASSES,
+    COMMANDS,
     MAP_QUERY_SCORE,
+    MAP_THING_CLASSES,
+    RESET_MAX_GAP_S,
+    BEVGrid,
+    decode_boxes,
+)
+from uniad.ego_motion import can_bus_vector, prev2curr
+from uniad.frame import Frame
+from uniad.geometry import bev_cells_seen, transform
+from uniad.graph_spec import GRAPHS, graph_specs, symbols, velocity_update
+from uniad.planning import optimize_plan
+from uniad.runtime.manifest import (
     ManifestError,
     bundled_models_dir,
     load_manifest,
     manifest_summary,
 )
-from service.preprocess import preprocess_cameras
-from service.providers import (
+from uniad.runtime.preprocess import preprocess_cameras
+from uniad.runtime.providers import (
     check_precision,
     default_provider,
     disabled_optimizers,
@@ -56,16 +70,16 @@ from service.providers import (
     resolve_provider,
     session_providers,
 )
-from service.result import forecasts_json, map_json, occupancy_json, tracks_json
-from service.stream_state import StateError, StreamState
-from service.tracker import (
+from uniad.runtime.result import forecasts_json, map_json, occupancy_json, tracks_json
+from uniad.runtime.stream_state import StateError, StreamState
+from uniad.runtime.tracker import (
     compensate_refs,
     output_mask,
     push_memory,
     sigmoid,
     update_tracks,
 )
-from service.validation import (
+from uniad.runtime.validation import (
     CameraCalibration,
     FrameError,
     check_command,
@@ -77,20 +91,6 @@ from service.validation import (
     encoded_image_size,
     parse_calibration,
 )
-from uniad.conventions import (
-    BOX_VELOCITY,
-    CAMERAS,
-    CLASSES,
-    COMMANDS,
-    MAP_THING_CLASSES,
-    RESET_MAX_GAP_S,
-    BEVGrid,
-    decode_boxes,
-)
-from uniad.ego_motion import can_bus_vector, prev2curr
-from uniad.geometry import bev_cells_seen, transform
-from uniad.graph_spec import GRAPHS, graph_specs, symbols, velocity_update
-from uniad.planning import optimize_plan
 
 __all__ = [
     "Backend",
@@ -238,30 +238,6 @@ class OnnxBackend:
         feeds = {n: np.asarray(inputs[n], dtype=dtypes[n]) for n in self.input_names[graph]}
         outs = self.sessions[graph].run(self.output_names[graph], feeds)
         return dict(zip(self.output_names[graph], outs, strict=True))
-
-
-@dataclass
-class Frame:
-    """One multi-camera keyframe of a stream, as a client sends it.
-
-    ``images``: the six CAMERAS -> (H, W, 3) uint8 RGB (any size; see ``decode_image``);
-    ``timestamp_us``: int microseconds; ``command``: "right" | "left" | "straight";
-    ``ego_translation`` (3,) and ``ego_rotation`` (4,) wxyz: ego-to-global pose;
-    ``scene``: optional scene name (a change resets the stream); ``reset``: start over;
-    ``calibration``: optional inline rig (replaces the stream's from this frame on);
-    ``image_sizes``: optional camera -> (h, w) the images were sent at, when they were decoded
-    smaller than that (``decode_image(data, min_hw)``); the intrinsics are for those sizes.
-    """
-
-    images: Mapping[str, np.ndarray]
-    timestamp_us: int
-    command: str
-    ego_translation: Any
-    ego_rotation: Any
-    scene: str | None = None
-    reset: bool = False
-    calibration: Mapping[str, Any] | None = None
-    image_sizes: Mapping[str, tuple[int, int]] | None = None
 
 
 def _select_agents(out: np.ndarray, scores: np.ndarray, na: int) -> np.ndarray:

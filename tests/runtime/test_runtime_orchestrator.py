@@ -15,19 +15,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export.manifest import build_manifest, write_manifest
-from service.result import rle_decode
-from service.runtime import Frame, FrameError, Runtime, StreamState
 from uniad.conventions import CAMERAS, TRACK_OUTPUT_SCORE, default_rig
+from uniad.export.manifest import build_manifest, write_manifest
 from uniad.geometry import yaw_to_quat
 from uniad.graph_spec import GRAPHS, symbols
+from uniad.runtime.orchestrator import Frame, FrameError, Runtime, StreamState
+from uniad.wire import rle_decode
 
 T0 = 1_600_000_000_000_000
 DECAY = 0.9  # slot logit drop per frame
 
 
 def _tiny_cfg() -> dict:
-    from model.config import nano
+    from uniad.model.config import nano
 
     cfg = nano()
     cfg.track.num_det_queries = 6

@@ -39,8 +39,6 @@ MANIFEST_FORMAT = "uniad-manifest"
 MANIFEST_VERSION = 1
 #: Environment variable that overrides the bundled model directory.
 MODELS_ENV = "UNIAD_MODELS"
-#: Map thing queries with a max class score below this are masked out of motion (DESIGN.md).
-MAP_QUERY_SCORE = 0.3
 
 
 class ManifestError(ValueError):
