@@ -50,7 +50,7 @@ def time_runtime(
     (``results``, when given, receives each timed frame's ``result_digest``). The heap is
     frozen after the warm-up (``service.runtime.freeze_heap``, as ``uniad serve`` does once
     loaded)."""
-    from uniad.runtime.orchestrator import freeze_heap
+    from uniad.runtime.backend import freeze_heap
 
     state = rt.new_state(cal)
     stages: dict[str, list[float]] = {}
@@ -93,7 +93,7 @@ def time_paired(
     sides alike. ``pause_s`` before every step lets the other side's worker threads go idle
     (OpenMP and TBB workers spin for a while after a parallel region). Returns both sides'
     percentiles, the ratio of their p50s (b over a) and the median of the per-frame ratios."""
-    from uniad.runtime.orchestrator import freeze_heap
+    from uniad.runtime.backend import freeze_heap
 
     states = [rt_a.new_state(cal), rt_b.new_state(cal)]
     rts = (rt_a, rt_b)
@@ -464,7 +464,7 @@ def run_bench(args: argparse.Namespace) -> int:
         export_model(model, cfg, models_dir, progress=True)
         report["weights"] = f"random init (seed {args.seed})"
     else:
-        from uniad.runtime.orchestrator import bundled_models_dir
+        from uniad.runtime.manifest import bundled_models_dir
 
         models_dir = Path(args.models) if args.models else bundled_models_dir()
         report["weights"] = str(models_dir)

@@ -21,7 +21,8 @@ import numpy as np
 
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import yaw_to_quat
-from uniad.runtime.orchestrator import Backend, Frame, Runtime
+from uniad.runtime.backend import Backend
+from uniad.runtime.orchestrator import Frame, Runtime
 from uniad.wire import rle_decode
 
 

@@ -29,10 +29,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from uniad.graph_spec import GRAPHS, graph_specs
+import numpy as np
+
+from uniad.conventions import CLASSES, MAP_QUERY_SCORE, MAP_THING_CLASSES
+from uniad.graph_spec import GRAPHS, graph_specs, symbols
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "uniad-manifest"
@@ -177,3 +182,184 @@ def manifest_summary(manifest: dict[str, Any]) -> dict[str, Any]:
         "grid": manifest.get("grid"),
         "training": manifest.get("training"),
     }
+
+
+# --- the manifest's ``runtime`` block: how the runtime decodes the graphs' outputs ------------
+
+
+def per_thing_class(value: Any, key: str, probability: bool = True) -> np.ndarray:
+    """A manifest ``runtime`` threshold as one float per ``MAP_THING_CLASSES`` entry.
+
+    ``value`` is a number (every thing class) or an object with one number per class name.
+    """
+    return per_class(value, key, MAP_THING_CLASSES, probability=probability)
+
+
+def per_class(
+    value: Any,
+    key: str,
+    classes: Sequence[str],
+    probability: bool = True,
+    default: float | None = None,
+) -> np.ndarray:
+    """A manifest ``runtime`` value as one float32 per entry of ``classes``.
+
+    ``value`` is a number (every class) or an object with a number per class name: every
+    class when ``default`` is None, else the classes it leaves out take ``default``.
+    """
+    names = list(classes)
+    if isinstance(value, Mapping):
+        unknown = sorted(set(value) - set(names))
+        missing = [c for c in names if c not in value] if default is None else []
+        if unknown or missing:
+            what = "name every class of" if default is None else "name classes of"
+            raise ManifestError(
+                f"runtime.{key} must {what} {names}; unknown {unknown}, missing {missing}"
+            )
+        values = [value.get(c, default) for c in names]
+    else:
+        values = [value] * len(names)
+    try:
+        out = np.array([float(v) for v in values], np.float32)
+    except (TypeError, ValueError):
+        raise ManifestError(
+            f"runtime.{key} must be a number or {{class: number}}, got {value!r}"
+        ) from None
+    if not np.isfinite(out).all():
+        raise ManifestError(f"runtime.{key} must be finite numbers, got {value!r}")
+    if probability and not ((out > 0) & (out < 1)).all():
+        raise ManifestError(f"a mask threshold must be a probability in (0, 1), got {value!r}")
+    return out
+
+
+#: The two query kinds of ``runtime.track_logit_offset``: detection queries (candidates for a
+#: new track), then the track slots (live tracks); the track graph's candidates in that order.
+TRACK_OFFSET_KINDS = ("detection", "track")
+
+
+def track_logit_offset(runtime: Mapping[str, Any], num_det: int, num_slots: int) -> np.ndarray:
+    """The manifest's ``runtime.track_logit_offset`` as (Nd + Nt, C) float32, added to the
+    track graph's ``cls_logits`` before the sigmoid (a per-class score calibration,
+    ``uniad calibrate tracks``).
+
+    The value is ``{"detection": X, "track": X}`` (either may be left out: 0), each X a number
+    for every class or ``{class: number}`` (classes left out: 0); without it, no offset.
+    """
+    value = runtime.get("track_logit_offset", {})
+    if not isinstance(value, Mapping) or set(value) - set(TRACK_OFFSET_KINDS):
+        raise ManifestError(
+            "runtime.track_logit_offset must be an object with the keys "
+            f"{list(TRACK_OFFSET_KINDS)} (each a number or {{class: number}}), got {value!r}"
+        )
+    det, trk = (
+        per_class(
+            value.get(k, 0.0), f"track_logit_offset.{k}", CLASSES, probability=False, default=0.0
+        )
+        for k in TRACK_OFFSET_KINDS
+    )
+    return np.concatenate([np.tile(det, (num_det, 1)), np.tile(trk, (num_slots, 1))])
+
+
+def occ_thresholds(
+    runtime: Mapping[str, Any], config: Mapping[str, Any], steps: int
+) -> list[float]:
+    """The manifest's ``runtime.occ_threshold`` as one probability per occupancy step.
+
+    It is one number for every step or a list of ``steps`` numbers (now first); without it,
+    the config's ``occ.mask_threshold``.
+    """
+    value = runtime.get("occ_threshold", config["occ"]["mask_threshold"])
+    values = list(value) if isinstance(value, (list, tuple)) else [value] * steps
+    if len(values) != steps:
+        raise ManifestError(
+            f"runtime.occ_threshold must be one number or {steps} (one per occupancy step), "
+            f"got {len(values)}: {value!r}"
+        )
+    try:
+        out = [float(v) for v in values]
+    except (TypeError, ValueError):
+        raise ManifestError(
+            f"runtime.occ_threshold must be a number or a list of numbers, got {value!r}"
+        ) from None
+    if not all(0.0 < v < 1.0 for v in out):
+        raise ManifestError(f"runtime.occ_threshold must be probabilities in (0, 1), got {value!r}")
+    return out
+
+
+def logit(p: float) -> float:
+    if not 0.0 < p < 1.0:
+        raise ManifestError(f"a mask threshold must be a probability in (0, 1), got {p}")
+    return float(np.log(p / (1.0 - p)))
+
+
+def config_differences(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two config dicts.
+
+    A key only one side has is not a difference (a field added to the config after the other
+    side was written keeps its default, which the exporter of that side used as well).
+    """
+    out: list[str] = []
+    for k in sorted(set(a) & set(b)):
+        va, vb = a[k], b[k]
+        if isinstance(va, Mapping) and isinstance(vb, Mapping):
+            out += config_differences(va, vb, f"{prefix}{k}.")
+        elif _canon(va) != _canon(vb):
+            out.append(f"{prefix}{k} ({_canon(va)!r} vs {_canon(vb)!r})")
+    return out
+
+
+def _canon(d: Any) -> Any:
+    """Config dicts compare equal whether they went through JSON (lists) or not (tuples)."""
+    if isinstance(d, Mapping):
+        return {k: _canon(v) for k, v in d.items()}
+    if isinstance(d, list | tuple):
+        return [_canon(v) for v in d]
+    return d
+
+
+@dataclass
+class RuntimeSettings:
+    """The manifest's ``runtime`` block, parsed and checked once: the numbers with which the
+    runtime turns the graphs' outputs into the result (docs/RUNTIME.md "The runtime block").
+
+    ``map_query_scores`` (MT,): per thing class, the score a map query needs to be in the
+    result's map; ``motion_map_score``: the score a map query needs for motion to attend to it
+    (the training's ``MAP_QUERY_SCORE``: two settings, so calibrating the map output does not
+    change the forecasts); ``track_logit_offset`` (Nd + Nt, C): added to the track graph's class
+    logits before the lifecycle reads the scores (``uniad calibrate tracks``; zero by
+    default); ``occ_logit_threshold`` (T_o, 1, 1): one threshold per occupancy step (``uniad
+    calibrate occ``); ``map_mask_logits`` (MT,) and ``map_stuff_logit``: the mask logits above
+    which a cell belongs to a thing / the stuff class (``uniad calibrate map``);
+    ``optimizer``: the collision optimizer's settings; ``overlap_split_threads``: written by
+    the exporter for small, overhead-bound graphs (see ``Runtime``).
+    """
+
+    map_query_scores: np.ndarray
+    motion_map_score: float
+    track_logit_offset: np.ndarray
+    occ_logit_threshold: np.ndarray
+    map_mask_logits: np.ndarray
+    map_stuff_logit: float
+    optimizer: dict[str, Any]
+    overlap_split_threads: bool
+
+    @classmethod
+    def from_manifest(cls, manifest: Mapping[str, Any]) -> RuntimeSettings:
+        """Parse ``manifest["runtime"]``; raises ``ManifestError`` naming the bad key."""
+        config = manifest["config"]
+        rt = manifest.get("runtime", {})
+        sym = symbols(config)
+        occ_thr = occ_thresholds(rt, config, int(config["occ"]["steps"]))
+        mask_thr = per_thing_class(rt.get("map_mask_threshold", 0.5), "map_mask_threshold")
+        return cls(
+            map_query_scores=per_thing_class(
+                rt.get("map_query_score", MAP_QUERY_SCORE), "map_query_score", probability=False
+            ),
+            motion_map_score=float(rt.get("motion_map_score", MAP_QUERY_SCORE)),
+            track_logit_offset=track_logit_offset(rt, sym["Nd"], sym["Nt"]),
+            occ_logit_threshold=np.array([logit(p) for p in occ_thr], np.float32)[:, None, None],
+            map_mask_logits=np.array([logit(p) for p in mask_thr], np.float32),
+            map_stuff_logit=logit(float(rt.get("map_stuff_threshold", 0.5))),
+            optimizer=dict(config.get("optimizer", {})),
+            overlap_split_threads=bool(rt.get("overlap_split_threads", False)),
+        )

@@ -128,19 +128,26 @@ def parse_calibration(calibration: Mapping[str, Any]) -> dict[str, CameraCalibra
     return {name: parse_camera(name, calibration[name]) for name in CAMERAS}
 
 
-def check_camera_names(names: Any, what: str, code: str | None = None) -> None:
-    """Exactly the six ``CAMERAS``: ``missing_camera`` / ``unknown_camera`` otherwise."""
+def check_camera_names(
+    names: Any,
+    what: str,
+    code: str | None = None,
+    missing_code: str = "missing_camera",
+    unknown_code: str = "unknown_camera",
+) -> None:
+    """Exactly the six ``CAMERAS``; else ``FrameError`` with ``missing_code`` /
+    ``unknown_code`` (both ``code`` when given)."""
     given = set(names)
     missing = [c for c in CAMERAS if c not in given]
     unknown = sorted(str(n) for n in given if n not in CAMERAS)
     if unknown:
         raise FrameError(
-            code or "unknown_camera",
+            code or unknown_code,
             f"{what}: unknown camera(s) {', '.join(unknown)}; expected exactly {', '.join(CAMERAS)}",
         )
     if missing:
         raise FrameError(
-            code or "missing_camera",
+            code or missing_code,
             f"{what}: missing camera(s) {', '.join(missing)}; all six are required "
             f"({', '.join(CAMERAS)})",
         )
@@ -309,3 +316,58 @@ def decode_image(data: bytes, min_hw: tuple[int, int] | None = None) -> np.ndarr
             "bad_image", f"could not decode the image ({len(data)} bytes); send a JPEG or PNG file"
         )
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def image_media_type(data: bytes) -> str | None:
+    """``image/jpeg`` / ``image/png`` from the first bytes, or None for anything else."""
+    if data.startswith(_JPEG_SOI):
+        return "image/jpeg"
+    if data.startswith(_PNG_SIG):
+        return "image/png"
+    return None
+
+
+def decode_encoded_image(
+    camera: str, data: bytes, max_pixels: int, min_hw: tuple[int, int] | None = None
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """One camera's JPEG or PNG bytes as a client sent them -> ((H, W, 3) uint8 RGB, (h, w)
+    sent); raises ``FrameError("bad_image")`` naming the camera.
+
+    The decoding itself is ``decode_image`` (cv2), so a frame decoded here and a frame decoded
+    by a direct runtime user with the same ``min_hw`` are the same pixels. With
+    ``min_hw`` (the model input size; ``UNIAD_FAST_DECODE``) a large JPEG is decoded at a
+    reduced scale and the returned image is smaller than the size sent. The pixel limit is
+    checked on the header's size before decoding when the header can be read.
+    """
+    if not data:
+        raise FrameError("bad_image", f"image part {camera!r} is empty; send a JPEG or PNG")
+    if image_media_type(data) is None:
+        raise FrameError(
+            "bad_image",
+            f"image part {camera!r} is neither JPEG nor PNG (first bytes {data[:8]!r}); "
+            "send the camera image encoded as JPEG or PNG",
+        )
+    sent = encoded_image_size(data)
+    if sent is not None and sent[0] * sent[1] > max_pixels:
+        raise FrameError(
+            "bad_image",
+            f"image part {camera!r} is {sent[1]}x{sent[0]}, more than the "
+            f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS)",
+        )
+    try:
+        rgb = decode_image(data, min_hw)
+    except Exception as e:
+        raise FrameError(
+            "bad_image",
+            f"image part {camera!r} could not be decoded ({len(data)} bytes): "
+            f"{getattr(e, 'message', e)}; the JPEG/PNG is truncated or corrupt",
+        ) from None
+    if rgb.shape[0] * rgb.shape[1] > max_pixels:
+        raise FrameError(
+            "bad_image",
+            f"image part {camera!r} is {rgb.shape[1]}x{rgb.shape[0]}, more than the "
+            f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS)",
+        )
+    if sent is None or sent[0] < rgb.shape[0] or sent[1] < rgb.shape[1]:
+        sent = (int(rgb.shape[0]), int(rgb.shape[1]))
+    return rgb, sent

@@ -37,77 +37,15 @@ from typing import Any
 import numpy as np
 
 from uniad.conventions import CAMERAS
+from uniad.frame import Frame
 from uniad.runtime.providers import describe_graph_precision
+from uniad.runtime.validation import FrameError, check_camera_names, decode_encoded_image
 from uniad.service.errors import FRAME_ERROR_STATUS, ServiceError, overloaded, unknown_stream
 from uniad.service.metrics import Metrics
 from uniad.service.schemas import FrameMeta, StreamCreate
 from uniad.service.settings import Settings
 
 log = logging.getLogger("uniad.service")
-
-#: Magic bytes of the image encodings the service accepts.
-_JPEG_MAGIC = b"\xff\xd8\xff"
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def image_media_type(data: bytes) -> str | None:
-    """``image/jpeg`` / ``image/png`` from the first bytes, or None for anything else."""
-    if data.startswith(_JPEG_MAGIC):
-        return "image/jpeg"
-    if data.startswith(_PNG_MAGIC):
-        return "image/png"
-    return None
-
-
-def decode_image_bytes(
-    camera: str, data: bytes, max_pixels: int, min_hw: tuple[int, int] | None = None
-) -> tuple[np.ndarray, tuple[int, int]]:
-    """JPEG or PNG bytes -> ((H, W, 3) uint8 RGB, (h, w) sent); raises 400 ``bad_image``.
-
-    The decoding itself is the runtime's ``decode_image`` (cv2), so a frame decoded here and a
-    frame decoded by a direct runtime user with the same ``min_hw`` are the same pixels. With
-    ``min_hw`` (the model input size; ``UNIAD_FAST_DECODE``) a large JPEG is decoded at a
-    reduced scale and the returned image is smaller than the size sent. The pixel limit is
-    checked on the header's size before decoding when the header can be read.
-    """
-    from uniad.runtime.orchestrator import decode_image, encoded_image_size
-
-    if not data:
-        raise ServiceError(400, "bad_image", f"image part {camera!r} is empty; send a JPEG or PNG")
-    if image_media_type(data) is None:
-        raise ServiceError(
-            400,
-            "bad_image",
-            f"image part {camera!r} is neither JPEG nor PNG (first bytes {data[:8]!r}); "
-            "send the camera image encoded as JPEG or PNG",
-        )
-    sent = encoded_image_size(data)
-    if sent is not None and sent[0] * sent[1] > max_pixels:
-        raise ServiceError(
-            400,
-            "bad_image",
-            f"image part {camera!r} is {sent[1]}x{sent[0]}, more than the "
-            f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS)",
-        )
-    try:
-        rgb = decode_image(data, min_hw)
-    except Exception as e:
-        raise ServiceError(
-            400,
-            "bad_image",
-            f"image part {camera!r} could not be decoded ({len(data)} bytes): "
-            f"{getattr(e, 'message', e)}; the JPEG/PNG is truncated or corrupt",
-        ) from None
-    if rgb.shape[0] * rgb.shape[1] > max_pixels:
-        raise ServiceError(
-            400,
-            "bad_image",
-            f"image part {camera!r} is {rgb.shape[1]}x{rgb.shape[0]}, more than the "
-            f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS)",
-        )
-    if sent is None or sent[0] < rgb.shape[0] or sent[1] < rgb.shape[1]:
-        sent = (int(rgb.shape[0]), int(rgb.shape[1]))
-    return rgb, sent
 
 
 class RenderedResult(dict):
@@ -117,26 +55,6 @@ class RenderedResult(dict):
     def __init__(self, result: dict[str, Any]) -> None:
         super().__init__(result)
         self.body: bytes = json.dumps(result, allow_nan=False, separators=(",", ":")).encode()
-
-
-def check_cameras(images: dict[str, Any]) -> None:
-    """400 ``missing_image`` / ``unknown_part`` unless ``images`` names exactly the six cameras."""
-    missing = [c for c in CAMERAS if c not in images]
-    extra = [c for c in images if c not in CAMERAS]
-    if missing:
-        raise ServiceError(
-            400,
-            "missing_image",
-            f"frame lacks the image(s) {', '.join(missing)}; send one image per camera "
-            f"({', '.join(CAMERAS)})",
-        )
-    if extra:
-        raise ServiceError(
-            400,
-            "unknown_part",
-            f"frame has unknown part(s) {', '.join(sorted(extra))}; the parts are the six "
-            f"cameras ({', '.join(CAMERAS)}) and 'meta'",
-        )
 
 
 def _resolve(fut: Future, value: Any = None, error: BaseException | None = None) -> None:
@@ -222,7 +140,8 @@ class Engine:
 
     def _load(self) -> None:
         try:
-            from uniad.runtime.orchestrator import Runtime, freeze_heap
+            from uniad.runtime.backend import freeze_heap
+            from uniad.runtime.orchestrator import Runtime
 
             self._runtime = Runtime(
                 models_dir=self.settings.models_dir,
@@ -410,8 +329,12 @@ class Engine:
     ) -> Future:
         """Queue one frame (encoded images as received). -> result dict (with ``stream_id``)."""
         rt = self.runtime
-        check_cameras(images)
-        from uniad.runtime.orchestrator import Frame
+        try:  # once per request, before it is queued: the frame's parts are the six cameras
+            check_camera_names(
+                images, "frame", missing_code="missing_image", unknown_code="unknown_part"
+            )
+        except FrameError as err:
+            raise ServiceError(400, err.code, err.message) from None
 
         def run(stream: _Stream) -> dict[str, Any]:
             if stream.state is None:
@@ -419,7 +342,10 @@ class Engine:
             queue_ms = (time.perf_counter() - t_enq) * 1000.0
             t0 = time.perf_counter()
             min_hw = (rt.sym["Hi"], rt.sym["Wi"]) if self.settings.fast_decode else None
-            pairs = self._decode_all(images, min_hw)
+            try:
+                pairs = self._decode_all(images, min_hw)
+            except FrameError as err:
+                raise ServiceError(400, err.code, err.message) from None
             decoded = {c: p[0] for c, p in pairs.items()}
             decode_ms = (time.perf_counter() - t0) * 1000.0
             calibration = meta.cameras.to_calibration() if meta.cameras else None
@@ -440,15 +366,14 @@ class Engine:
                     frame,
                     include_map=meta.include_map,
                     include_occupancy=meta.include_occupancy,
+                    stages_ms={"decode": decode_ms},
+                    queue_ms=queue_ms,
                 )
             except Exception as e:
                 raise self._frame_error(e) from None
-            timing = dict(result.get("timing_ms") or {})
-            timing["decode"] = decode_ms
-            timing["total"] = float(timing.get("total", 0.0)) + decode_ms
-            timing["queue"] = queue_ms
+            timing = result["timing_ms"]
             try:  # serialised once, here; a result must be valid JSON (no NaN / inf)
-                out = RenderedResult({"stream_id": stream_id, **result, "timing_ms": timing})
+                out = RenderedResult({"stream_id": stream_id, **result})
             except ValueError:
                 raise ServiceError(
                     422,
@@ -480,9 +405,9 @@ class Engine:
         camera in camera order raises, as a sequential decode would."""
         limit = self.settings.max_image_pixels
         if self._decode_pool is None:
-            return {c: decode_image_bytes(c, images[c], limit, min_hw) for c in CAMERAS}
+            return {c: decode_encoded_image(c, images[c], limit, min_hw) for c in CAMERAS}
         futs = {
-            c: self._decode_pool.submit(decode_image_bytes, c, images[c], limit, min_hw)
+            c: self._decode_pool.submit(decode_encoded_image, c, images[c], limit, min_hw)
             for c in CAMERAS
         }
         return {c: f.result() for c, f in futs.items()}

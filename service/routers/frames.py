@@ -111,7 +111,6 @@ async def read_frame(request: Request) -> tuple[dict[str, bytes], FrameMeta]:
         raise ServiceError(400, "bad_request", f"malformed multipart body: {e}") from None
     images: dict[str, bytes] = {}
     meta_raw: bytes | None = None
-    unknown: list[str] = []
     for part in parts:
         if part.name == "meta":
             meta_raw = part.data
@@ -126,15 +125,8 @@ async def read_frame(request: Request) -> tuple[dict[str, bytes], FrameMeta]:
                     f"(curl: -F {part.name}=@front.jpg), not a text field",
                 )
             images[part.name] = part.data
-        else:
-            unknown.append(part.name)
-    if unknown:
-        raise ServiceError(
-            400,
-            "unknown_part",
-            f"unknown part(s) {', '.join(sorted(unknown))}; the parts are "
-            f"the six cameras ({', '.join(CAMERAS)}) and 'meta'",
-        )
+        else:  # the engine refuses the frame's unknown parts (``unknown_part``) with the rest
+            images[part.name] = part.data
     if meta_raw is None:
         raise ServiceError(
             400,

@@ -16,8 +16,8 @@ from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.responses import HTMLResponse
 
 from uniad.conventions import CAMERAS
+from uniad.runtime.validation import image_media_type
 from uniad.service.deps import ApiKey, EngineDep, StreamId
-from uniad.service.engine import image_media_type
 from uniad.service.errors import ServiceError
 from uniad.service.schemas import ErrorPublic
 

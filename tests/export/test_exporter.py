@@ -17,8 +17,9 @@ from uniad.conventions import BEVGrid, conventions_dict
 from uniad.export.exporter import ExportError, _export_one, conform_io, non_standard_ops
 from uniad.graph_spec import GRAPHS, graph_specs
 from uniad.model.config import nano
+from uniad.runtime.backend import OnnxBackend
 from uniad.runtime.manifest import load_manifest, sha256_file
-from uniad.runtime.orchestrator import OnnxBackend, Runtime
+from uniad.runtime.orchestrator import Runtime
 from uniad.runtime.providers import ProviderError, available_providers
 
 _DT = {"float32": TensorProto.FLOAT, "int64": TensorProto.INT64}

@@ -196,7 +196,7 @@ def test_the_map_output_score_does_not_change_what_motion_attends(
 def test_overlapped_runtime_gives_the_sequential_results(small_world) -> None:
     # overlap (side thread + per-graph threads of overlap_threads) changes the wall time only
     from tests.fixtures.models import scene_frames
-    from uniad.runtime.orchestrator import SIDE_BY_SIDE, overlap_threads
+    from uniad.runtime.backend import SIDE_BY_SIDE, overlap_threads
 
     assert overlap_threads(2) == {g: 1 for g in SIDE_BY_SIDE}
     assert overlap_threads(1) == {g: 1 for g in SIDE_BY_SIDE}

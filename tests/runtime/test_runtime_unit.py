@@ -10,7 +10,7 @@ import pytest
 
 from uniad.conventions import CAMERAS, BEVGrid, default_rig
 from uniad.geometry import transform, yaw_to_quat
-from uniad.runtime.orchestrator import freeze_heap
+from uniad.runtime.backend import freeze_heap
 from uniad.runtime.stream_state import StateError, StreamState
 from uniad.runtime.tracker import compensate_refs, output_mask, push_memory, sigmoid, update_tracks
 from uniad.runtime.validation import FrameError, decode_image, parse_calibration
@@ -409,7 +409,7 @@ def test_runtime_checks_image_sizes() -> None:
 
 
 def test_config_differences_names_the_keys_and_ignores_fields_one_side_lacks() -> None:
-    from uniad.runtime.orchestrator import config_differences
+    from uniad.runtime.manifest import config_differences
 
     a = {"name": "nano", "track": {"num_det_queries": 96, "query_init": "bev_heatmap"}, "x": [1, 2]}
     b = {"name": "nano", "track": {"num_det_queries": 64}, "x": (1, 2)}

@@ -89,9 +89,11 @@ def test_serve_refuses_invalid_settings() -> None:
 def test_service_and_clients_never_import_torch() -> None:
     code = (
         "import sys\n"
-        "import service.server, service.app, service.engine, service.zenoh_server, service.cli\n"
-        "import clients.http_client, clients.zenoh_client, clients.replay, clients.render, clients.cli\n"
-        "bad = [m for m in ('torch', 'model', 'export') if m in sys.modules]\n"
+        "import uniad.service.server, uniad.service.app, uniad.service.engine\n"
+        "import uniad.service.zenoh_server, uniad.service.cli, uniad.render, uniad.wire\n"
+        "import uniad.clients.http_client, uniad.clients.zenoh_client, uniad.clients.replay\n"
+        "import uniad.clients.cli, uniad.runtime.orchestrator\n"
+        "bad = [m for m in ('torch', 'uniad.model', 'uniad.export') if m in sys.modules]\n"
         "assert not bad, bad\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
