@@ -18,16 +18,22 @@ RUN apt-get update \
 
 WORKDIR /app
 COPY pyproject.toml requirements.lock README.md ./
+# Every folder of the `uniad` package (pyproject.toml's package-dir mapping); the torch-side
+# modules are installed but never imported by `uniad serve`.
 COPY uniad/ uniad/
+COPY cli/ cli/
 COPY world/ world/
 COPY model/ model/
 COPY export/ export/
+COPY runtime/ runtime/
 COPY service/ service/
 COPY clients/ clients/
 COPY metrics/ metrics/
 COPY bench/ bench/
 RUN pip install -c requirements.lock . \
-    && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)"
+    && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \
+    && rm -rf /app/uniad /app/cli /app/world /app/model /app/export /app/runtime /app/service \
+       /app/clients /app/metrics /app/bench
 
 # The bundled model (the trained nano export), read through UNIAD_MODELS.
 COPY models/uniad-nano/ models/uniad-nano/

@@ -46,12 +46,17 @@ def test_every_copied_path_exists_and_is_in_the_build_context() -> None:
             assert not _ignored(src), f"Dockerfile copies {src}, which .dockerignore excludes"
 
 
-def test_the_image_has_every_package_the_cli_dispatches_to() -> None:
+def test_the_image_installs_every_folder_of_the_package() -> None:
     from uniad.cli import _COMMAND_MODULES
 
+    mapping = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = mapping["package-dir"]
     copied = {shlex.split(rest)[0].rstrip("/") for w, rest in _instructions() if w == "COPY"}
+    for package, folder in folders.items():
+        assert folder in copied, f"the image lacks {folder}/, the folder of {package}"
     for module in ("uniad.cli", *_COMMAND_MODULES):
-        assert module.split(".")[0] in copied, f"the image lacks the package of {module}"
+        package = max((p for p in folders if module.startswith(p)), key=len)
+        assert folders[package] in copied, f"the image lacks the package of {module}"
     assert "models/uniad-nano" in copied  # the bundled model is baked in
 
 

@@ -34,8 +34,13 @@ ALLOWED: dict[str, set[str]] = {
     "uniad.clients": {"uniad.runtime"},
     "uniad.metrics": {"uniad.runtime"},
     "uniad.bench": {
-        "uniad.world", "uniad.runtime", "uniad.model", "uniad.export",
-        "uniad.service", "uniad.clients", "uniad.metrics",
+        "uniad.world",
+        "uniad.runtime",
+        "uniad.model",
+        "uniad.export",
+        "uniad.service",
+        "uniad.clients",
+        "uniad.metrics",
     },  # fmt: skip
     "uniad.cli": set(),
 }
