@@ -1,9 +1,11 @@
-"""``uniad export``: per-task ONNX graphs + manifest from a checkpoint or a seeded random init.
+"""``uniad export``, ``uniad quantize`` and ``uniad release``.
 
 ::
 
     uniad export --config NAME (--checkpoint CKPT | --random-init [--seed S]) --out DIR
                  [--opset 17] [--simplify] [--parity-frames N]
+    uniad quantize [--models DIR] --out DIR [--data ROOT] [--frames N]
+    uniad release --checkpoint CKPT --out DIR [--sca-max-queries N] [--bf16-graphs G1,G2|none]
 
 Heavy modules (torch, onnx, the model) are imported inside the command function only.
 """
@@ -70,6 +72,44 @@ def register(subparsers: Any) -> None:
     q.add_argument("--seed", type=int, default=1, help="seed of a generated calibration scene")
     q.add_argument("--threads", type=int, default=None, help="onnxruntime threads")
     q.set_defaults(func=run_quantize)
+
+    r = subparsers.add_parser(
+        "release",
+        help="ship a trained checkpoint as a bundled model: graphs, manifest, stripped checkpoint",
+        description="Export a training checkpoint to DIR (every task graph, manifest.json) and "
+        "write DIR/checkpoint.pt without the optimizer state (config, weights and training "
+        "record: what uniad bench runs eagerly). The runtime thresholds are the exporter's "
+        "defaults: calibrate them next (uniad calibrate tracks, then map and occ).",
+    )
+    r.add_argument(
+        "--checkpoint", type=Path, required=True, metavar="CKPT", help="training checkpoint (.pt)"
+    )
+    r.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="model directory to write (e.g. models/uniad-nano)",
+    )
+    r.add_argument(
+        "--sca-max-queries",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the inference-only bev.sca_max_queries of the shipped model: how many BEV queries "
+        "the spatial cross-attention computes; changes no weight (default: the current config's "
+        "value for the checkpoint's config name)",
+    )
+    r.add_argument(
+        "--bf16-graphs",
+        default=None,
+        metavar="G1,G2|none",
+        help="graphs that precision auto runs in bf16 on OpenVINO with AMX (manifest "
+        "runtime.graph_precision); name only graphs measured faster in bf16 with held-out "
+        "metrics within the model's noise (default: the config's, "
+        "export.exporter.DEFAULT_BF16_GRAPHS; none: no graph)",
+    )
+    r.set_defaults(func=run_release)
 
 
 def run_export(args: argparse.Namespace) -> int:
@@ -163,5 +203,33 @@ def run_quantize(args: argparse.Namespace) -> int:
         f"int8 {m['model']['name']} {m['model']['version']}: {total / 1e6:.1f} MB, "
         f"calibrated on {len(frames)} frames of {where}, {time.perf_counter() - t0:.1f} s "
         f"-> {args.out}"
+    )
+    return 0
+
+
+def run_release(args: argparse.Namespace) -> int:
+    from uniad.export.exporter import ExportError, parse_bf16_graphs
+    from uniad.export.release import release
+
+    t0 = time.perf_counter()
+    try:
+        bf16 = parse_bf16_graphs(args.bf16_graphs)
+    except ExportError as e:
+        print(f"uniad release: --bf16-graphs: {e}", file=sys.stderr)
+        return 2
+    if args.sca_max_queries is not None and args.sca_max_queries < 0:
+        n = args.sca_max_queries
+        print(f"uniad release: --sca-max-queries must be >= 0 (got {n})", file=sys.stderr)
+        return 2
+    try:
+        manifest = release(args.checkpoint, args.out, args.sca_max_queries, bf16)
+    except (FileNotFoundError, ValueError) as e:  # a checkpoint that cannot be loaded: the fix
+        print(f"uniad release: {e}", file=sys.stderr)
+        return 2
+    size = sum(p.stat().st_size for p in Path(args.out).iterdir() if p.is_file())
+    print(
+        f"released {args.checkpoint} as {manifest['model']['name']} "
+        f"{manifest['model']['version']} -> {args.out} ({size / 1e6:.1f} MB, "
+        f"{time.perf_counter() - t0:.1f} s)"
     )
     return 0

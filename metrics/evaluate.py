@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -326,55 +325,6 @@ def noisy_images(images: Any, sigma: float, rng: np.random.Generator) -> np.ndar
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
-def calibration_parser(doc: str, models_default: Path) -> Any:
-    """The calibration scripts' shared arguments (``--models --data --split --max-scenes
-    --threads --write``); each script adds its own."""
-    import argparse
-
-    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
-    p.add_argument("--models", type=Path, default=models_default)
-    p.add_argument("--data", type=Path, required=True, help="dataroot of calibration scenes")
-    p.add_argument("--split", default="val")
-    p.add_argument("--max-scenes", type=int, default=None)
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--write", action="store_true", help="write the thresholds into the manifest")
-    return p
-
-
-def replay(
-    rt: Any,
-    data: str | os.PathLike[str],
-    split: str,
-    max_scenes: int | None = None,
-    rasters: bool = True,
-) -> Iterator[tuple[Any, dict[str, Any], dict[str, Any]]]:
-    """Every keyframe of ``split``'s scenes (the first ``max_scenes``) through runtime ``rt``,
-    one stream state per scene: yields ``(sample, result, trace)`` in time order, the sample
-    on ``rt.grid`` (without its map and occupancy rasters when ``rasters`` is False), under a
-    progress bar (the calibration scripts' replay)."""
-    from tqdm import tqdm
-
-    from uniad.dataset import NuScenesDataset
-
-    ds = NuScenesDataset(data, split=split)
-    scenes = ds.scene_names()[:max_scenes] if max_scenes else ds.scene_names()
-    if not scenes:
-        raise ValueError(f"split {split!r} of {data} has no scenes; pick another split or 'all'")
-    with tqdm(
-        total=sum(len(ds.scene_samples(s)) for s in scenes), desc="replay", unit="frame"
-    ) as bar:
-        for scene in scenes:
-            state = None
-            for tok in ds.scene_samples(scene):
-                sample = ds.load(tok, grid=rt.grid, with_rasters=rasters)
-                if state is None:
-                    state = rt.new_state(sample_calibration(sample))
-                trace: dict[str, Any] = {}
-                state, result = rt.step(state, sample_frame(sample), include_map=True, trace=trace)
-                yield sample, result, trace
-                bar.update(1)
-
-
 def evaluate_split(
     data: str | os.PathLike[str],
     split: str,
@@ -440,7 +390,9 @@ def evaluate_split(
             occ = result.get("occupancy")
             if occ is not None:
                 if not occ.get("instances"):
-                    occ["instances"] = occupancy_instances(trace, result, rt.occ_logit_threshold)
+                    occ["instances"] = occupancy_instances(
+                        trace, result, rt.settings.occ_logit_threshold
+                    )
                     _check_instances(occ)
                 g = grid_of(occ)
                 if g != sample.grid:  # the result's occupancy grid is not the runtime grid

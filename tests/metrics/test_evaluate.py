@@ -171,7 +171,7 @@ def test_uniad_eval_end_to_end(
     printed = capsys.readouterr().out
     assert rc == 0
     assert "AMOTA" in printed and "minADE" in printed and "avg L2" in printed
-    m = json.loads((out / "uniad.metrics.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())
     leaves = _leaves(_contract_keys(), m)
     assert len(leaves) == 4 + 4 + 4 + 4 + 8 + 4 + 4 + 8 + 8 + 4
     for path, block, v in leaves:
@@ -184,7 +184,7 @@ def test_uniad_eval_end_to_end(
             assert isinstance(v, int | float) and math.isfinite(v), f"{path} = {v!r}"
     assert m["meta"]["frames"] == 16 and m["meta"]["split"] == "val"
     assert m["planning"]["num_samples"] > 0
-    assert (out / "uniad.metrics.md").read_text().startswith("# UniAD evaluation")
+    assert (out / "metrics.md").read_text().startswith("# UniAD evaluation")
     for name in ("motion_ade_per_step", "planning_l2_per_step", "planning_collision_per_step"):
         assert (out / f"{name}.png").stat().st_size > 1000
     assert (out / "tracking_submission.json").exists()
@@ -307,7 +307,7 @@ def test_uniad_eval_feeds_the_noisy_images_to_the_runtime(
                str(nano_export[0]), "--out", str(out), "--threads", "1", "--no-progress",
                "--max-scenes", "1", "--image-noise", "3", "--noise-seed", "7"])  # fmt: skip
     assert rc == 0
-    meta = json.loads((out / "uniad.metrics.json").read_text())["meta"]
+    meta = json.loads((out / "metrics.json").read_text())["meta"]
     assert meta["image_noise"] == {"sigma": 3.0, "seed": 7}
     ds = NuScenesDataset(small_world, split="val")
     clean = ds.load(ds.scene_samples(meta["scenes"][0])[0]).images[0]

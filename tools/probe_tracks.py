@@ -1,6 +1,6 @@
 """Classify a model's output tracks on held-out frames (a diagnostic, not a metric).
 
-    .venv/bin/python scripts/probe_tracks.py --models models/uniad-nano --data data/val
+    .venv/bin/python tools/probe_tracks.py --models models/uniad-nano --data data/val
 
 Replays the first ``--frames`` keyframes of the first ``--scenes`` scenes through the runtime and
 puts every output track, highest score first, in one of four bins by its BEV centre: ``tp`` (a
@@ -22,16 +22,34 @@ vehicle's motion (negative: behind it): whether tracks keep up with what they tr
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when loaded from elsewhere
 
-from _replay import open_replay, probe_parser  # noqa: E402
+def probe_parser(doc: str, scenes: int | None = None) -> argparse.ArgumentParser:
+    """``--models`` (default: the bundled model) and ``--data``; with ``scenes``, also
+    ``--scenes`` (that default) and ``--frames`` (40 keyframes per scene)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--models", type=Path, default=None, help="export directory (default: bundled)")
+    ap.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    if scenes is not None:
+        ap.add_argument("--scenes", type=int, default=scenes, help="first N scenes")
+        ap.add_argument("--frames", type=int, default=40, help="keyframes per scene")
+    return ap
+
+
+def open_replay(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(dataset over every scene of ``args.data``, a one-thread Runtime of ``args.models``)."""
+    from uniad.dataset import NuScenesDataset
+    from uniad.runtime.orchestrator import Runtime
+
+    return NuScenesDataset(args.data, split="all"), Runtime(args.models, threads=1)
+
 
 MATCH_M = 2.0
 #: a GT box faster than this (m/s) is moving
@@ -56,12 +74,11 @@ def _by_age(
             print(f"  age {label}: n={len(rows):5d}  {describe(rows, age)}")
 
 
-def main() -> int:
-    args = probe_parser(__doc__, scenes=6).parse_args()
+def main(argv: list[str] | None = None) -> int:
+    args = probe_parser(__doc__, scenes=6).parse_args(argv)
 
     from uniad.conventions import CLASSES
-    from uniad.metrics.evaluate import _calibration, _frame
-    from uniad.runtime.orchestrator import Frame
+    from uniad.frame import sample_calibration, sample_frame
 
     ds, rt = open_replay(args)
     bins: dict[str, list[tuple[float, float, float, float, float]]] = {
@@ -79,8 +96,8 @@ def main() -> int:
         for fi, tok in enumerate(ds.scene_samples(scene)[: args.frames]):
             s = ds.load(tok)
             if state is None:
-                state = rt.new_state(_calibration(s))
-            state, res = rt.step(state, _frame(s, Frame))
+                state = rt.new_state(sample_calibration(s))
+            state, res = rt.step(state, sample_frame(s))
             frames += 1
             gt = s.gt_boxes[:, :2]
             gt_cls = np.array([CLASSES[int(c)] for c in s.gt_labels])

@@ -1,4 +1,4 @@
-"""scripts/profile_openvino.py: records every graph's runtime inputs; profiles them with the
+"""tools/profile_openvino.py: records every graph's runtime inputs; profiles them with the
 openvino package where it is installed, and says how to get it where it is not."""
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import pytest
 
 
 def test_record_saves_each_graphs_inputs_and_profile_needs_openvino(
-    nano_export, small_world, tmp_path, capsys, load_script
+    nano_export, small_world, tmp_path, capsys, load_tool
 ) -> None:
     models, _ = nano_export
-    po = load_script("profile_openvino")
+    po = load_tool("profile_openvino")
     out = tmp_path / "inputs"
     assert po.main(["record", "--models", str(models), "--data", str(small_world), "--out",
                     str(out), "--frames", "2"]) == 0  # fmt: skip

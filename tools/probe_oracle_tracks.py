@@ -1,7 +1,7 @@
 """What would AMOTA be if the reported tracks were placed, labelled or scored right? (a diagnostic)
 
-    .venv/bin/python scripts/probe_oracle_tracks.py --data data/val \
-        --submission runs/eval_r19o/tracking_submission.json
+    .venv/bin/python tools/probe_oracle_tracks.py --data data/val \
+        --submission out/eval/tracking_submission.json
 
 Scores a ``uniad eval`` tracking submission with the devkit, as ``uniad eval`` does, as it is
 and after oracle edits that use the GT: ``place`` (a track within ``--snap`` m of a GT box of
@@ -22,8 +22,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 MATCH_M = 2.0
 EDITS = {
@@ -83,7 +81,7 @@ def edit(
     return out
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     import argparse
 
     from uniad.metrics.tracking import evaluate_tracking
@@ -92,7 +90,7 @@ def main() -> int:
     ap.add_argument("--data", type=Path, required=True, help="the dataroot the submission is of")
     ap.add_argument("--submission", type=Path, required=True, help="tracking_submission.json")
     ap.add_argument("--snap", type=float, default=4.0, help="metres within which 'place' snaps")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     submission = json.loads(args.submission.read_text())
     gt, scenes = gt_centres(args.data)
     missing = set(submission.get("results", {})) - set(gt)

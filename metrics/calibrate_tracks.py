@@ -1,4 +1,5 @@
-"""Pick per-class logit offsets of the track scores on calibration scenes; write them into a manifest.
+"""``uniad calibrate tracks``: per-class logit offsets of the track scores, picked on calibration
+scenes.
 
 The runtime turns the track graph's class logits (``cls_logits`` (1, Nd + Nt, C)) into scores
 with a sigmoid, and the track lifecycle reads those scores at fixed values: a detection query
@@ -11,24 +12,25 @@ slope of 1): the lifecycle's operating point moves, the model does not change, t
 score is the calibrated one.
 
 The lifecycle carries every score into the next frame, so each offset needs a replay of its
-own. This script replays the scenes at the manifest's current offsets, then at each detection
+own. This command replays the scenes at the manifest's current offsets, then at each detection
 offset of ``--offsets`` (for every class at once; each class's AMOTA read from the same
 replay), picks per class the best, then each track offset of ``--track-offsets`` at those
 detection offsets, picks again, and replays the pick once more to confirm it. Every replay is
-scored by the devkit's tracking evaluation, as ``uniad eval`` scores it. ``--write`` writes
-the pick only when its AMOTA beats the current offsets'. Calibrate before the occupancy
-threshold (``scripts/calibrate_occ.py``): occupancy is drawn for the reported tracks.
+scored by the devkit's tracking evaluation, as ``uniad eval`` scores it; only the graphs the
+tracks depend on run (``TracksOnly``). ``--write`` writes the pick only when its AMOTA beats
+the current offsets'. Calibrate before the occupancy threshold (``uniad calibrate occ``):
+occupancy is drawn for the reported tracks.
 
 Calibrate on scenes that are not the held-out scenes the metrics are reported on (the shipped
-nano: ``data/calib``, seed 5000, docs/TRAINING.md).
+nano: ``data/calib``, seed 5000, docs/TRAINING.md)::
 
-    python scripts/calibrate_tracks.py --models models/uniad-nano --data data/calib --split all --write
+    uniad calibrate tracks --data data/calib --split all --write
 """
 
 from __future__ import annotations
 
+import argparse
 import math
-import sys
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -36,17 +38,10 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from uniad.conventions import CLASSES  # noqa: E402
-from uniad.metrics.evaluate import calibration_parser, replay  # noqa: E402
-from uniad.metrics.tracking import TrackingSubmission, evaluate_tracking  # noqa: E402
-from uniad.runtime.manifest import update_runtime  # noqa: E402
-from uniad.runtime.orchestrator import TRACK_OFFSET_KINDS, Runtime, track_logit_offset  # noqa: E402
-
-DET_OFFSETS = (-0.6, -0.45, -0.3, -0.15, 0.0, 0.15)
-TRACK_OFFSETS = (-0.15, 0.0, 0.15, 0.3)
+from uniad.conventions import CLASSES
+from uniad.metrics.calibrate import CalibrationError, Scenes, open_runtime, record, replay
+from uniad.metrics.tracking import TrackingSubmission, evaluate_tracking
+from uniad.runtime.manifest import TRACK_OFFSET_KINDS, track_logit_offset
 
 
 def current_offsets(runtime: Mapping[str, Any]) -> dict[str, dict[str, float]]:
@@ -85,7 +80,7 @@ TRACK_GRAPHS = ("bev_encoder", "track", "track_update")
 class TracksOnly:
     """A runtime backend that runs only ``TRACK_GRAPHS`` of ``inner`` and answers every other
     graph with zeros of its output shapes: the replay's tracks are the served ones (checked in
-    tests/scripts/test_calibrate_tracks.py), in about half the time."""
+    tests/metrics/test_calibrate_tracks.py), in about half the time."""
 
     def __init__(self, inner: Any, specs: Mapping[str, Any]) -> None:
         self.inner = inner
@@ -107,15 +102,11 @@ class TracksOnly:
 class Sweep:
     """Replays of one scene set through one runtime, each at given offsets, cached by them."""
 
-    def __init__(self, rt: Runtime, data: Path, split: str, max_scenes: int | None) -> None:
-        from uniad.dataset import NuScenesDataset
-
-        self.rt, self.data, self.split, self.max_scenes = rt, data, split, max_scenes
-        names = NuScenesDataset(data, split=split).scene_names()
-        self.scenes = names[:max_scenes] if max_scenes else names
+    def __init__(self, rt: Any, scenes: Scenes) -> None:
+        self.rt, self.scenes = rt, scenes
         self.keyframes = 0
         self._cache: dict[bytes, dict[str, Any]] = {}
-        self._tmp = tempfile.TemporaryDirectory(prefix="calibrate_tracks_")
+        self._tmp = tempfile.TemporaryDirectory(prefix="uniad-calibrate-tracks-")
 
     def run(self, offsets: Mapping[str, Mapping[str, float]]) -> dict[str, Any]:
         """The devkit's tracking metrics (``evaluate_tracking``) of a replay at ``offsets``
@@ -124,15 +115,16 @@ class Sweep:
         table = track_logit_offset({"track_logit_offset": offsets}, nd, nt)
         key = table[[0, nd]].tobytes()
         if key not in self._cache:
-            self.rt.track_logit_offset = table
+            self.rt.settings.track_logit_offset = table
             sub = TrackingSubmission()
-            frames_of = replay(self.rt, self.data, self.split, self.max_scenes, rasters=False)
-            for sample, result, _ in frames_of:
+            for sample, result, _ in replay(self.rt, self.scenes, rasters=False):
                 sub.add(sample.sample_token, result.get("tracks") or [], sample.ego2global)
             self.keyframes = len(sub.results)
             d = Path(self._tmp.name) / str(len(self._cache))
             path = sub.write(d / "tracking_submission.json")
-            self._cache[key] = evaluate_tracking(self.data, path, self.scenes, d / "tracking")
+            self._cache[key] = evaluate_tracking(
+                self.scenes.data, path, self.scenes.names, d / "tracking"
+            )
         return self._cache[key]
 
 
@@ -146,41 +138,40 @@ def _row(label: str, metrics: Mapping[str, Any], classes: Sequence[str]) -> str:
     return f"  {label:>22s}: AMOTA {metrics['amota']:.4f} ({cells}), IDS {metrics['ids']:.0f}"
 
 
-def main() -> int:
-    p = calibration_parser(__doc__, ROOT / "models" / "uniad-nano")
-    p.add_argument(
-        "--offsets",
-        default=",".join(map(str, DET_OFFSETS)),
-        help="detection-query logit offsets to try, comma-separated",
-    )
-    p.add_argument(
-        "--track-offsets",
-        default=",".join(map(str, TRACK_OFFSETS)),
-        help="track-slot logit offsets to try, comma-separated",
-    )
-    args = p.parse_args()
+def parse_offsets(text: str, flag: str) -> list[float]:
+    """A comma-separated list of offsets (``--offsets``, ``--track-offsets``), at least one."""
     try:
-        det_grid = [float(x) for x in args.offsets.split(",") if x.strip()]
-        trk_grid = [float(x) for x in args.track_offsets.split(",") if x.strip()]
+        out = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise SystemExit("calibrate_tracks: --offsets / --track-offsets take numbers") from None
-    if not det_grid or not trk_grid:
-        raise SystemExit("calibrate_tracks: give at least one offset of each kind")
+        raise CalibrationError(
+            f"{flag} takes comma-separated numbers (logit offsets), got {text!r}"
+        ) from None
+    if not out:
+        raise CalibrationError(f"{flag} is empty; give at least one offset, e.g. {flag} 0")
+    return out
 
-    rt = Runtime(args.models, threads=args.threads)
+
+def run(args: argparse.Namespace) -> int:
+    """``uniad calibrate tracks`` (module docstring); returns the exit status."""
+    from uniad.runtime.manifest import update_runtime
+
+    det_grid = parse_offsets(args.offsets, "--offsets")
+    trk_grid = parse_offsets(args.track_offsets, "--track-offsets")
+    scenes = Scenes.open(args.data, args.split, args.max_scenes)
+    rt = open_runtime(args)
     rt.backend = TracksOnly(rt.backend, rt.specs)
-    try:
-        sweep = Sweep(rt, args.data, args.split, args.max_scenes)
-        cur = current_offsets(rt.manifest.get("runtime", {}))
-        base = sweep.run(cur)
-    except ValueError as e:  # a split without scenes: the message says which
-        raise SystemExit(f"calibrate_tracks: {e}") from None
+    sweep = Sweep(rt, scenes)
+    cur = current_offsets(rt.manifest.get("runtime", {}))
+    base = sweep.run(cur)
     classes = list(base.get("classes", []))
     if not classes:
-        raise SystemExit(f"no scene of {args.data} split {args.split} has trackable GT boxes")
+        raise CalibrationError(
+            f"no scene of {args.data} split {args.split} has trackable GT boxes; pick scenes "
+            "with objects of the tracking classes"
+        )
 
     print(
-        f"{len(sweep.scenes)} scenes ({sweep.keyframes} keyframes) of {args.data} split {args.split}"
+        f"{len(scenes.names)} scenes ({sweep.keyframes} keyframes) of {args.data} split {args.split}"
     )
     print(_row("current", base, classes))
     table_det = {}
@@ -206,25 +197,20 @@ def main() -> int:
             return 0
         value = {k: {c: round(v[c], 4) for c in CLASSES if v[c] != 0.0} for k, v in chosen.items()}
         path = update_runtime(
-            args.models,
+            rt.models_dir,
             {"track_logit_offset": value},
             {
-                "track_calibration": {
-                    "data": str(args.data),
-                    "split": args.split,
-                    "keyframes": sweep.keyframes,
-                    "amota": float(final["amota"]),
-                    "amota_before": float(base["amota"]),
-                    "amota_per_class": _amota(final),
-                    "detection_sweep": {f"{o:+.2f}": v for o, v in table_det.items()},
-                    "track_sweep": {f"{o:+.2f}": v for o, v in table_trk.items()},
-                    "script": "scripts/calibrate_tracks.py",
-                }
+                "track_calibration": record(
+                    args,
+                    "tracks",
+                    keyframes=sweep.keyframes,
+                    amota=float(final["amota"]),
+                    amota_before=float(base["amota"]),
+                    amota_per_class=_amota(final),
+                    detection_sweep={f"{o:+.2f}": v for o, v in table_det.items()},
+                    track_sweep={f"{o:+.2f}": v for o, v in table_trk.items()},
+                )
             },
         )
         print(f"wrote the offsets into {path}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

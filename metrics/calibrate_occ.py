@@ -1,4 +1,5 @@
-"""Pick the occupancy threshold of each future step on calibration scenes; write it into a manifest.
+"""``uniad calibrate occ``: the occupancy threshold of each future step, picked on calibration
+scenes.
 
 The runtime merges OccFormer's per-agent logits (``occ`` graph, ``occ_logits`` (1, Na, T_o, H,
 W)) into the result's occupancy: a cell of step t is occupied when some reported agent's
@@ -6,61 +7,58 @@ probability there exceeds ``runtime.occ_threshold`` (one number, or one per step
 T_o - 1 future steps). The exporter writes the config's ``occ.mask_threshold`` (0.5). The
 further ahead, the more a forecast spreads its probability over the places an agent may be,
 so the IoU-best threshold may fall with the step (``--per-step``; by default one threshold,
-the best pooled over the steps). This script replays scenes through the
-runtime once, keeps each keyframe's per-agent probabilities and the GT instance occupancy (as
-``uniad eval`` scores it: keyframes with all T_o steps valid) and scores every threshold of
-every step by the pooled IoU inside the near range (``metrics.occupancy``, IoU-near), and
-prints the constant-velocity box-extrapolation baseline of the same keyframes beside it.
+the best pooled over the steps). This command replays scenes through the runtime once, keeps
+each keyframe's per-agent probabilities and the GT instance occupancy (as ``uniad eval``
+scores it: keyframes with all T_o steps valid) and scores every threshold of every step by the
+pooled IoU inside the near range (``uniad.metrics.occupancy``, IoU-near), and prints the
+constant-velocity box-extrapolation baseline of the same keyframes beside it.
 
-Calibrate on scenes that are not the held-out scenes the metrics are reported on (the shipped
-nano: ``data/calib``, seed 5000, docs/TRAINING.md).
+Occupancy is drawn for the reported tracks: calibrate the tracks first (``uniad calibrate
+tracks``). Calibrate on scenes that are not the held-out scenes the metrics are reported on
+(the shipped nano: ``data/calib``, seed 5000, docs/TRAINING.md)::
 
-    python scripts/calibrate_occ.py --models models/uniad-nano --data data/calib --split all --write
+    uniad calibrate occ --data data/calib --split all --write
 """
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
+import argparse
 from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from uniad.conventions import BEVGrid
+from uniad.metrics.calibrate import CalibrationError, Scenes, open_runtime, record, replay
+from uniad.metrics.evaluate import AGENT_CLASSES, result_tracks
+from uniad.metrics.occupancy import OCC_RANGES, constant_velocity_occupancy, range_mask
 
-from uniad.conventions import BEVGrid  # noqa: E402
-from uniad.metrics.evaluate import AGENT_CLASSES, calibration_parser, replay, result_tracks  # noqa: E402
-from uniad.metrics.occupancy import OCC_RANGES, constant_velocity_occupancy, range_mask  # noqa: E402
-from uniad.runtime.manifest import update_runtime  # noqa: E402
-from uniad.runtime.orchestrator import Runtime, occ_thresholds  # noqa: E402
-
+#: The thresholds the sweep tries.
 THRESHOLDS = [round(x, 2) for x in np.arange(0.10, 0.81, 0.05)]
 
 
-def collect(
-    models: Path, data: Path, split: str, max_scenes: int | None, threads: int | None
-) -> tuple[list[dict[str, np.ndarray]], Runtime]:
-    """Per scored keyframe: the agents' occupancy probabilities (Na, T_o, H, W) float16, the GT
-    occupancy (T_o, H, W) bool and the box-extrapolation baseline (T_o, H, W) bool."""
-    rt = Runtime(models, threads=threads, overlap=False)
+def collect(rt: Any, scenes: Scenes) -> list[dict[str, np.ndarray]]:
+    """Per scored keyframe of ``scenes`` through the runtime ``rt``: the agents' occupancy
+    probabilities (T_o, H, W) float16 (the maximum over the agents), the GT occupancy (T_o, H,
+    W) bool and the box-extrapolation baseline (T_o, H, W) bool."""
     out = []
-    for sample, result, trace in replay(rt, data, split, max_scenes):
+    for sample, result, trace in replay(rt, scenes):
         if not np.all(sample.occupancy_valid):
             continue  # scene end: uniad eval skips it too
         gt = np.asarray(sample.occupancy) > 0
         n = int(np.asarray(trace["occ"]["inputs"]["agent_mask"])[0].sum())
         logits = np.asarray(trace["occ"]["outputs"]["occ_logits"], np.float32)[0][:n]
         if gt.shape != logits.shape[1:]:
-            raise SystemExit(
-                f"GT occupancy {gt.shape} and prediction {logits.shape[1:]} differ in grid"
+            raise CalibrationError(
+                f"the GT occupancy {gt.shape} of {scenes.data} and the prediction "
+                f"{logits.shape[1:]} of {rt.models_dir} differ in grid; calibrate on a dataroot "
+                "generated for this model's BEV grid"
             )
         ids, labels, boxes = result_tracks(result)
         agents = np.array([lab in AGENT_CLASSES for lab in labels], dtype=bool)
         cv = constant_velocity_occupancy(boxes[agents], ids[agents], rt.grid) > 0
         prob = 1.0 / (1.0 + np.exp(-logits.max(axis=0, initial=-30.0)))  # (T_o, H, W)
         out.append({"prob": prob.astype(np.float16), "gt": gt, "cv": cv})
-    return out, rt
+    return out
 
 
 def sweep(frames: list[dict[str, np.ndarray]], grid: BEVGrid) -> dict[str, Any]:
@@ -100,21 +98,18 @@ def best_thresholds(res: dict[str, Any], single: bool = True) -> list[int]:
     return [int(np.argmax(i[t] / u[t])) for t in range(res["steps"])]
 
 
-def main() -> int:
-    p = calibration_parser(__doc__, ROOT / "models" / "uniad-nano")
-    p.add_argument(
-        "--per-step",
-        action="store_true",
-        help="a threshold for each step (default: one for every step, best pooled over them)",
-    )
-    args = p.parse_args()
+def run(args: argparse.Namespace) -> int:
+    """``uniad calibrate occ`` (module docstring); returns the exit status."""
+    from uniad.runtime.manifest import occ_thresholds, update_runtime
 
-    try:
-        frames, rt = collect(args.models, args.data, args.split, args.max_scenes, args.threads)
-    except ValueError as e:  # a split without scenes: the message says which
-        raise SystemExit(f"calibrate_occ: {e}") from None
+    scenes = Scenes.open(args.data, args.split, args.max_scenes)
+    rt = open_runtime(args, overlap=False)
+    frames = collect(rt, scenes)
     if not frames:
-        raise SystemExit(f"no keyframe of {args.data} has valid occupancy for all steps")
+        raise CalibrationError(
+            f"no keyframe of {args.data} split {args.split} has valid occupancy for all steps; "
+            "replay longer scenes (or more of them: --max-scenes)"
+        )
     res = sweep(frames, rt.grid)
     steps = res["steps"]
     current = occ_thresholds(rt.manifest.get("runtime", {}), rt.config, steps)
@@ -139,22 +134,17 @@ def main() -> int:
     if args.write:
         chosen = [THRESHOLDS[k] for k in best_k]
         path = update_runtime(
-            args.models,
+            rt.models_dir,
             {"occ_threshold": chosen if args.per_step else chosen[0]},
             {
-                "occ_calibration": {
-                    "data": str(args.data),
-                    "split": args.split,
-                    "keyframes": len(frames),
-                    "iou_near": pooled(res, "near", best_k),
-                    "iou_far": pooled(res, "far", best_k),
-                    "script": "scripts/calibrate_occ.py",
-                }
+                "occ_calibration": record(
+                    args,
+                    "occ",
+                    keyframes=len(frames),
+                    iou_near=pooled(res, "near", best_k),
+                    iou_far=pooled(res, "far", best_k),
+                )
             },
         )
         print(f"wrote the thresholds into {path}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """Do the detection queries still find objects in a stream? (a diagnostic, not a metric)
 
-    .venv/bin/python scripts/probe_stream_detection.py --models models/uniad-nano --data data/val
+    .venv/bin/python tools/probe_stream_detection.py --models models/uniad-nano --data data/val
 
 Replays the first ``--frames`` keyframes of the first ``--scenes`` scenes through the runtime three
 ways: ``stream`` (as served: track slots and the BEV history carry over), ``no_slots`` (the BEV
@@ -10,7 +10,7 @@ it asks whether a detection-query candidate of its class scoring >= ``TRACK_NEW_
 that may be born as a track) lies within 2 m, and whether a reported track does. Prints the two
 shares per class and mode.
 
-The question it answers (docs/TRAINING.md, run 14): a model trained the MOTR way turns every
+The question it answers (docs/TRAINING.md): a model trained the MOTR way turns every
 matched detection into a training track, so its detection queries rarely meet an object after
 a clip's first frame; in a stream, where only detections that reach ``TRACK_NEW_SCORE`` are
 born, they must still find the rest. ``stream`` well below ``no_slots`` means the live track
@@ -19,15 +19,33 @@ slots silence the detection queries.
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when loaded from elsewhere
 
-from _replay import open_replay, probe_parser  # noqa: E402
+def probe_parser(doc: str, scenes: int | None = None) -> argparse.ArgumentParser:
+    """``--models`` (default: the bundled model) and ``--data``; with ``scenes``, also
+    ``--scenes`` (that default) and ``--frames`` (40 keyframes per scene)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--models", type=Path, default=None, help="export directory (default: bundled)")
+    ap.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    if scenes is not None:
+        ap.add_argument("--scenes", type=int, default=scenes, help="first N scenes")
+        ap.add_argument("--frames", type=int, default=40, help="keyframes per scene")
+    return ap
+
+
+def open_replay(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(dataset over every scene of ``args.data``, a one-thread Runtime of ``args.models``)."""
+    from uniad.dataset import NuScenesDataset
+    from uniad.runtime.orchestrator import Runtime
+
+    return NuScenesDataset(args.data, split="all"), Runtime(args.models, threads=1)
+
 
 MATCH_M = 2.0
 #: The devkit's tracking class ranges (``tracking_nips_2019``), metres from the ego.
@@ -54,12 +72,11 @@ def _covered(gt: np.ndarray, points: np.ndarray) -> np.ndarray:
     return (np.linalg.norm(gt[:, None] - points[None], axis=2) < MATCH_M).any(1)
 
 
-def main() -> int:
-    args = probe_parser(__doc__, scenes=6).parse_args()
+def main(argv: list[str] | None = None) -> int:
+    args = probe_parser(__doc__, scenes=6).parse_args(argv)
 
     from uniad.conventions import CLASSES, TRACK_NEW_SCORE, decode_boxes
-    from uniad.metrics.evaluate import _calibration, _frame
-    from uniad.runtime.orchestrator import Frame
+    from uniad.frame import sample_calibration, sample_frame
     from uniad.runtime.tracker import sigmoid
 
     ds, rt = open_replay(args)
@@ -73,16 +90,16 @@ def main() -> int:
             for tok in ds.scene_samples(scene)[: args.frames]:
                 s = ds.load(tok)
                 if state is None or mode == "fresh":
-                    state = rt.new_state(_calibration(s))
+                    state = rt.new_state(sample_calibration(s))
                 elif mode == "no_slots":
-                    empty = rt.new_state(_calibration(s))
+                    empty = rt.new_state(sample_calibration(s))
                     for f in SLOT_FIELDS:
                         setattr(state, f, getattr(empty, f).copy())
                 trace: dict = {}
-                state, res = rt.step(state, _frame(s, Frame), trace=trace)
+                state, res = rt.step(state, sample_frame(s), trace=trace)
                 out = trace["track"]["outputs"]
                 # the scores the lifecycle reads (with the manifest's calibrated offsets)
-                probs = sigmoid((out["cls_logits"][0] + rt.track_logit_offset)[:nd])
+                probs = sigmoid((out["cls_logits"][0] + rt.settings.track_logit_offset)[:nd])
                 score, label = probs.max(1), probs.argmax(1)
                 det_xy = decode_boxes(out["box_code"][0][:nd])[:, :2]
                 gt_xy = s.gt_boxes[:, :2]

@@ -1,6 +1,6 @@
 """Probe a model's detector on held-out frames through the runtime (a diagnostic, not a metric).
 
-    .venv/bin/python scripts/probe_detector.py --models models/uniad-nano --data data/val
+    .venv/bin/python tools/probe_detector.py --models models/uniad-nano --data data/val
 
 For the first ``--frames`` keyframes of the first scene: per GT box, the distance to the nearest
 detection query's box centre and that query's score, by distance from the ego (the figures of
@@ -10,15 +10,32 @@ the detection scores between queries within 1 m of a GT box and queries farther 
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when loaded from elsewhere
 
-from _replay import open_replay, probe_parser  # noqa: E402
+def probe_parser(doc: str, scenes: int | None = None) -> argparse.ArgumentParser:
+    """``--models`` (default: the bundled model) and ``--data``; with ``scenes``, also
+    ``--scenes`` (that default) and ``--frames`` (40 keyframes per scene)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--models", type=Path, default=None, help="export directory (default: bundled)")
+    ap.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    if scenes is not None:
+        ap.add_argument("--scenes", type=int, default=scenes, help="first N scenes")
+        ap.add_argument("--frames", type=int, default=40, help="keyframes per scene")
+    return ap
+
+
+def open_replay(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(dataset over every scene of ``args.data``, a one-thread Runtime of ``args.models``)."""
+    from uniad.dataset import NuScenesDataset
+    from uniad.runtime.orchestrator import Runtime
+
+    return NuScenesDataset(args.data, split="all"), Runtime(args.models, threads=1)
 
 
 def _auc(pos: np.ndarray, neg: np.ndarray) -> float:
@@ -28,14 +45,13 @@ def _auc(pos: np.ndarray, neg: np.ndarray) -> float:
     return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) - 1) / 2) / (len(pos) * len(neg)))
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = probe_parser(__doc__)
     ap.add_argument("--frames", type=int, default=20, help="keyframes of the first scene")
     ap.add_argument("--auc-frames", type=int, default=10, help="keyframes per scene for the AUC")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
 
-    from uniad.metrics.evaluate import _calibration, _frame
-    from uniad.runtime.orchestrator import Frame
+    from uniad.frame import sample_calibration, sample_frame
 
     ds, rt = open_replay(args)
     nd = rt.sym["Nd"]
@@ -46,11 +62,13 @@ def main() -> int:
         for fi, tok in enumerate(ds.scene_samples(scene)[:n]):
             s = ds.load(tok)
             if state is None:
-                state = rt.new_state(_calibration(s))
+                state = rt.new_state(sample_calibration(s))
             trace: dict = {}
-            state, _ = rt.step(state, _frame(s, Frame), trace=trace)
+            state, _ = rt.step(state, sample_frame(s), trace=trace)
             out = trace["track"]["outputs"]
-            logits = (out["cls_logits"][0] + rt.track_logit_offset)[:nd]  # as the lifecycle
+            logits = (out["cls_logits"][0] + rt.settings.track_logit_offset)[
+                :nd
+            ]  # as the lifecycle
             score = (1.0 / (1.0 + np.exp(-logits))).max(-1)
             xy = out["box_code"][0, :nd, :2]
             gt = s.gt_boxes[:, :2]

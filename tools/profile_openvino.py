@@ -1,9 +1,9 @@
 """OpenVINO's per-layer profile of an export's graphs on recorded runtime inputs (a diagnostic).
 
-    .venv/bin/python scripts/profile_openvino.py record --models models/uniad-nano \\
-        --data data/val --out runs/prof_nano
-    /tmp/ov/bin/python scripts/profile_openvino.py profile --models models/uniad-nano \\
-        --inputs runs/prof_nano [--graph map] [--top 15]
+    .venv/bin/python tools/profile_openvino.py record --models models/uniad-nano \\
+        --data data/val --out out/prof_nano
+    /tmp/ov/bin/python tools/profile_openvino.py profile --models models/uniad-nano \\
+        --inputs out/prof_nano [--graph map] [--top 15]
 
 ``record`` steps the runtime (the project's venv) through the first ``--frames`` keyframes of a
 scene and saves every graph's inputs of the last frame, ``GRAPH.npz``: tracking state, agent and
@@ -33,14 +33,13 @@ import numpy as np
 def record(models: Path, data: Path, out: Path, frames: int, scene: str | None) -> list[str]:
     """Run ``frames`` keyframes of ``scene`` (default: the first) through the runtime; write
     ``out/GRAPH.npz`` with each graph's inputs of the last frame. Returns the graph names."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from uniad.bench.runner import runtime_frames
     from uniad.dataset import NuScenesDataset
+    from uniad.frame import scene_frames
     from uniad.runtime.orchestrator import Runtime
 
     ds = NuScenesDataset(str(data))
     name = scene or ds.scene_names()[0]
-    cal, frs = runtime_frames(ds, name, frames)
+    cal, frs = scene_frames(ds, name, frames)
     if not frs:
         raise SystemExit(f"profile_openvino: scene {name!r} of {data} has no keyframes")
     rt = Runtime(models, threads=2, overlap=False)

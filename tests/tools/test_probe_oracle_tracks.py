@@ -1,4 +1,4 @@
-"""scripts/probe_oracle_tracks.py: the oracle edits of a tracking submission."""
+"""tools/probe_oracle_tracks.py: the oracle edits of a tracking submission."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ def _box(x: float, name: str, score: float) -> dict:
     return {"translation": [x, 0.0, 1.0], "tracking_name": name, "tracking_score": score}
 
 
-def test_edits_place_label_and_score_only_what_lies_near_a_gt_box(load_script) -> None:
-    po = load_script("probe_oracle_tracks")
+def test_edits_place_label_and_score_only_what_lies_near_a_gt_box(load_tool) -> None:
+    po = load_tool("probe_oracle_tracks")
     gt = {"s": [("car", np.array([10.0, 0.0])), ("pedestrian", np.array([30.0, 0.0]))]}
     sub = {
         "results": {"s": [_box(13.0, "car", 0.5), _box(31.0, "car", 0.6), _box(60.0, "car", 0.7)]}
