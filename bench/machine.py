@@ -83,7 +83,7 @@ def _one_graph_session(
     graph: Any, threads: int | None, provider: str = "cpu", precision: str = "fp32"
 ) -> Any:
     """An onnxruntime session over a small ``onnx.helper`` graph (opset 17) on ``provider``
-    (``service.providers``: "cpu" or "openvino", whose bf16 ``precision`` it honours)."""
+    (``uniad.runtime.providers``: "cpu" or "openvino", whose bf16 ``precision`` it honours)."""
     import onnxruntime as ort
     from onnx import helper
 
@@ -201,7 +201,7 @@ def measure_peaks(threads: int | None = None, provider: str = "cpu") -> dict[str
 
 def fp32_peak(peaks: dict[str, float | None]) -> float | None:
     """The highest fp32 matmul rate measured in ``peaks`` (any library): the machine's limit
-    that the latency floor of ``bench.report`` is computed at."""
+    that the latency floor of ``uniad.bench.report`` is computed at."""
     vals = [v for k, v in peaks.items() if "fp32" in k and v]
     return max(vals) if vals else None
 

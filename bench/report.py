@@ -42,7 +42,7 @@ def _stage(section: dict[str, Any] | None, name: str) -> dict[str, Any]:
     return (section.get("modules_ms") or {}).get(name) or {}
 
 
-#: how the markdown names the passes ``bench.runner.best_versus_best`` picks from
+#: how the markdown names the passes ``uniad.bench.compare.best_versus_best`` picks from
 #: (``onnxruntime``: the provider under test, named from the report)
 _PASS_NAMES = {
     "onnxruntime_fp32": "onnxruntime all graphs fp32",
@@ -54,7 +54,7 @@ _PASS_NAMES = {
 
 
 def _versus_text(d: dict[str, Any]) -> str:
-    """``bench.runner.compare_results`` against fp32 as words: the plan and the track counts."""
+    """``uniad.bench.compare.compare_results`` against fp32 as words: the plan and the track counts."""
     other = next((v for k, v in d.items() if k.startswith("tracks_") and k != "tracks_fp32"), None)
     return (
         f"plan max |difference| {_fmt(d.get('plan_max_abs_m'), 3)} m, tracks {other} "
@@ -63,7 +63,7 @@ def _versus_text(d: dict[str, Any]) -> str:
 
 
 def _bf16_graphs_text(report: dict[str, Any]) -> str:
-    """How the served pass ran its graphs (``service.providers.describe_graph_precision``)."""
+    """How the served pass ran its graphs (``uniad.runtime.providers.describe_graph_precision``)."""
     from uniad.runtime.providers import describe_graph_precision
 
     return describe_graph_precision(report.get("graph_precision"))

@@ -7,7 +7,7 @@
         result = c.send_frame(images, meta)             # images: {camera: JPEG/PNG bytes or RGB array}
         blob = c.get_state(); c.put_state(blob)
 
-Errors of the service raise :class:`clients.wire.ClientError` with the HTTP status, the error
+Errors of the service raise :class:`uniad.wire.ClientError` with the HTTP status, the error
 code and its message.
 """
 

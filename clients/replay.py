@@ -3,7 +3,7 @@
 Each keyframe is sent as it is on disk: the six camera JPEGs unchanged, the calibration of the
 scene's cameras, the ego pose, the timestamp and the navigation command of the dataset rule
 (``uniad.dataset``). The results go to ``OUT/results.jsonl`` (one result per line, in order),
-``OUT/bev/NNNNNN.png`` (a forward-up BEV rendering per frame, ``clients.render``) and
+``OUT/bev/NNNNNN.png`` (a forward-up BEV rendering per frame, ``uniad.render``) and
 ``OUT/bev.mp4`` (those frames at the keyframe rate, codec ``mp4v``).
 """
 

@@ -11,7 +11,7 @@
 ``mode="pubsub"`` puts it on ``{prefix}/{id}/frame`` and waits for the result (or error object)
 with the same timestamp on ``{prefix}/{id}/result``. The session is a peer that connects to the
 given endpoint(s) only: no listening, multicast and gossip scouting off. Frames use the CBOR
-encoding of ``clients.wire``.
+encoding of ``uniad.wire``.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Per-task ONNX export: one standard-operator ONNX file per graph of ``uniad.graph_spec.GRAPHS``.
 
-``export_model(model, cfg, out_dir)`` wraps the model's task graphs (``model.graphs``), exports
+``export_model(model, cfg, out_dir)`` wraps the model's task graphs (``uniad.model.graphs``), exports
 each with ``torch.onnx.export`` under the graph contract's input / output names, and checks
 every file: ``onnx.checker`` (full check with shape inference), only operators of the standard
 ``ai.onnx`` domain (no custom ops), the graph's I/O names, shapes and dtypes equal to
@@ -191,7 +191,7 @@ def export_model(
     progress: bool = True,
     bf16_graphs: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Export every task graph of ``model`` (a ``model.uniad`` model, ``cfg`` its UniADConfig)
+    """Export every task graph of ``model`` (a ``uniad.model.uniad`` model, ``cfg`` its UniADConfig)
     to ``out_dir/<graph>.onnx`` and write ``out_dir/manifest.json``; returns the manifest.
 
     ``bf16_graphs``: the graphs the runtime's precision ``auto`` runs in bf16 (manifest
@@ -324,7 +324,7 @@ OVERHEAD_BOUND_GFLOPS = 1.0
 
 def overlap_split_threads(cfg: Any) -> bool:
     """Whether the runtime should split its threads between graphs that run side by side
-    (``service.runtime.overlap_threads``): when each of them is overhead-bound."""
+    (``uniad.runtime.backend.overlap_threads``): when each of them is overhead-bound."""
     from uniad.model.flops import model_info
 
     mods = model_info(cfg)["modules"]

@@ -1,7 +1,7 @@
-"""Writes ``manifest.json`` beside the exported ONNX graphs (format: ``service/manifest.py``).
+"""Writes ``manifest.json`` beside the exported ONNX graphs (format: ``runtime/manifest.py``).
 
 Torch-free, so tests and tools can build a manifest without the model. The reader and the
-validation live with the runtime (``service.manifest.load_manifest``); both sides share the
+validation live with the runtime (``uniad.runtime.manifest.load_manifest``); both sides share the
 I/O description helper ``io_entries`` so they cannot drift apart.
 """
 

@@ -43,7 +43,7 @@ def record_graph_inputs(
     frames: Iterable[Any],
     threads: int | None = None,
 ) -> dict[str, list[dict[str, np.ndarray]]]:
-    """Run ``frames`` (``service.runtime.Frame``) through the fp32 runtime as one stream and
+    """Run ``frames`` (``uniad.frame.Frame``) through the fp32 runtime as one stream and
     return, per graph, the inputs it was called with (one dict per call)."""
     from uniad.runtime.orchestrator import Runtime
 
@@ -157,7 +157,7 @@ def quantize_export(
 ) -> dict[str, Any]:
     """Write the int8 variant of the export in ``src_dir`` to ``out_dir``; returns its manifest.
 
-    ``calibration`` and ``frames`` (``service.runtime.Frame``) are one stream of real frames
+    ``calibration`` and ``frames`` (``uniad.frame.Frame``) are one stream of real frames
     whose graph inputs calibrate the static ranges; ``ops`` picks the operator types (keys of
     ``SCHEMES``). The manifest is the source's with new file hashes, a new model version and a
     ``precision`` block naming what was quantized and how.

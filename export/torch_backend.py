@@ -1,7 +1,7 @@
 """The PyTorch backend of the runtime: runs ``model/graphs.py`` modules with the Backend interface.
 
 ``TorchBackend.run(graph, {input name: np.ndarray}) -> {output name: np.ndarray}`` is the same
-call as ``service.runtime.OnnxBackend.run``, so ``Runtime(models_dir, backend=TorchBackend...)``
+call as ``uniad.runtime.backend.OnnxBackend.run``, so ``Runtime(models_dir, backend=TorchBackend...)``
 runs the PyTorch model (eval mode, no grad) through exactly the orchestration that serves the
 ONNX graphs. Used by the parity checks and the torch side of ``uniad bench``; ``precision="bf16"``
 runs it under CPU autocast (``torch.autocast("cpu", dtype=torch.bfloat16)``: matmuls and
@@ -20,7 +20,7 @@ from uniad.graph_spec import GRAPHS, graph_specs
 
 
 class TorchBackend:
-    """One eval-mode ``nn.Module`` per task graph (``model.graphs.build_graphs``).
+    """One eval-mode ``nn.Module`` per task graph (``uniad.model.graphs.build_graphs``).
 
     ``config`` is the model's config dict (``UniADConfig.to_dict()``); the runtime checks it
     against the manifest. ``threads`` sets ``torch.set_num_threads`` when given. ``precision``:
@@ -55,7 +55,7 @@ class TorchBackend:
     def from_model(
         cls, model: torch.nn.Module, cfg: Any, threads: int | None = None
     ) -> TorchBackend:
-        """Wrap an assembled model (``model.uniad.build_uniad``) and its UniADConfig."""
+        """Wrap an assembled model (``uniad.model.uniad.build_uniad``) and its UniADConfig."""
         from uniad.model.graphs import build_graphs
 
         model.eval()
@@ -63,7 +63,7 @@ class TorchBackend:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, threads: int | None = None) -> TorchBackend:
-        """Load a training checkpoint (``model.checkpoint.load_checkpoint``) and wrap it."""
+        """Load a training checkpoint (``uniad.model.checkpoint.load_checkpoint``) and wrap it."""
         from uniad.model.checkpoint import load_model
 
         model, cfg, _ = load_model(checkpoint=Path(path))

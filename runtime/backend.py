@@ -70,9 +70,9 @@ class OnnxBackend:
 
     ``threads`` sets the intra-op thread count of every session (None: onnxruntime's default,
     all cores), ``graph_threads`` overrides it per graph (``{"map": 1}``); ``provider`` the
-    execution provider (``service.providers``: "auto", "cpu", "openvino") and ``precision``
+    execution provider (``uniad.runtime.providers``: "auto", "cpu", "openvino") and ``precision``
     ("auto": each graph at the export's ``runtime.graph_precision`` where it applies, else fp32;
-    "fp32"; or "bf16" with openvino; ``service.providers.graph_precisions``).
+    "fp32"; or "bf16" with openvino; ``uniad.runtime.providers.graph_precisions``).
     ``memory_arena=False`` turns off onnxruntime's CPU arena and memory pattern: the peak memory
     is then the graph's true peak (the arena can round a large request up to the next power of
     two), at about 5 % more latency on nano; meant for the large configs.

@@ -46,18 +46,26 @@ import numpy as np
 
 from uniad.conventions import (
     BOX_VELOCITY,
-    CAMERAS,
     COMMANDS,
-    RESET_MAX_GAP_S,
     BEVGrid,
     decode_boxes,
 )
 from uniad.ego_motion import can_bus_vector, prev2curr
 from uniad.frame import Frame
-from uniad.geometry import bev_cells_seen, transform
+from uniad.geometry import transform
 from uniad.graph_spec import graph_specs, symbols, velocity_update
 from uniad.planning import optimize_plan
 from uniad.runtime.backend import Backend, OnnxBackend, freeze_heap, overlap_threads
+from uniad.runtime.decode import (
+    Agents,
+    MapDecoded,
+    Tracked,
+    decode_map,
+    map_masks,
+    merge_occupancy,
+    select_agents,
+    softmax,
+)
 from uniad.runtime.manifest import (
     ManifestError,
     RuntimeSettings,
@@ -66,11 +74,11 @@ from uniad.runtime.manifest import (
     load_manifest,
     manifest_summary,
 )
-from uniad.runtime.preprocess import preprocess_cameras
+from uniad.runtime.preprocess import CellsSeenCheck, preprocess_cameras
 from uniad.runtime.providers import default_provider, resolve_provider
 from uniad.runtime.result import forecasts_json, map_json, occupancy_json, tracks_json
-from uniad.runtime.stream_state import StateError, StreamState
-from uniad.runtime.tracker import compensate_refs, output_mask, push_memory, sigmoid, update_tracks
+from uniad.runtime.stream_state import StateError, StreamState, reset_reason
+from uniad.runtime.tracker import compensate_refs, push_memory, sigmoid, update_tracks
 from uniad.runtime.validation import (
     CameraCalibration,
     FrameError,
@@ -127,91 +135,15 @@ class Prepared:
     scene: str | None
 
 
-@dataclass
-class Tracked:
-    """What tracking hands on: the track graph's ego outputs and the track_update outputs.
-
-    ``sdc_query`` (1, 1, D) the ego query; ``sdc_box`` (1, 9) its decoded box;
-    ``agent_queries`` (Nt, D) the updated track queries Q_A of every slot.
-    """
-
-    sdc_query: np.ndarray
-    sdc_box: np.ndarray
-    agent_queries: np.ndarray
-
-
-@dataclass
-class Agents:
-    """The reported tracks, padded to the graphs' ``Na`` rows (motion and occupancy inputs).
-
-    ``slots`` (n,) the state slots of the n agents (ascending); ``queries`` (Na, D),
-    ``boxes`` (Na, 9), ``labels`` (Na,) int64, ``mask`` (Na,) 1.0 for the first n rows;
-    ``reported`` the slots of every reported track, ordered by track id.
-    """
-
-    slots: np.ndarray
-    queries: np.ndarray
-    boxes: np.ndarray
-    labels: np.ndarray
-    mask: np.ndarray
-    reported: np.ndarray
-
-    @property
-    def n(self) -> int:
-        return len(self.slots)
-
-
-@dataclass
-class MapDecoded:
-    """The map graph's outputs with, per thing query, its best class and score, whether the
-    result's map keeps it (``keep``) and whether motion attends to it (``attend``)."""
-
-    outputs: dict[str, np.ndarray]
-    labels: np.ndarray
-    scores: np.ndarray
-    keep: np.ndarray
-    attend: np.ndarray
-
-
-def select_agents(state: StreamState, agent_queries: np.ndarray, na: int, d: int) -> Agents:
-    """The reported tracks of ``state`` (``tracker.output_mask``) as the motion / occupancy
-    rows: the top-``na`` by score when there are more (ascending slots)."""
-    out = output_mask(state)
-    reported = np.flatnonzero(out)
-    reported = reported[np.argsort(state.track_ids[reported], kind="stable")]  # by id
-    slots = np.flatnonzero(out)
-    if len(slots) > na:
-        order = np.argsort(-state.track_scores[slots], kind="stable")[:na]
-        slots = np.sort(slots[order])
-    n = len(slots)
-    queries = np.zeros((na, d), F32)
-    queries[:n] = agent_queries[slots]
-    boxes = np.zeros((na, 9), F32)
-    boxes[:n] = state.track_boxes[slots]
-    labels = np.zeros((na,), np.int64)
-    labels[:n] = state.track_labels[slots]
-    mask = np.zeros((na,), F32)
-    mask[:n] = 1.0
-    return Agents(slots, queries, boxes, labels, mask, reported)
-
-
-def softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    """Softmax in float64 (the motion modes' probabilities)."""
-    z = np.asarray(x, dtype=np.float64)
-    z = z - z.max(axis=axis, keepdims=True)
-    e = np.exp(z)
-    return e / e.sum(axis=axis, keepdims=True)
-
-
 class Runtime:
     """Serves one exported model (see the module docstring).
 
     ``models_dir``: an export directory with ``manifest.json`` (None: ``$UNIAD_MODELS`` or the
     bundled ``models/uniad-nano``). ``threads``: onnxruntime intra-op threads per session.
-    ``backend``: run the graphs elsewhere (e.g. ``export.torch_backend.TorchBackend``); the
+    ``backend``: run the graphs elsewhere (e.g. ``uniad.export.torch_backend.TorchBackend``); the
     manifest still defines the model. ``provider`` / ``precision``: onnxruntime's execution
     provider ("auto" = openvino where installed, else cpu) and the graphs' precision ("auto" =
-    the export's per-graph choice where it applies, else fp32; ``service.providers``).
+    the export's per-graph choice where it applies, else fp32; ``uniad.runtime.providers``).
     ``verify_files``: check every graph's sha256 on load. ``memory_arena``: see OnnxBackend.
     ``overlap``: run the graphs that do not depend on each other at the same time on a second
     thread (``map`` beside ``track`` + ``track_update``, ``planner`` beside ``occ``); the
@@ -241,7 +173,6 @@ class Runtime:
     ) -> None:
         if backend is None:
             resolve_provider(provider)  # a bad name fails before the manifest is read
-        self._seen_ok: set[bytes] = set()
         self._side: ThreadPoolExecutor | None = None
         self._side_lock = threading.Lock()
         self.models_dir = Path(models_dir) if models_dir is not None else bundled_models_dir()
@@ -292,6 +223,7 @@ class Runtime:
                     f"{', '.join(diff[:6])}; build both from the same checkpoint"
                 )
         self.backend: Backend = backend
+        self._cells_seen = CellsSeenCheck(self.config, self.grid, (self.sym["Hi"], self.sym["Wi"]))
 
     # --- streams -----------------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
@@ -352,7 +284,7 @@ class Runtime:
         map_job = self._submit("map", {"bev": bev}, timing, trace)  # beside tracking (overlap)
         tracked = self._track(p, bev, timing, trace)
         agents = select_agents(p.state, tracked.agent_queries, self.sym["Na"], self.sym["D"])
-        mp = self._decode_map(map_job())
+        mp = decode_map(map_job(), self.settings)
         motion, occupancy, plan_job = self._forecast(bev, tracked, agents, mp, p, timing, trace)
         plan_raw, plan = self._plan(plan_job(), occupancy, timing)
         frame_index = self._advance(p, bev)
@@ -395,15 +327,15 @@ class Runtime:
                 "the stream has no calibration; register one (PUT /v1/streams/{id}) or send "
                 "'cameras' with the frame",
             )
-        reset_reason = self._reset_reason(state, frame, ts)
+        reason = reset_reason(state, ts, bool(frame.reset), frame.scene)
         ego2global = transform(pos.tolist(), quat.tolist())
         imgs, e2i = preprocess_cameras(
             frame.images, calib, (self.sym["Hi"], self.sym["Wi"]), sent_hw
         )
-        self._check_cells_seen(e2i[0])
+        self._cells_seen.check(e2i[0])
 
         new = state.copy()
-        if reset_reason is not None:
+        if reason is not None:
             new.reset_temporal()
         new.calibration = calib
         prev_pose = new.prev_ego2global
@@ -416,9 +348,7 @@ class Runtime:
             new.track_ref[m] = compensate_refs(
                 new.track_ref[m], p2c, self.grid, self.z_range, vel, dt
             )
-        return Prepared(
-            new, ts, cmd, ego2global, dt, p2c, can, imgs, e2i, reset_reason, frame.scene
-        )
+        return Prepared(new, ts, cmd, ego2global, dt, p2c, can, imgs, e2i, reason, frame.scene)
 
     def _encode_bev(self, p: Prepared, timing: Timing, trace: Trace | None) -> np.ndarray:
         """The ``bev_encoder`` graph -> B (1, H*W, D)."""
@@ -477,15 +407,6 @@ class Runtime:
         sdc_box = decode_boxes(tr["sdc_box_code"][0])  # (1, 9)
         return Tracked(tr["sdc_query"], sdc_box, tu["agent_queries"][0])
 
-    def _decode_map(self, mp: dict[str, np.ndarray]) -> MapDecoded:
-        """Best class and score per thing query; which the map keeps and motion attends."""
-        probs = sigmoid(mp["map_cls_logits"][0])  # (M, MC)
-        scores = probs.max(axis=1)
-        labels = probs.argmax(axis=1)
-        keep = scores >= self.settings.map_query_scores[labels]
-        attend = scores >= self.settings.motion_map_score
-        return MapDecoded(mp, labels, scores, keep, attend)
-
     def _forecast(
         self,
         bev: np.ndarray,
@@ -543,8 +464,7 @@ class Runtime:
             trace,
         )
         t0 = time.perf_counter()
-        occ_logits = oc["occ_logits"][0][: agents.n]  # (n, To, H, W)
-        occupancy = (occ_logits > self.settings.occ_logit_threshold).any(axis=0)  # (To, H, W)
+        occupancy = merge_occupancy(oc["occ_logits"][0], agents.n, self.settings)  # (To, H, W)
         timing["occ_merge"] = _ms(t0)
         return mo, occupancy, plan_job
 
@@ -619,7 +539,7 @@ class Runtime:
                 ids[by_id], traj[:n, :, :, :2][by_id], mode_probs[:n][by_id]
             ),
             "occupancy": occupancy_json(occupancy, self.grid) if include_occupancy else None,
-            "map": self._map_result(mp) if include_map else None,
+            "map": self._map_json(mp) if include_map else None,
             "plan": {
                 "command": COMMANDS[p.command],
                 "trajectory": plan.tolist(),
@@ -628,59 +548,6 @@ class Runtime:
         }
 
     # --- helpers -----------------------------------------------------------------------------
-    @staticmethod
-    def _reset_reason(state: StreamState, frame: Frame, ts: int) -> str | None:
-        """Why this frame starts the stream over (None: it continues); raises on time going back."""
-        if bool(frame.reset):
-            return "requested"
-        if state.last_timestamp_us is None:
-            return None  # a first frame: nothing to forget
-        if frame.scene is not None and state.scene is not None and frame.scene != state.scene:
-            return "scene_change"
-        if ts <= state.last_timestamp_us:
-            raise FrameError(
-                "non_monotonic_timestamp",
-                f"timestamp {ts} is not after the stream's last one ({state.last_timestamp_us}); "
-                "send frames in time order, or set reset=true to start the stream over",
-            )
-        if (ts - state.last_timestamp_us) / 1e6 > RESET_MAX_GAP_S:
-            return "time_gap"
-        return None
-
-    def _check_cells_seen(self, e2i: np.ndarray) -> None:
-        """``bad_calibration`` if a camera sees more BEV cells than the exported graph computes.
-
-        The spatial cross-attention of a model with ``bev.sca_max_queries`` = K computes K BEV
-        queries per camera (the ones it sees); a rig whose camera sees more would lose some.
-        Checked once per distinct projection (cached).
-        """
-        k = int(self.config["bev"].get("sca_max_queries", 0) or 0)
-        if k <= 0:
-            return
-        key = e2i.tobytes()
-        if key in self._seen_ok:
-            return
-        bev = self.config["bev"]
-        counts = bev_cells_seen(
-            e2i,
-            self.grid,
-            (float(bev["z_range"][0]), float(bev["z_range"][1])),
-            int(bev["num_points_in_pillar"]),
-            (self.sym["Hi"], self.sym["Wi"]),
-        )
-        over = [(CAMERAS[i], int(c)) for i, c in enumerate(counts) if c > k]
-        if over:
-            raise FrameError(
-                "bad_calibration",
-                "with this calibration "
-                + ", ".join(f"{cam} sees {c} BEV cells" for cam, c in over)
-                + f", more than the {k} per camera the model computes (bev.sca_max_queries); "
-                "check the intrinsics and extrinsics, or re-export with a larger sca_max_queries",
-            )
-        if len(self._seen_ok) > 64:
-            self._seen_ok.clear()
-        self._seen_ok.add(key)
-
     def _submit(
         self,
         graph: str,
@@ -725,19 +592,11 @@ class Runtime:
             }
         return out
 
-    def _map_result(self, mp: MapDecoded) -> dict[str, Any]:
-        keep, labels = mp.keep, mp.labels
-        cut = self.settings.map_mask_logits[labels[keep]][:, None, None]
-        things = mp.outputs["map_thing_masks"][0][keep] > cut
-        stuff = mp.outputs["map_stuff_masks"][0] > self.settings.map_stuff_logit
-        return map_json(
-            things,
-            labels[keep],
-            mp.scores[keep],
-            mp.outputs["map_boxes"][0][keep],
-            stuff,
-            self.grid,
-        )
+    def _map_json(self, mp: MapDecoded) -> dict[str, Any]:
+        things, stuff = map_masks(mp, self.settings)
+        keep = mp.keep
+        boxes = mp.outputs["map_boxes"][0][keep]
+        return map_json(things, mp.labels[keep], mp.scores[keep], boxes, stuff, self.grid)
 
 
 def _ms(t0: float) -> float:

@@ -8,13 +8,14 @@ for the size sent, so they are scaled by the same factors as the image
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import cv2
 import numpy as np
 
-from uniad.conventions import CAMERAS, normalize_image
-from uniad.geometry import ego2img, transform
-from uniad.runtime.validation import CameraCalibration
+from uniad.conventions import CAMERAS, BEVGrid, normalize_image
+from uniad.geometry import bev_cells_seen, ego2img, transform
+from uniad.runtime.validation import CameraCalibration, FrameError
 
 
 def resize_image(img: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
@@ -61,3 +62,48 @@ def preprocess_cameras(
         sensor2ego = transform(cal.translation.tolist(), cal.rotation.tolist())
         proj[0, i] = ego2img(k, sensor2ego).astype(np.float32)
     return imgs, proj
+
+
+class CellsSeenCheck:
+    """``bad_calibration`` if a camera sees more BEV cells than the exported graph computes.
+
+    The spatial cross-attention of a model with ``bev.sca_max_queries`` = K computes K BEV
+    queries per camera (the ones it sees); a rig whose camera sees more would lose some.
+    Checked once per distinct projection (cached; at most 64 remembered).
+    """
+
+    def __init__(self, config: Mapping[str, Any], grid: BEVGrid, size_hw: tuple[int, int]):
+        self.bev = dict(config["bev"])
+        self.k = int(self.bev.get("sca_max_queries", 0) or 0)
+        self.grid = grid
+        self.size_hw = size_hw
+        self._ok: set[bytes] = set()
+
+    def check(self, e2i: np.ndarray) -> None:
+        """``e2i`` (N, 4, 4): ego -> image of each camera at the model input size."""
+        if self.k <= 0:
+            return
+        key = e2i.tobytes()
+        if key in self._ok:
+            return
+        bev = self.bev
+        counts = bev_cells_seen(
+            e2i,
+            self.grid,
+            (float(bev["z_range"][0]), float(bev["z_range"][1])),
+            int(bev["num_points_in_pillar"]),
+            self.size_hw,
+        )
+        over = [(CAMERAS[i], int(c)) for i, c in enumerate(counts) if c > self.k]
+        if over:
+            raise FrameError(
+                "bad_calibration",
+                "with this calibration "
+                + ", ".join(f"{cam} sees {c} BEV cells" for cam, c in over)
+                + f", more than the {self.k} per camera the model computes "
+                "(bev.sca_max_queries); check the intrinsics and extrinsics, or re-export with a "
+                "larger sca_max_queries",
+            )
+        if len(self._ok) > 64:
+            self._ok.clear()
+        self._ok.add(key)

@@ -17,7 +17,7 @@ bf16 changes the numbers: on the trained nano every graph in bf16 moves the held
 about as far as one grey level of image noise does (docs/RUNTIME.md); fp32 matches the CPU
 provider to ~1e-5. ``auto`` (the default) runs each graph at the precision its export names
 (manifest ``runtime`` ``graph_precision``, e.g. ``{"occ": "bf16", "planner": "bf16"}``: the
-graphs measured to run faster in bf16; ``export.exporter.DEFAULT_BF16_GRAPHS``) where the
+graphs measured to run faster in bf16; ``uniad.export.exporter.DEFAULT_BF16_GRAPHS``) where the
 provider is ``openvino`` and the CPU has AMX bf16, and fp32 everywhere else
 (``graph_precisions``).
 """
@@ -91,7 +91,7 @@ def resolve_provider(name: str | None) -> str:
 
 def default_provider(manifest: dict[str, Any], name: str | None) -> str:
     """The provider for one export: ``resolve_provider(name)``, except that ``auto`` keeps two
-    kinds of export on the CPU provider: int8 ones (``export.quantize``), made for its int8
+    kinds of export on the CPU provider: int8 ones (``uniad.export.quantize``), made for its int8
     kernels (OpenVINO ran the nano int8 graphs no faster than fp32 and with other rounding),
     and ``--simplify`` ones, which OpenVINO cannot run (below)."""
     auto = (name or "auto").strip().lower() == "auto"

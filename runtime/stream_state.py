@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from uniad.conventions import CAMERAS
+from uniad.conventions import CAMERAS, RESET_MAX_GAP_S
 from uniad.runtime.validation import CameraCalibration, FrameError
 
 STATE_MAGIC = b"UNIADSS1"
@@ -291,3 +291,26 @@ class StreamState:
             "live_tracks": self.live_tracks(),
             "scene": self.scene,
         }
+
+
+def reset_reason(
+    state: StreamState, ts: int, requested: bool = False, scene: str | None = None
+) -> str | None:
+    """Why a frame at ``ts`` (us) of ``scene`` starts the stream over: ``requested``,
+    ``scene_change`` or ``time_gap`` (more than ``RESET_MAX_GAP_S``); None: it continues.
+    Raises ``FrameError("non_monotonic_timestamp")`` for a time that is not after the last."""
+    if requested:
+        return "requested"
+    if state.last_timestamp_us is None:
+        return None  # a first frame: nothing to forget
+    if scene is not None and state.scene is not None and scene != state.scene:
+        return "scene_change"
+    if ts <= state.last_timestamp_us:
+        raise FrameError(
+            "non_monotonic_timestamp",
+            f"timestamp {ts} is not after the stream's last one ({state.last_timestamp_us}); "
+            "send frames in time order, or set reset=true to start the stream over",
+        )
+    if (ts - state.last_timestamp_us) / 1e6 > RESET_MAX_GAP_S:
+        return "time_gap"
+    return None

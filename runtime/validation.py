@@ -164,7 +164,7 @@ def check_images(images: Mapping[str, Any]) -> None:
             raise FrameError(
                 "bad_image",
                 f"camera {name}: image must be a numpy array, got {type(img).__name__}; "
-                "decode encoded images with service.runtime.decode_image",
+                "decode encoded images with uniad.runtime.orchestrator.decode_image",
             )
         if img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 1 or img.shape[1] < 1:
             raise FrameError(

@@ -2,7 +2,7 @@
 
 ``create_app(settings, engine)`` is thin: every resource lives in its own router module under
 ``service/routers/``. When no engine is passed the app owns one (built and started in the
-lifespan, closed on shutdown); ``service.server`` passes the engine it shares with zenoh.
+lifespan, closed on shutdown); ``uniad.service.server`` passes the engine it shares with zenoh.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """``uniad serve``: the HTTP + zenoh service over the bundled (or a given) model.
 
 Flags override ``UNIAD_*`` environment variables, which override the defaults of
-``service.settings.Settings``. Imports nothing heavy at module level (no torch, ever).
+``uniad.service.settings.Settings``. Imports nothing heavy at module level (no torch, ever).
 """
 
 from __future__ import annotations

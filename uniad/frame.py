@@ -106,7 +106,7 @@ def scene_frames(
         follows = bool(frames)  # this scene follows another part of the stream
         cal = cal or rig
         for j, t in enumerate(tokens):
-            frame = sample_frame(ds.load(t))
+            frame = sample_frame(ds.load(t), scene=False)
             frame.scene = name
             start = follows and j == 0
             frame.reset = start and frames[-1].scene == name

@@ -16,7 +16,7 @@ Which occupancy step is used for which plan step: the occupancy covers t, t+0.5,
 occupancy step min(i + 1, T_o - 1): the matching future step up to 2 s, then the last predicted
 one (official behaviour).
 
-The runtime (``service/runtime.py``) and the metrics import this module; it never imports torch.
+The runtime (``runtime/orchestrator.py``) and the metrics import this module; it never imports torch.
 """
 
 from __future__ import annotations

@@ -105,7 +105,7 @@ def decode_frame(payload: bytes) -> tuple[dict[str, bytes], dict[str, Any]]:
         obj = cbor2.loads(payload)
     except Exception as e:
         raise ValueError(
-            f"frame payload is not CBOR ({type(e).__name__}: {e}); encode it with clients.wire.encode_frame"
+            f"frame payload is not CBOR ({type(e).__name__}: {e}); encode it with uniad.wire.encode_frame"
         ) from None
     if not isinstance(obj, dict):
         raise ValueError(f"frame payload must be a CBOR map, got {type(obj).__name__}")

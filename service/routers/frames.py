@@ -4,7 +4,7 @@ The body is parsed here rather than by FastAPI so that a missing or extra camera
 part or a malformed ``meta`` gets the documented 400 (and a ``meta`` that is JSON but breaks
 the schema a 422), never a generic error. ``meta`` may be a plain form field or a file part.
 The body is read whole (it is bounded by ``UNIAD_MAX_BODY_BYTES``) and split by
-``service.multipart`` (0.24 ms for six 1600 x 900 JPEGs, where the streaming form parser took 11).
+``uniad.service.multipart`` (0.24 ms for six 1600 x 900 JPEGs, where the streaming form parser took 11).
 """
 
 from __future__ import annotations

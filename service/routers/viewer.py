@@ -1,6 +1,6 @@
 """The web viewer: ``/viewer`` (page + script) and the images it polls.
 
-``GET /v1/streams/{id}/bev.png`` renders the stream's latest result with ``clients.render``
+``GET /v1/streams/{id}/bev.png`` renders the stream's latest result with ``uniad.render``
 (cached per stream until the next frame); ``GET /v1/streams/{id}/cameras/{camera}`` returns
 the camera image of the latest frame as it was sent. The page and its script carry no data and
 are open; the data endpoints need the API key when one is set (the page asks for it).

@@ -49,7 +49,7 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         ]
     )
     assert rc == 0
-    report = json.loads((out / "uniad.bench.json").read_text())
+    report = json.loads((out / "bench.json").read_text())
     for key in (
         "machine",
         "config",
@@ -77,7 +77,7 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         f = report["onnxruntime_fp32"]
         assert f["end_to_end_ms"]["n"] == 2 and report["speedup_onnxruntime_fp32_over_torch"] > 0
         assert report["onnxruntime"]["versus_fp32"]["plan_max_abs_m"] >= 0
-        assert "The same export with every graph in fp32" in (out / "uniad.bench.md").read_text()
+        assert "The same export with every graph in fp32" in (out / "bench.md").read_text()
     else:
         assert report["onnxruntime_fp32"] is None and set(gp.values()) == {"fp32"}
     if report["provider"] != "cpu":
@@ -89,7 +89,7 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         b = report["onnxruntime_bf16"]
         assert b["end_to_end_ms"]["n"] == 2 and b["versus_fp32"]["plan_max_abs_m"] >= 0
         assert report["speedup_onnxruntime_bf16_over_torch"] > 0
-        assert "### openvino bf16" in (out / "uniad.bench.md").read_text()
+        assert "### openvino bf16" in (out / "bench.md").read_text()
         # and its eager counterpart: the same modules under bf16 autocast
         tb = report["torch_bf16"]
         assert tb["end_to_end_ms"]["n"] == 2 and tb["versus_fp32"]["plan_max_abs_m"] >= 0
@@ -120,7 +120,7 @@ def test_bench_writes_report(nano_export, small_world, tmp_path):
         ("zenoh", 2),
     }
     assert all(r["lost"] == 0 and r["frames"] == 2 * r["streams"] for r in runs)
-    md = (out / "uniad.bench.md").read_text()
+    md = (out / "bench.md").read_text()
     assert md.startswith("# uniad bench") and "### onnxruntime int8" in md
     assert "Floor at the machine's fp32 limit" in md
     assert (out / "latency_breakdown.png").stat().st_size > 1000
@@ -150,7 +150,7 @@ def test_bench_does_not_time_bf16_twice_when_every_graph_is_served_in_bf16(
                "--no-torch", "--no-service", "--no-cpu-provider", "--no-overlap",
                "--bf16"])  # fmt: skip
     assert rc == 0
-    report = json.loads((out / "uniad.bench.json").read_text())
+    report = json.loads((out / "bench.json").read_text())
     assert set(report["graph_precision"].values()) == {"bf16"}
     bf = report["onnxruntime_bf16"]
     assert bf["same_as"] == "onnxruntime"

@@ -75,7 +75,7 @@ def test_no_floor_without_flop_counts_or_peaks() -> None:
 
 
 def test_paired_pass_alternates_the_runtimes_and_keeps_their_states(monkeypatch) -> None:
-    import uniad.bench.runner as runner
+    import uniad.bench.timing as runner
 
     clock = [0.0]
     calls: list[tuple[str, int]] = []
@@ -121,7 +121,7 @@ def test_paired_pass_alternates_the_runtimes_and_keeps_their_states(monkeypatch)
 def test_the_heap_is_frozen_after_the_warm_up_on_both_timed_paths() -> None:
     import gc
 
-    import uniad.bench.runner as runner
+    import uniad.bench.timing as runner
 
     seen: list[int] = []
 
@@ -145,53 +145,6 @@ def test_the_heap_is_frozen_after_the_warm_up_on_both_timed_paths() -> None:
         gc.unfreeze()
 
 
-class _Sample:
-    def __init__(self, scene: int, k: int, rig: float) -> None:
-        import numpy as np
-
-        self.intrinsics = [np.eye(3) * rig for _ in range(6)]
-        self.sensor2ego = [np.eye(4) for _ in range(6)]
-        self.images = [np.zeros((2, 2, 3), np.uint8) for _ in range(6)]
-        self.timestamp_us = 1_000_000 * k  # every scene starts at the same time
-        self.command = 2
-        self.ego2global = np.eye(4)
-
-
-class _Dataset:
-    """Scenes of 3 keyframes; scene ``s1`` has another rig."""
-
-    def __init__(self, names: list[str]) -> None:
-        self.names = names
-
-    def scene_names(self) -> list[str]:
-        return list(self.names)
-
-    def scene_samples(self, name: str) -> list[tuple[str, int]]:
-        return [(name, k) for k in range(3)]
-
-    def load(self, token: tuple[str, int]) -> _Sample:
-        name, k = token
-        return _Sample(self.names.index(name), k, 2.0 if name == "s1" else 1.0)
-
-
-def test_frames_go_on_into_the_next_scenes_as_one_stream() -> None:
-    from uniad.bench.runner import runtime_frames
-
-    ds = _Dataset(["s0", "s1", "s2"])
-    cal, frames = runtime_frames(ds, "s1", 8, continue_scenes=True)
-    assert [f.scene for f in frames] == ["s1"] * 3 + ["s2"] * 3 + ["s0"] * 2
-    assert cal["CAM_FRONT"]["intrinsic"][0][0] == 2.0  # the first scene's rig
-    assert not any(f.reset for f in frames)  # scene changes reset the stream by themselves
-    # the rig changes at s2 (inline, once), not again at s0 (the same as s2's)
-    inline = [i for i, f in enumerate(frames) if f.calibration is not None]
-    assert inline == [3] and frames[3].calibration["CAM_FRONT"]["intrinsic"][0][0] == 1.0
-    # without continuing: the scene's keyframes only
-    assert len(runtime_frames(ds, "s1", 8)[1]) == 3
-    # one scene: it follows itself, so the repeat asks for a reset (time goes back)
-    _, again = runtime_frames(_Dataset(["s0"]), "s0", 5, continue_scenes=True)
-    assert [f.reset for f in again] == [False, False, False, True, False]
-
-
 def test_the_report_names_every_scene_of_the_stream() -> None:
     r = _report()
     r["scenes"] = ["scene-0000", "scene-0001"]
@@ -204,7 +157,7 @@ def test_the_report_names_every_scene_of_the_stream() -> None:
 def test_results_are_kept_as_digests_and_compared() -> None:
     import numpy as np
 
-    from uniad.bench.runner import compare_results, result_digest
+    from uniad.bench.compare import compare_results, result_digest
 
     def res(plan_y: float, centers: list[list[float]]) -> dict:
         tracks = [{"center": [x, y, 0.5], "id": i} for i, (x, y) in enumerate(centers)]
@@ -222,7 +175,7 @@ def test_results_are_kept_as_digests_and_compared() -> None:
 
 
 def test_bf16_rows_set_each_precision_against_its_eager_counterpart() -> None:
-    from uniad.bench.runner import best_versus_best
+    from uniad.bench.compare import best_versus_best
 
     ms = lambda p50: {"p50": p50, "p90": p50, "p99": p50, "mean": p50, "n": 1}  # noqa: E731
     r = _report()  # onnxruntime openvino fp32 26 ms, torch fp32 52 ms
@@ -266,7 +219,7 @@ def test_bf16_rows_set_each_precision_against_its_eager_counterpart() -> None:
 
 
 def test_a_served_pass_with_bf16_graphs_is_set_beside_the_all_fp32_one() -> None:
-    from uniad.bench.runner import best_versus_best
+    from uniad.bench.compare import best_versus_best
 
     ms = lambda p50: {"p50": p50, "p90": p50, "p99": p50, "mean": p50, "n": 1}  # noqa: E731
     r = _report()  # the served pass: 26 ms; torch fp32 52 ms

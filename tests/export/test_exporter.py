@@ -122,7 +122,7 @@ def test_cli_export_from_checkpoint_with_simplify(nano_export, tmp_path: Path) -
     m = load_manifest(out)
     assert m["simplified"] is True and m["source"]["checkpoint"] == str(ckpt)
     specs = graph_specs(m["config"])
-    # simplified exports run on the CPU provider (service.providers.default_provider)
+    # simplified exports run on the CPU provider (uniad.runtime.providers.default_provider)
     assert Runtime(out, threads=1).backend.provider == "cpu"
     if "openvino" in available_providers():
         with pytest.raises(ProviderError, match="--simplify"):

@@ -1,4 +1,4 @@
-"""``export.quantize`` / ``uniad quantize``: the int8 variant of an export."""
+"""``uniad.export.quantize`` / ``uniad quantize``: the int8 variant of an export."""
 
 from __future__ import annotations
 

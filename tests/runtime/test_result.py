@@ -1,4 +1,4 @@
-"""service.result: tracks and forecasts as the result JSON, rounded to the documented decimals."""
+"""uniad.runtime.result: tracks and forecasts as the result JSON, rounded to the documented decimals."""
 
 from __future__ import annotations
 

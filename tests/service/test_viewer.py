@@ -68,6 +68,6 @@ def test_viewer_shows_the_latest_frame_in_chromium(live_service, viewed_stream, 
     res = _chromium(tmp_path, f"--screenshot={shot}", "--window-size=1300,700", page)
     assert res.returncode == 0 and shot.is_file(), res.stderr[-2000:]
     img = cv2.imread(str(shot))
-    # the BEV's plan is drawn in pure green (clients/render.py): visible only if the image loaded
+    # the BEV's plan is drawn in pure green (uniad/render.py): visible only if the image loaded
     green = (img[:, :, 1] > 200) & (img[:, :, 0] < 120) & (img[:, :, 2] < 120)
     assert green.sum() > 20, "no rendered BEV plan visible in the screenshot"

@@ -1,4 +1,4 @@
-"""The CBOR frame encoding and the zenoh config of clients.wire."""
+"""The CBOR frame encoding and the zenoh config of uniad.wire."""
 
 from __future__ import annotations
 
