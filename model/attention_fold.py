@@ -8,9 +8,8 @@ Exact identities, for attention of a few queries over many keys (heads x queries
 
 cost h * Q * D * S multiply-adds where projecting every key costs S * D * D. Shared by
 MapFormer's mask attention (the stuff head's one query on the BEV, ``model.map_former``) and the
-prediction heads' ``MultiheadAttention`` (the planner's one query on the BEV,
-``model.motion_former``); both read the memory channels first, (B, D, S), so neither product
-needs a transpose of an (S, D) tensor.
+shared ``MultiheadAttention`` (the planner's one query on the BEV, ``model.layers``); both read
+the memory channels first, (B, D, S), so neither product needs a transpose of an (S, D) tensor.
 """
 
 from __future__ import annotations

@@ -31,49 +31,10 @@ from uniad.model.deformable_attention import (
     SpatialShapes,
 )
 from uniad.model.fpn import build_neck
+from uniad.model.layers import FFN, LearnedPositionalEncoding
 
 NUM_CAMS = 6
 EPS = 1e-5
-
-
-class FFN(nn.Module):
-    """mmcv ``FFN`` (``layers.0.0`` Linear, ReLU, ``layers.1`` Linear) with identity residual.
-
-    Forward: (..., D) -> (..., D) = x + layers(x).
-    """
-
-    def __init__(self, *, embed_dims: int, ffn_dim: int, dropout: float = 0.0) -> None:
-        super().__init__()
-        self.layers = nn.Sequential(
-            nn.Sequential(
-                nn.Linear(embed_dims, ffn_dim), nn.ReLU(inplace=True), nn.Dropout(dropout)
-            ),
-            nn.Linear(ffn_dim, embed_dims),
-            nn.Dropout(dropout),
-        )
-
-    def forward(self, x: Tensor) -> Tensor:
-        return x + self.layers(x)
-
-
-class LearnedPositionalEncoding(nn.Module):
-    """mmdet ``LearnedPositionalEncoding``: ``col_embed`` (W, D/2), ``row_embed`` (H, D/2).
-
-    Forward: () -> (1, H * W, D), row-major over (H, W), channels [col | row].
-    """
-
-    def __init__(self, *, num_feats: int, row_num_embed: int, col_num_embed: int) -> None:
-        super().__init__()
-        self.row_embed = nn.Embedding(row_num_embed, num_feats)
-        self.col_embed = nn.Embedding(col_num_embed, num_feats)
-        nn.init.uniform_(self.row_embed.weight)
-        nn.init.uniform_(self.col_embed.weight)
-
-    def forward(self) -> Tensor:
-        h, w = self.row_embed.num_embeddings, self.col_embed.num_embeddings
-        x = self.col_embed.weight[None, :, :].expand(h, w, -1)  # (H, W, D/2)
-        y = self.row_embed.weight[:, None, :].expand(h, w, -1)  # (H, W, D/2)
-        return torch.cat([x, y], dim=-1).reshape(1, h * w, -1)
 
 
 class SpatialCrossAttention(nn.Module):

@@ -153,23 +153,33 @@ UNMAPPED_OFFICIAL: list[tuple[str, str]] = [
 ]
 
 
-def _prediction_tables() -> tuple[dict[str, str], dict[str, str], dict[str, str]]:
-    """(unmapped official, copied-from-official, ours-only) prefixes of the prediction heads."""
-    from uniad.model import motion_former as mf
+#: Official prediction/planning tensors with no counterpart here (prefix), and why.
+UNMAPPED_OFFICIAL_PREDICTION: dict[str, str] = {
+    "motion_head.layer_track_query_fuser.": "unused by the official forward (it takes the last "
+    "track-query layer, track_query[:, -1])",
+    "occ_head.transformer_decoder.post_norm.": "unused by the official forward (OccHead calls the "
+    "decoder layers one by one and never applies post_norm)",
+}
 
-    return (
-        dict(getattr(mf, "UNMAPPED_OFFICIAL_PREDICTION", {})),
-        dict(getattr(mf, "COPIED_FROM_OFFICIAL", {})),
-        dict(getattr(mf, "OURS_ONLY_PREDICTION", {})),
-    )
+#: Our tensors (prefix) that are copies of an official tensor of another module (converted by
+#: copying): ours -> official.
+COPIED_FROM_OFFICIAL: dict[str, str] = {
+    "occ_head.boxes_query_embedding_layer.": "motion_head.boxes_query_embedding_layer.",
+    "planning_head.positional_encoding.": "pts_bbox_head.positional_encoding.",
+}
+
+#: Our tensors that the official state dict does not hold (loaded from a file officially).
+OURS_ONLY_PREDICTION: dict[str, str] = {
+    "motion_head.kmeans_anchors": "official: read from motion_anchor_infos_mode6.pkl, here a "
+    "buffer computed from the training data (model.anchors)",
+}
 
 
 def official_name(key: str) -> str | None:
     """The official name of one of our state-dict keys, or None when it has none."""
-    _, copied, ours_only = _prediction_tables()
-    if any(key == k or key.startswith(k) for k in ours_only):
+    if any(key == k or key.startswith(k) for k in OURS_ONLY_PREDICTION):
         return None
-    for ours, official in copied.items():
+    for ours, official in COPIED_FROM_OFFICIAL.items():
         if key.startswith(ours):
             return official + key[len(ours) :]
     for pattern, repl in _RULES:
@@ -181,8 +191,7 @@ def official_name(key: str) -> str | None:
 def official_mapping(model: nn.Module) -> dict[str, str]:
     """``{our state-dict key: official key}`` for every tensor of ours with an official name.
 
-    Several of ours may read the same official tensor (``COPIED_FROM_OFFICIAL`` of
-    ``model.motion_former``). Keys are not checked against the official list here; see
+    Several of ours may read the same official tensor (``COPIED_FROM_OFFICIAL``). Keys are not checked against the official list here; see
     ``coverage_report``.
     """
     out = {}
@@ -207,8 +216,7 @@ def read_official_tsv(tsv_path: str | Path = OFFICIAL_TSV) -> dict[str, tuple[in
 
 
 def _unmapped_reason(key: str) -> str | None:
-    unmapped_pred, _, _ = _prediction_tables()
-    for prefix, reason in unmapped_pred.items():
+    for prefix, reason in UNMAPPED_OFFICIAL_PREDICTION.items():
         if key.startswith(prefix):
             return reason
     for pattern, reason in UNMAPPED_OFFICIAL:
@@ -230,7 +238,6 @@ def coverage_report(model: nn.Module, tsv_path: str | Path = OFFICIAL_TSV) -> di
     official = read_official_tsv(tsv_path)
     ours = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     mapping = official_mapping(model)
-    _, _, ours_only = _prediction_tables()
     mismatches = []
     hit: set[str] = set()
     for key, name in mapping.items():
@@ -269,7 +276,8 @@ def coverage_report(model: nn.Module, tsv_path: str | Path = OFFICIAL_TSV) -> di
         name = mapping.get(key)
         if name is None:
             reason = next(
-                (r for k, r in ours_only.items() if key.startswith(k)), "not in the official model"
+                (r for k, r in OURS_ONLY_PREDICTION.items() if key.startswith(k)),
+                "not in the official model",
             )
             without.append({"key": key, "reason": reason})
         elif name not in official:

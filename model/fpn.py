@@ -10,24 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uniad.model.config import UniADConfig
-
-
-class ConvModule(nn.Module):
-    """A bare convolution under the attribute ``conv`` (mmcv's ``ConvModule`` without norm/act)."""
-
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int,
-        stride: int = 1,
-        padding: int = 0,
-    ) -> None:
-        super().__init__()
-        self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.conv(x)
+from uniad.model.layers import ConvModule
 
 
 class FPN(nn.Module):

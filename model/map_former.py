@@ -29,37 +29,14 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uniad.model.attention_fold import folded_scores, folded_values
-from uniad.model.bev_encoder import FFN
 from uniad.model.config import UniADConfig
 from uniad.model.deformable_attention import MultiScaleDeformableAttention, project_channels_first
+from uniad.model.layers import FFN, inverse_sigmoid, reg_branch, sine_positional_encoding
 
 
-def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
-    """log(x / (1 - x)) with clamping (mmdet's ``inverse_sigmoid``)."""
-    x = x.clamp(0.0, 1.0)
-    return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
-
-
-def sine_positional_encoding(h: int, w: int, num_feats: int, offset: float = -0.5) -> Tensor:
-    """mmdet ``SinePositionalEncoding(normalize=True, offset=-0.5)`` of an unpadded map.
-
-    Returns (1, H * W, 2 * num_feats), channels [y | x], row-major over (H, W).
-    """
-    scale, eps, temperature = 2 * math.pi, 1e-6, 10000
-    y = torch.arange(1, h + 1, dtype=torch.float32)[:, None].expand(h, w)
-    x = torch.arange(1, w + 1, dtype=torch.float32)[None, :].expand(h, w)
-    y = (y + offset) / (h + eps) * scale
-    x = (x + offset) / (w + eps) * scale
-    dim_t = torch.arange(num_feats, dtype=torch.float32)
-    dim_t = temperature ** (2 * (dim_t // 2) / num_feats)
-    px, py = x[..., None] / dim_t, y[..., None] / dim_t  # (H, W, F)
-    px = torch.stack([px[..., 0::2].sin(), px[..., 1::2].cos()], dim=-1).flatten(2)
-    py = torch.stack([py[..., 0::2].sin(), py[..., 1::2].cos()], dim=-1).flatten(2)
-    return torch.cat([py, px], dim=-1).reshape(1, h * w, 2 * num_feats)
-
-
-class MultiheadAttention(nn.Module):
-    """mmcv ``MultiheadAttention`` wrapper (``attn`` = ``nn.MultiheadAttention``) with residual.
+class DecoderSelfAttention(nn.Module):
+    """The location decoder's self-attention: mmcv's ``MultiheadAttention`` wrapper around
+    torch's ``nn.MultiheadAttention`` (``attn``), with residual.
 
     Forward: query (B, Q, D), query_pos (B, Q, D) -> (B, Q, D); keys = query + pos,
     values = query.
@@ -109,7 +86,7 @@ class DeformableDecoderLayer(nn.Module):
         super().__init__()
         self.attentions = nn.ModuleList(
             [
-                MultiheadAttention(embed_dims=embed_dims, num_heads=num_heads),
+                DecoderSelfAttention(embed_dims=embed_dims, num_heads=num_heads),
                 MultiScaleDeformableAttention(
                     embed_dims=embed_dims,
                     num_heads=num_heads,
@@ -171,7 +148,7 @@ class SegTransformer(nn.Module):
 
 
 class Mlp(nn.Module):
-    """timm ``Mlp``: fc1, GELU, fc2."""
+    """timm ``Mlp`` of the mask blocks: fc1, GELU, fc2 (not DETR's ``model.layers.MLP``)."""
 
     def __init__(self, dim: int, hidden: int) -> None:
         super().__init__()
@@ -338,12 +315,6 @@ class MaskHead(nn.Module):
         return final, masks, queries
 
 
-def _reg_branch(dim: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 4)
-    )
-
-
 class MapFormer(nn.Module):
     """Panoptic SegFormer map head on the BEV.
 
@@ -398,8 +369,8 @@ class MapFormer(nn.Module):
         self.cls_branches = nn.ModuleList(
             nn.Linear(d, num_thing_classes) for _ in range(location_layers)
         )
-        self.reg_branches = nn.ModuleList(_reg_branch(d) for _ in range(location_layers))
-        self.reg_branches2 = nn.ModuleList(_reg_branch(d) for _ in range(mask_layers))
+        self.reg_branches = nn.ModuleList(reg_branch(d, 4) for _ in range(location_layers))
+        self.reg_branches2 = nn.ModuleList(reg_branch(d, 4) for _ in range(mask_layers))
         self.cls_thing_branches = nn.ModuleList(
             nn.Linear(d, num_thing_classes) for _ in range(mask_layers)
         )

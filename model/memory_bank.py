@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from uniad.model.track_former import MultiheadAttention
+from uniad.model.layers import TrackAttention
 
 
 class MemoryBank(nn.Module):
@@ -22,7 +22,7 @@ class MemoryBank(nn.Module):
     def __init__(self, *, embed_dims: int, num_heads: int, hidden_dim: int) -> None:
         super().__init__()
         self.save_proj = nn.Linear(embed_dims, embed_dims)
-        self.temporal_attn = MultiheadAttention(embed_dims, num_heads)
+        self.temporal_attn = TrackAttention(embed_dims, num_heads)
         self.temporal_fc1 = nn.Linear(embed_dims, hidden_dim)
         self.temporal_fc2 = nn.Linear(hidden_dim, embed_dims)
         self.temporal_norm1 = nn.LayerNorm(embed_dims)

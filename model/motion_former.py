@@ -8,12 +8,8 @@ its centre), the agent-level anchor, the agent's current position and the previo
 each through its own MLP, as the official ``MotionHead`` / ``MotionTransformerDecoder``.
 Parameter names are the official ones (``motion_head.*`` of ``uniad_base_e2e.pth``).
 
-Also home of the small transformer primitives the prediction and planning heads share
-(``MultiheadAttention`` with ``nn.MultiheadAttention``'s parameter names, post-norm encoder and
-decoder layers with ``nn.TransformerEncoderLayer`` / ``DecoderLayer`` names, mmcv's ``FFN``,
-DETR's ``MLP`` and the sine position embedding ``pos2posemb2d``): written out with matmul and
-softmax so that every graph exports to standard ONNX operators with masks, never dynamic
-selection.
+The attention, transformer layers, FFN, MLPs and the sine embedding ``pos2posemb2d`` are the
+shared ones of ``model.layers``.
 
 Frames: the ego frame of the current keyframe (x forward, y left). The agent frame has x along
 the agent's heading. Trajectories are predicted as per-step offsets, cumulative-summed, in the
@@ -23,17 +19,14 @@ metres.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uniad.conventions import BEVGrid
 from uniad.model.anchors import MOTION_CLASS_GROUPS, class_to_group, default_anchors
-from uniad.model.attention_fold import folded_scores, folded_values
 from uniad.model.config import UniADConfig
 from uniad.model.deformable_attention import (
     init_deformable_projections,
@@ -41,210 +34,15 @@ from uniad.model.deformable_attention import (
     offset_scale,
     project_channels_first,
 )
-
-#: Added to the attention scores of masked keys (exp underflows to exactly 0 in float32).
-MASK_NEG = 1e9
-
-
-# --- shared primitives ------------------------------------------------------------------------
-def pos2posemb2d(pos: Tensor, num_pos_feats: int = 128, temperature: float = 10000.0) -> Tensor:
-    """Sine embedding of normalised 2D points (official ``pos2posemb2d``).
-
-    The official code takes ``sin`` of the even and ``cos`` of the odd frequencies of x and y
-    (strided slices, two stacks, a concat); written here as one product and one sine,
-    ``sin(pos @ M + phase)`` with phase pi/2 on the odd channels (cos a = sin(a + pi/2)) and
-    ``M`` (2, 2F) holding 2 pi / dim_t in y's block and x's: 3 operators in the graph instead of
-    13 (the motion graph has 17 of these). Within 2e-6 of the official formula on [0, 1]
-    (``tests/model/test_motion_former.py``).
-
-    Args:
-        pos: (..., 2) points in [0, 1] (x, y).
-    Returns:
-        (..., 2 * num_pos_feats): [embed(y), embed(x)].
-    """
-    m, phase = _posemb_constants(num_pos_feats, float(temperature))
-    return torch.sin(torch.matmul(pos, m.to(pos.device)) + phase.to(pos.device))
-
-
-@functools.lru_cache(maxsize=8)
-def _posemb_constants(f: int, temperature: float) -> tuple[Tensor, Tensor]:
-    """``pos2posemb2d``'s (2, 2F) frequencies and (2F,) phases (constants of the graph), made
-    outside inference mode so that a training step may save them for backward."""
-    with torch.inference_mode(False), torch.no_grad():
-        dim_t = torch.arange(f, dtype=torch.float64)
-        dim_t = temperature ** (2.0 * torch.div(dim_t, 2, rounding_mode="floor") / f)
-        freq = (2.0 * math.pi / dim_t).to(torch.float32)
-        m = torch.zeros(2, 2 * f, dtype=torch.float32)
-        m[1, :f] = freq  # y first, as the official cat((pos_y, pos_x))
-        m[0, f:] = freq
-        phase = (torch.arange(2 * f) % 2).to(torch.float32) * (math.pi / 2)
-    return m, phase
-
-
-class MLP(nn.Module):
-    """DETR's MLP: ``num_layers`` linears (``layers.i``) with ReLU between them."""
-
-    def __init__(self, input_dim: int, hidden_dim: int, output_dim: int, num_layers: int) -> None:
-        super().__init__()
-        dims_in = [input_dim] + [hidden_dim] * (num_layers - 1)
-        dims_out = [hidden_dim] * (num_layers - 1) + [output_dim]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims_in, dims_out, strict=True))
-
-    def forward(self, x: Tensor) -> Tensor:
-        for i, layer in enumerate(self.layers):
-            x = layer(x)
-            if i < len(self.layers) - 1:
-                x = F.relu(x)
-        return x
-
-
-def embedding_mlp(in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:
-    """Linear-ReLU-Linear (indices 0 and 2, the official embedding layers)."""
-    return nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim))
-
-
-class MultiheadAttention(nn.Module):
-    """Batch-first multi-head attention with ``nn.MultiheadAttention``'s parameters.
-
-    ``in_proj_weight`` (3D, D), ``in_proj_bias`` (3D,), ``out_proj`` (D, D): the official
-    tensors load unchanged. Masks are float "allowed" masks (1 = attend) that broadcast to
-    (B, heads, Q, S); a query whose keys are all masked gets a zero attention output (then
-    ``out_proj``'s bias), never NaN.
-    """
-
-    def __init__(self, embed_dims: int, num_heads: int, dropout: float = 0.0) -> None:
-        super().__init__()
-        if embed_dims % num_heads:
-            raise ValueError(f"embed_dims {embed_dims} is not divisible by num_heads {num_heads}")
-        self.embed_dims, self.num_heads = embed_dims, num_heads
-        self.in_proj_weight = nn.Parameter(torch.empty(3 * embed_dims, embed_dims))
-        self.in_proj_bias = nn.Parameter(torch.zeros(3 * embed_dims))
-        self.out_proj = nn.Linear(embed_dims, embed_dims)
-        self.dropout = nn.Dropout(dropout)
-        nn.init.xavier_uniform_(self.in_proj_weight)
-        nn.init.zeros_(self.out_proj.bias)
-
-    def forward(
-        self,
-        query: Tensor,
-        key: Tensor,
-        value: Tensor,
-        key_mask: Tensor | None = None,
-        attn_mask: Tensor | None = None,
-    ) -> Tensor:
-        """Args: query (B, Q, D); key, value (B, S, D); key_mask (B, S) float, 1 = valid;
-        attn_mask broadcastable to (B, heads, Q, S), 1 = allowed. Returns (B, Q, D)."""
-        b, nq, d = query.shape
-        ns = key.shape[1]
-        h = self.num_heads
-        wq, wk, wv = (
-            self.in_proj_weight[:d],
-            self.in_proj_weight[d : 2 * d],
-            self.in_proj_weight[2 * d :],
-        )
-        bq, bk, bv = self.in_proj_bias[:d], self.in_proj_bias[d : 2 * d], self.in_proj_bias[2 * d :]
-        dh = d // h
-        q = F.linear(query, wq, bq).view(b, nq, h, dh).transpose(1, 2)  # (B, h, Q, dh)
-        q = q * (1.0 / math.sqrt(dh))
-        # few queries against many keys (the planner's one query on the BEV: h * Q < D < S):
-        # the key and value projections fold into the query and the result
-        # (``model.attention_fold``; short key sets keep the plain form: fewer, larger ops)
-        fold = h * nq < d < ns
-        if fold:
-            scores = folded_scores(q, wk, bk, key.transpose(1, 2))  # (B, h, Q, S)
-        else:
-            k = F.linear(key, wk, bk).view(b, ns, h, dh).transpose(1, 2)  # (B, h, S, dh)
-            scores = torch.matmul(q, k.transpose(-1, -2))  # (B, h, Q, S)
-        allowed = None
-        if key_mask is not None:
-            allowed = key_mask.to(scores.dtype)[:, None, None, :]
-        if attn_mask is not None:
-            am = attn_mask.to(scores.dtype)
-            allowed = am if allowed is None else allowed * am
-        if allowed is not None:
-            weights = torch.softmax(scores - (1.0 - allowed) * MASK_NEG, dim=-1) * allowed
-        else:
-            weights = torch.softmax(scores, dim=-1)
-        weights = self.dropout(weights)
-        if fold:  # masked rows may sum to less than one
-            out = folded_values(weights, value.transpose(1, 2), wv, bv, rows_sum_to_one=False)
-        else:
-            v = F.linear(value, wv, bv).view(b, ns, h, dh).transpose(1, 2)
-            out = torch.matmul(weights, v)  # (B, h, Q, dh)
-        return self.out_proj(out.transpose(1, 2).reshape(b, nq, d))
-
-
-class TransformerEncoderLayer(nn.Module):
-    """Post-norm encoder layer, ``nn.TransformerEncoderLayer`` names (ReLU, batch-first)."""
-
-    def __init__(self, d_model: int, nhead: int, dim_feedforward: int, dropout: float) -> None:
-        super().__init__()
-        self.self_attn = MultiheadAttention(d_model, nhead, dropout)
-        self.linear1 = nn.Linear(d_model, dim_feedforward)
-        self.linear2 = nn.Linear(dim_feedforward, d_model)
-        self.norm1 = nn.LayerNorm(d_model)
-        self.norm2 = nn.LayerNorm(d_model)
-        self.dropout = nn.Dropout(dropout)
-        self.dropout1 = nn.Dropout(dropout)
-        self.dropout2 = nn.Dropout(dropout)
-
-    def forward(self, x: Tensor, key_mask: Tensor | None = None) -> Tensor:
-        """x (B, S, D) -> (B, S, D)."""
-        x = self.norm1(x + self.dropout1(self.self_attn(x, x, x, key_mask=key_mask)))
-        ff = self.linear2(self.dropout(F.relu(self.linear1(x))))
-        return self.norm2(x + self.dropout2(ff))
-
-
-class TransformerDecoderLayer(nn.Module):
-    """Post-norm decoder layer, ``nn.TransformerDecoderLayer`` names (ReLU, batch-first)."""
-
-    def __init__(self, d_model: int, nhead: int, dim_feedforward: int, dropout: float) -> None:
-        super().__init__()
-        self.self_attn = MultiheadAttention(d_model, nhead, dropout)
-        self.multihead_attn = MultiheadAttention(d_model, nhead, dropout)
-        self.linear1 = nn.Linear(d_model, dim_feedforward)
-        self.linear2 = nn.Linear(dim_feedforward, d_model)
-        self.norm1 = nn.LayerNorm(d_model)
-        self.norm2 = nn.LayerNorm(d_model)
-        self.norm3 = nn.LayerNorm(d_model)
-        self.dropout = nn.Dropout(dropout)
-        self.dropout1 = nn.Dropout(dropout)
-        self.dropout2 = nn.Dropout(dropout)
-        self.dropout3 = nn.Dropout(dropout)
-
-    def self_block(self, x: Tensor) -> Tensor:
-        """x (N, S, D) -> norm1(x + self_attn(x))."""
-        return self.norm1(x + self.dropout1(self.self_attn(x, x, x)))
-
-    def cross_ffn_block(
-        self, x: Tensor, memory: Tensor, memory_mask: Tensor | None = None
-    ) -> Tensor:
-        """x (B, Q, D), memory (B, S, D), memory_mask (B, S) 1 = valid -> (B, Q, D)."""
-        ca = self.multihead_attn(x, memory, memory, key_mask=memory_mask)
-        x = self.norm2(x + self.dropout2(ca))
-        ff = self.linear2(self.dropout(F.relu(self.linear1(x))))
-        return self.norm3(x + self.dropout3(ff))
-
-    def forward(self, x: Tensor, memory: Tensor, memory_mask: Tensor | None = None) -> Tensor:
-        """x (B, Q, D), memory (B, S, D) -> (B, Q, D)."""
-        return self.cross_ffn_block(self.self_block(x), memory, memory_mask)
-
-
-class FFN(nn.Module):
-    """mmcv's ``FFN`` with identity: x + layers(x); names ``layers.0.0``, ``layers.1``."""
-
-    def __init__(self, embed_dims: int, feedforward_channels: int, dropout: float) -> None:
-        super().__init__()
-        self.layers = nn.Sequential(
-            nn.Sequential(
-                nn.Linear(embed_dims, feedforward_channels), nn.ReLU(), nn.Dropout(dropout)
-            ),
-            nn.Linear(feedforward_channels, embed_dims),
-            nn.Dropout(dropout),
-        )
-
-    def forward(self, x: Tensor) -> Tensor:
-        return x + self.layers(x)
+from uniad.model.layers import (
+    FFN,
+    TransformerDecoderLayer,
+    TransformerEncoderLayer,
+    cls_branch,
+    embedding_mlp,
+    pos2posemb2d,
+    reg_branch,
+)
 
 
 def rotate(xy: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
@@ -505,24 +303,8 @@ class MotionHead(nn.Module):
             bev_hw=(grid.ny, grid.nx),
             dropout=dropout,
         )
-        self.traj_cls_branches = nn.ModuleList(
-            nn.Sequential(
-                nn.Linear(d, d),
-                nn.LayerNorm(d),
-                nn.ReLU(),
-                nn.Linear(d, d),
-                nn.LayerNorm(d),
-                nn.ReLU(),
-                nn.Linear(d, 1),
-            )
-            for _ in range(num_layers)
-        )
-        self.traj_reg_branches = nn.ModuleList(
-            nn.Sequential(
-                nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d), nn.ReLU(), nn.Linear(d, steps * 5)
-            )
-            for _ in range(num_layers)
-        )
+        self.traj_cls_branches = nn.ModuleList(cls_branch(d, 1) for _ in range(num_layers))
+        self.traj_reg_branches = nn.ModuleList(reg_branch(d, steps * 5) for _ in range(num_layers))
         for branch in self.traj_cls_branches:  # mmdet bias_init_with_prob(0.01)
             nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
 
@@ -696,48 +478,3 @@ def build_motion_head(cfg: UniADConfig) -> MotionHead:
         ffn_dim=m.ffn_dim,
         grid=cfg.grid(),
     )
-
-
-# --- official checkpoint names ------------------------------------------------------------------
-#: Official prediction/planning tensors with no counterpart here, and why.
-UNMAPPED_OFFICIAL_PREDICTION: dict[str, str] = {
-    "motion_head.layer_track_query_fuser.": "unused by the official forward (it takes the last "
-    "track-query layer, track_query[:, -1])",
-    "occ_head.transformer_decoder.post_norm.": "unused by the official forward (OccHead calls the "
-    "decoder layers one by one and never applies post_norm)",
-}
-
-#: Our tensors that are copies of an official tensor of another module (converted by copying).
-COPIED_FROM_OFFICIAL: dict[str, str] = {
-    "occ_head.boxes_query_embedding_layer.": "motion_head.boxes_query_embedding_layer.",
-    "planning_head.positional_encoding.": "pts_bbox_head.positional_encoding.",
-}
-
-#: Our tensors that the official state dict does not hold (loaded from a file officially).
-OURS_ONLY_PREDICTION: dict[str, str] = {
-    "motion_head.kmeans_anchors": "official: read from motion_anchor_infos_mode6.pkl, here a "
-    "buffer computed from the training data (model.anchors)",
-}
-
-
-def official_name_map_prediction(our_state_dict_keys: list[str]) -> dict[str, str]:
-    """Official ``uniad_base_e2e.pth`` name of every ``motion_head.*``, ``occ_head.*`` and
-    ``planning_head.*`` key of ours that has one.
-
-    Names are identical except ``COPIED_FROM_OFFICIAL`` (two of ours read the same official
-    tensor as another module); ``OURS_ONLY_PREDICTION`` keys and keys outside the three heads
-    are left out. Shapes are equal in the ``base`` config (tested).
-    """
-    out: dict[str, str] = {}
-    for key in our_state_dict_keys:
-        if not key.startswith(("motion_head.", "occ_head.", "planning_head.")):
-            continue
-        if key in OURS_ONLY_PREDICTION:
-            continue
-        for ours, official in COPIED_FROM_OFFICIAL.items():
-            if key.startswith(ours):
-                out[key] = official + key[len(ours) :]
-                break
-        else:
-            out[key] = key
-    return out

@@ -27,7 +27,14 @@ from torch import Tensor, nn
 
 from uniad.conventions import BEVGrid
 from uniad.model.config import UniADConfig
-from uniad.model.motion_former import FFN, MLP, MultiheadAttention, embedding_mlp, pos2posemb2d
+from uniad.model.layers import (
+    FFN,
+    MLP,
+    ConvModule,
+    MultiheadAttention,
+    embedding_mlp,
+    pos2posemb2d,
+)
 
 #: Occupancy logit of invalid agent slots (sigmoid ~ 2e-9).
 INVALID_LOGIT = -20.0
@@ -38,18 +45,6 @@ def _half(n: int) -> int:
     return (n + 1) // 2
 
 
-class ConvModule(nn.Module):
-    """mmcv ConvModule: conv (no bias) -> BatchNorm (``bn``) -> ReLU."""
-
-    def __init__(self, in_channels: int, out_channels: int) -> None:
-        super().__init__()
-        self.conv = nn.Conv2d(in_channels, out_channels, 3, padding=1, bias=False)
-        self.bn = nn.BatchNorm2d(out_channels)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return F.relu(self.bn(self.conv(x)))
-
-
 class SimpleConv2d(nn.Module):
     """``num_conv - 1`` ConvModules then a 1x1 conv with bias (official ``bev_light_proj``)."""
 
@@ -58,7 +53,7 @@ class SimpleConv2d(nn.Module):
         layers: list[nn.Module] = []
         c = in_channels
         for _ in range(num_conv - 1):
-            layers.append(ConvModule(c, conv_channels))
+            layers.append(ConvModule(c, conv_channels, 3, padding=1, norm=True, act=True))
             c = conv_channels
         layers.append(nn.Conv2d(c, out_channels, 1, bias=True))
         self.conv_layers = nn.Sequential(*layers)

@@ -20,25 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uniad.model.config import UniADConfig
-from uniad.model.motion_former import TransformerDecoderLayer
-
-
-class LearnedPositionalEncoding(nn.Module):
-    """mmdet ``LearnedPositionalEncoding``: (H, D/2) row and (W, D/2) column embeddings."""
-
-    def __init__(self, num_feats: int, row_num_embed: int, col_num_embed: int) -> None:
-        super().__init__()
-        self.row_embed = nn.Embedding(row_num_embed, num_feats)
-        self.col_embed = nn.Embedding(col_num_embed, num_feats)
-        nn.init.uniform_(self.row_embed.weight)
-        nn.init.uniform_(self.col_embed.weight)
-
-    def forward(self) -> Tensor:
-        """(H*W, D) row-major over (H, W): [col embedding | row embedding]."""
-        h, w = self.row_embed.num_embeddings, self.col_embed.num_embeddings
-        x = self.col_embed.weight[None, :, :].expand(h, w, -1)
-        y = self.row_embed.weight[:, None, :].expand(h, w, -1)
-        return torch.cat([x, y], dim=-1).reshape(h * w, -1)
+from uniad.model.layers import LearnedPositionalEncoding, TransformerDecoderLayer
 
 
 class _Decoder(nn.Module):
@@ -148,7 +130,8 @@ class PlanningHead(nn.Module):
         plan_query = plan_query.max(dim=1, keepdim=True)[0]  # (B, 1, D), max over modes
         plan_query = plan_query + self.pos_embed.weight[None]
 
-        feat = bev + self.positional_encoding()[None]  # (B, H*W, D)
+        # (H*W, D) with a new batch axis, not (1, H*W, D): the exported planner graph's shape ops
+        feat = bev + self.positional_encoding(batch_dim=False)[None]  # (B, H*W, D)
         if self.bev_adapter is not None:
             fmap = feat.transpose(1, 2).reshape(b, d, h, w)
             fmap = fmap + self.bev_adapter(fmap)  # residual adapter

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from uniad.model.track_former import MultiheadAttention
+from uniad.model.layers import TrackAttention
 
 
 class QueryInteractionModule(nn.Module):
@@ -27,7 +27,7 @@ class QueryInteractionModule(nn.Module):
     def __init__(self, *, embed_dims: int, num_heads: int, ffn_dim: int) -> None:
         super().__init__()
         d = embed_dims
-        self.self_attn = MultiheadAttention(d, num_heads)
+        self.self_attn = TrackAttention(d, num_heads)
         self.linear1 = nn.Linear(d, ffn_dim)
         self.linear2 = nn.Linear(ffn_dim, d)
         self.norm1 = nn.LayerNorm(d)

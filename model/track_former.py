@@ -39,64 +39,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from uniad.model.deformable_attention import MultiScaleDeformableAttention
+from uniad.model.layers import TrackAttention, cls_branch, inverse_sigmoid, reg_branch
 
 #: Detection-query initialisations (see the module docstring).
 QUERY_INITS = ("learned", "bev_heatmap")
 
-#: Additive attention bias of a masked key (finite, so a fully masked row stays NaN-free).
-MASK_BIAS = -1e9
 #: |heatmap logit| above which BEV query selection ranks cells by index alone (sigmoid 1 - 2e-28)
 LOGIT_CLAMP = 64.0
-
-
-def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
-    """logit(x) with x clamped to [eps, 1 - eps] (mmdet's ``inverse_sigmoid``)."""
-    x = x.clamp(0.0, 1.0)
-    return torch.log(x.clamp(min=eps) / (1.0 - x).clamp(min=eps))
-
-
-def key_bias(mask: Tensor) -> Tensor:
-    """(B, S) float mask (1 = valid key) -> (B, 1, 1, S) additive attention bias."""
-    return ((1.0 - mask) * MASK_BIAS)[:, None, None, :]
-
-
-class MultiheadAttention(nn.Module):
-    """Batch-first multi-head attention with ``torch.nn.MultiheadAttention``'s parameter names.
-
-    ``in_proj_weight`` (3D, D), ``in_proj_bias`` (3D,), ``out_proj`` Linear(D, D), so official
-    ``nn.MultiheadAttention`` tensors load unchanged. Written with matmul + softmax (no fused
-    kernels) so it exports to ONNX exactly; key masks are additive biases.
-    """
-
-    def __init__(self, embed_dims: int, num_heads: int) -> None:
-        super().__init__()
-        if embed_dims % num_heads:
-            raise ValueError(f"embed_dims {embed_dims} is not divisible by num_heads {num_heads}")
-        self.embed_dims, self.num_heads = embed_dims, num_heads
-        self.in_proj_weight = nn.Parameter(torch.empty(3 * embed_dims, embed_dims))
-        self.in_proj_bias = nn.Parameter(torch.zeros(3 * embed_dims))
-        self.out_proj = nn.Linear(embed_dims, embed_dims)
-        nn.init.xavier_uniform_(self.in_proj_weight)
-        nn.init.zeros_(self.out_proj.bias)
-
-    def forward(
-        self, query: Tensor, key: Tensor, value: Tensor, key_mask: Tensor | None = None
-    ) -> Tensor:
-        """query (B, Lq, D), key / value (B, Lk, D), key_mask (B, Lk) 1 = valid -> (B, Lq, D)."""
-        b, lq, d = query.shape
-        lk = key.shape[1]
-        h, dh = self.num_heads, d // self.num_heads
-        w, bias = self.in_proj_weight, self.in_proj_bias  # slices, not chunk: plain ONNX Slice
-        w_q, w_k, w_v = w[:d], w[d : 2 * d], w[2 * d :]
-        b_q, b_k, b_v = bias[:d], bias[d : 2 * d], bias[2 * d :]
-        q = F.linear(query, w_q, b_q).view(b, lq, h, dh).transpose(1, 2)  # (B, h, Lq, dh)
-        k = F.linear(key, w_k, b_k).view(b, lk, h, dh).transpose(1, 2)  # (B, h, Lk, dh)
-        v = F.linear(value, w_v, b_v).view(b, lk, h, dh).transpose(1, 2)
-        logits = torch.matmul(q, k.transpose(-2, -1)) * (1.0 / math.sqrt(dh))  # (B, h, Lq, Lk)
-        if key_mask is not None:
-            logits = logits + key_bias(key_mask)
-        out = torch.matmul(logits.softmax(-1), v)  # (B, h, Lq, dh)
-        return self.out_proj(out.transpose(1, 2).reshape(b, lq, d))
 
 
 class TrackDecoderLayer(nn.Module):
@@ -104,7 +53,7 @@ class TrackDecoderLayer(nn.Module):
 
     def __init__(self, *, embed_dims: int, num_heads: int, num_points: int, ffn_dim: int) -> None:
         super().__init__()
-        self.self_attn = MultiheadAttention(embed_dims, num_heads)
+        self.self_attn = TrackAttention(embed_dims, num_heads)
         self.cross_attn = MultiScaleDeformableAttention(
             embed_dims=embed_dims, num_heads=num_heads, num_levels=1, num_points=num_points
         )
@@ -135,30 +84,6 @@ class TrackDecoderLayer(nn.Module):
             )
         )  # fmt: skip
         return self.norm3(query + self.ffn(query))
-
-
-def _cls_branch(d: int, num_classes: int) -> nn.Sequential:
-    # official: (Linear, LayerNorm, ReLU) x 2, Linear
-    return nn.Sequential(
-        nn.Linear(d, d),
-        nn.LayerNorm(d),
-        nn.ReLU(inplace=True),
-        nn.Linear(d, d),
-        nn.LayerNorm(d),
-        nn.ReLU(inplace=True),
-        nn.Linear(d, num_classes),
-    )
-
-
-def _reg_branch(d: int, out: int) -> nn.Sequential:
-    # official: (Linear, ReLU) x 2, Linear
-    return nn.Sequential(
-        nn.Linear(d, d),
-        nn.ReLU(inplace=True),
-        nn.Linear(d, d),
-        nn.ReLU(inplace=True),
-        nn.Linear(d, out),
-    )
 
 
 class TrackFormer(nn.Module):
@@ -210,12 +135,10 @@ class TrackFormer(nn.Module):
             )
             for _ in range(decoder_layers)
         )
-        self.cls_branches = nn.ModuleList(
-            _cls_branch(d, num_classes) for _ in range(decoder_layers)
-        )
-        self.reg_branches = nn.ModuleList(_reg_branch(d, 10) for _ in range(decoder_layers))
+        self.cls_branches = nn.ModuleList(cls_branch(d, num_classes) for _ in range(decoder_layers))
+        self.reg_branches = nn.ModuleList(reg_branch(d, 10) for _ in range(decoder_layers))
         self.past_traj_reg_branches = nn.ModuleList(
-            _reg_branch(d, (past_steps + fut_steps) * 2) for _ in range(decoder_layers)
+            reg_branch(d, (past_steps + fut_steps) * 2) for _ in range(decoder_layers)
         )
         if query_init not in QUERY_INITS:
             raise ValueError(

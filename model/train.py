@@ -3,7 +3,8 @@
 Stage 1 trains tracking + mapping (image encoder, BEV encoder, TrackFormer, MapFormer);
 stage 2 trains all five tasks end to end with the image encoder and the BEV encoder frozen,
 as the paper does. Clips of ``queue_len`` consecutive keyframes (3, the official queue length)
-carry track ids from frame to frame inside ``UniAD.forward_train``.
+carry track ids from frame to frame inside ``model.clip.ClipLoop``, which returns the losses of
+``model.criterion``.
 
 Everything needed to continue exactly is in the checkpoint: model, optimizer, scheduler, the
 torch / numpy / python RNG states and the data position (stage, epoch, index in the epoch's
@@ -240,8 +241,9 @@ def run_training(args: argparse.Namespace) -> int:
 
     from uniad.dataset import NuScenesDataset
     from uniad.model.checkpoint import load_checkpoint, save_checkpoint
+    from uniad.model.clip import ClipLoop, StreamCarry, TrainLifecycle
     from uniad.model.dataset import ClipDataset, clip_indices, stream_indices
-    from uniad.model.uniad import StreamCarry, build_uniad
+    from uniad.model.uniad import build_uniad
 
     s = _settings_from_args(args)
     out = Path(s.out)
@@ -307,8 +309,15 @@ def run_training(args: argparse.Namespace) -> int:
         else:
             traj, labels = collect_agent_trajectories(base, base.scene_names())
             model.set_motion_anchors(traj, labels, seed=s.seed)
-    model.qim_birth_score, model.qim_active_dist = s.birth_score, s.active_dist
-    model.qim_background_dist, model.qim_false_births = s.background_dist, s.false_births
+    loop = ClipLoop(
+        model,
+        lifecycle=TrainLifecycle(
+            birth_score=s.birth_score,
+            active_dist=s.active_dist,
+            background_dist=s.background_dist,
+            false_births=s.false_births,
+        ),
+    )
 
     info = {
         "config": cfg.name,
@@ -390,9 +399,9 @@ def run_training(args: argparse.Namespace) -> int:
                 t0 = time.time()
                 if s.stream:
                     prev = carry[0] if continues[progress["pos"]] else None
-                    losses, carry[0] = model.forward_stream(clip, stage, prev)
+                    losses, carry[0] = loop.forward_stream(clip, stage, prev)
                 else:
-                    losses = model.forward_train(clip, stage=stage)
+                    losses = loop.forward_train(clip, stage=stage)
                 loss = losses["loss"]
                 optimizer.zero_grad(set_to_none=True)
                 if torch.isfinite(loss):

@@ -75,12 +75,6 @@ def box_cxcywh_to_xyxy(b: Tensor) -> Tensor:
     return torch.stack([cx - 0.5 * w, cy - 0.5 * h, cx + 0.5 * w, cy + 0.5 * h], -1)
 
 
-def box_xyxy_to_cxcywh(b: Tensor) -> Tensor:
-    """(..., 4) (x1, y1, x2, y2) -> (..., 4) (cx, cy, w, h)."""
-    x1, y1, x2, y2 = b.unbind(-1)
-    return torch.stack([(x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1], -1)
-
-
 def generalized_box_iou(boxes1: Tensor, boxes2: Tensor) -> Tensor:
     """Pairwise GIoU of (N, 4) and (M, 4) boxes in (cx, cy, w, h) -> (N, M) in [-1, 1]."""
     a, b = box_cxcywh_to_xyxy(boxes1), box_cxcywh_to_xyxy(boxes2)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import onnxruntime as ort
 import pytest
@@ -11,19 +9,16 @@ import torch
 
 from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
-from uniad.model.config import base, nano
-from uniad.model.deformable_attention import ms_deform_attn_naive
-from uniad.model.losses.motion_loss import bivariate_gaussian_nll, motion_loss
-from uniad.model.motion_former import (
+from uniad.model.checkpoint import (
     COPIED_FROM_OFFICIAL,
     OURS_ONLY_PREDICTION,
     UNMAPPED_OFFICIAL_PREDICTION,
-    MotionDeformableAttention,
-    MultiheadAttention,
-    build_motion_head,
-    official_name_map_prediction,
-    pos2posemb2d,
+    official_name,
 )
+from uniad.model.config import base, nano
+from uniad.model.deformable_attention import ms_deform_attn_naive
+from uniad.model.losses.motion_loss import bivariate_gaussian_nll, motion_loss
+from uniad.model.motion_former import MotionDeformableAttention, build_motion_head
 
 CFG = nano()
 NA, M, D, K, T = CFG.max_agents, CFG.map.num_thing_queries, CFG.embed_dims, 6, 12
@@ -218,32 +213,6 @@ def test_loss_rejects_wrong_shapes() -> None:
         )
 
 
-def official_pos2posemb2d(pos: torch.Tensor, f: int, temperature: float = 10000.0) -> torch.Tensor:
-    """The official ``pos2posemb2d`` (UniAD ``models/utils/functional.py``), written out."""
-    scale = 2 * math.pi
-    pos = pos * scale
-    dim_t = torch.arange(f, dtype=torch.float32)
-    dim_t = temperature ** (2 * (dim_t // 2) / f)
-    pos_x = pos[..., 0, None] / dim_t
-    pos_y = pos[..., 1, None] / dim_t
-    pos_x = torch.stack((pos_x[..., 0::2].sin(), pos_x[..., 1::2].cos()), dim=-1).flatten(-2)
-    pos_y = torch.stack((pos_y[..., 0::2].sin(), pos_y[..., 1::2].cos()), dim=-1).flatten(-2)
-    return torch.cat((pos_y, pos_x), dim=-1)
-
-
-@pytest.mark.parametrize("feats", [16, 128])
-def test_pos2posemb2d_matches_the_official_sine_embedding(feats: int) -> None:
-    torch.manual_seed(feats)
-    pos = torch.rand(3, 7, 5, 2) * 1.2 - 0.1  # a little outside [0, 1] too
-    ours = pos2posemb2d(pos, feats)
-    assert ours.shape == (3, 7, 5, 2 * feats)
-    torch.testing.assert_close(ours, official_pos2posemb2d(pos, feats), atol=2e-6, rtol=0)
-    # the channels are [y | x]: moving x leaves the first half alone
-    moved = pos2posemb2d(pos + torch.tensor([0.3, 0.0]), feats)
-    torch.testing.assert_close(moved[..., :feats], ours[..., :feats], atol=0, rtol=0)
-    assert not torch.allclose(moved[..., feats:], ours[..., feats:])
-
-
 def test_motion_deformable_attention_matches_the_official_layout() -> None:
     """Step-major samples and the permuted ``output_proj`` columns against the official order:
     samples (query, step), concatenated per query, Linear(ns * D, D), with the python-loop
@@ -269,40 +238,6 @@ def test_motion_deformable_attention_matches_the_official_layout() -> None:
         sampled = ms_deform_attn_naive(v, [(h, w)], loc, wts)  # (B, Q * ns, D)
         ref = query + att.output_proj(sampled.view(b, nq, ns * d)).view(b, a, k, d)
     torch.testing.assert_close(ours, ref, atol=1e-5, rtol=0)
-
-
-def test_masked_attention_matches_torch() -> None:
-    torch.manual_seed(0)
-    ours = MultiheadAttention(32, 4).eval()
-    ref = torch.nn.MultiheadAttention(32, 4, batch_first=True).eval()
-    ref.load_state_dict(ours.state_dict())
-    q, k = torch.randn(2, 5, 32), torch.randn(2, 7, 32)
-    mask = torch.ones(2, 7)
-    mask[:, 4:] = 0
-    with torch.no_grad():
-        a = ours(q, k, k, key_mask=mask)
-        b = ref(q, k, k, key_padding_mask=mask < 0.5)[0]
-    torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
-
-
-@pytest.mark.parametrize("queries", [1, 3])  # 4 heads x Q < 32 dims < 40 keys: the folded form
-def test_few_queries_on_many_keys_fold_the_projections_exactly(queries: int) -> None:
-    torch.manual_seed(queries)
-    ours = MultiheadAttention(32, 4).eval()
-    ref = torch.nn.MultiheadAttention(32, 4, batch_first=True).eval()
-    with torch.no_grad():
-        ours.in_proj_bias.normal_()  # the folded bias terms must count
-        ref.load_state_dict(ours.state_dict())
-        q, k, v = torch.randn(2, queries, 32), torch.randn(2, 40, 32), torch.randn(2, 40, 32)
-        mask = torch.ones(2, 40)
-        mask[0, 30:] = 0
-        torch.testing.assert_close(ours(q, k, v), ref(q, k, v)[0], atol=1e-5, rtol=1e-5)
-        a = ours(q, k, v, key_mask=mask)
-        b = ref(q, k, v, key_padding_mask=mask < 0.5)[0]
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
-        # every key masked: zero attention output (out_proj's bias only), never NaN
-        none = ours(q, k, v, key_mask=torch.zeros(2, 40))
-        torch.testing.assert_close(none, ours.out_proj.bias.expand_as(none))
 
 
 class _Graph(torch.nn.Module):
@@ -344,7 +279,7 @@ def test_base_parameters_have_the_official_shapes() -> None:
     )
     official = dict(line.split("\t") for line in text.splitlines() if line.strip())
     ours = {f"motion_head.{k}": v for k, v in build_motion_head(base()).state_dict().items()}
-    mapping = official_name_map_prediction(list(ours))
+    mapping = {k: official_name(k) for k in ours if official_name(k) is not None}
     assert set(ours) - set(mapping) == set(OURS_ONLY_PREDICTION)
     for k, off in mapping.items():
         assert off in official, k

@@ -9,9 +9,9 @@ import torch
 
 from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
+from uniad.model.checkpoint import UNMAPPED_OFFICIAL_PREDICTION, official_name
 from uniad.model.config import OccConfig, base, nano
 from uniad.model.losses.occ_loss import occ_loss
-from uniad.model.motion_former import UNMAPPED_OFFICIAL_PREDICTION, official_name_map_prediction
 from uniad.model.occ_former import INVALID_LOGIT, OccHead, build_occ_head
 
 CFG = nano()
@@ -176,7 +176,7 @@ def test_base_parameters_have_the_official_shapes() -> None:
     )
     official = dict(line.split("\t") for line in text.splitlines() if line.strip())
     ours = {f"occ_head.{k}": v for k, v in build_occ_head(base()).state_dict().items()}
-    mapping = official_name_map_prediction(list(ours))
+    mapping = {k: official_name(k) for k in ours if official_name(k) is not None}
     assert set(mapping) == set(ours)
     for k, off in mapping.items():
         assert off in official, k

@@ -9,6 +9,7 @@ import torch
 
 from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import graph_specs
+from uniad.model.checkpoint import official_name
 from uniad.model.config import base, nano
 from uniad.model.losses.planning_loss import (
     COLLISION_TERMS,
@@ -16,7 +17,6 @@ from uniad.model.losses.planning_loss import (
     heading_from_trajectory,
     planning_loss,
 )
-from uniad.model.motion_former import official_name_map_prediction
 from uniad.model.planner import PlanningHead, build_planning_head
 
 CFG = nano()
@@ -183,7 +183,7 @@ def test_base_parameters_have_the_official_shapes() -> None:
     )
     official = dict(line.split("\t") for line in text.splitlines() if line.strip())
     ours = {f"planning_head.{k}": v for k, v in build_planning_head(base()).state_dict().items()}
-    mapping = official_name_map_prediction(list(ours))
+    mapping = {k: official_name(k) for k in ours if official_name(k) is not None}
     assert set(mapping) == set(ours)
     for k, off in mapping.items():
         assert off in official, k

@@ -8,7 +8,7 @@ import torch
 from uniad.model.matcher import assign_targets, hungarian_match, next_slots
 from uniad.model.memory_bank import MemoryBank
 from uniad.model.query_interaction import QueryInteractionModule
-from uniad.model.track_former import MultiheadAttention, TrackFormer, compensate_refs
+from uniad.model.track_former import TrackFormer, compensate_refs
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -84,18 +84,6 @@ def test_empty_slots_do_not_change_live_candidates(track):
     tq3[0, 0] += 3.0
     c = track(bev, tq3, tr, tm)
     assert not torch.allclose(a["cls_logits"][:, :ND], c["cls_logits"][:, :ND], atol=1e-5)
-
-
-def test_multihead_attention_matches_torch_with_official_names():
-    torch.manual_seed(0)
-    ours = MultiheadAttention(D, 4)
-    ref = torch.nn.MultiheadAttention(D, 4, batch_first=True)
-    ref.load_state_dict(ours.state_dict())  # same tensor names and shapes
-    q, k = torch.randn(2, 5, D), torch.randn(2, 7, D)
-    mask = torch.ones(2, 7)
-    mask[1, 4:] = 0
-    exp, _ = ref(q, k, k, key_padding_mask=mask == 0)
-    assert torch.allclose(ours(q, k, k, mask), exp, atol=1e-5)
 
 
 def test_memory_bank_refines_only_slots_with_fresh_memory():
