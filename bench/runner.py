@@ -287,8 +287,6 @@ def run_bench(args: argparse.Namespace) -> int:
     (out / "bench.md").write_text(md)
     chart(report, out / "latency_breakdown.png")
     print(md)
-    print(
-        f"wrote {out / 'bench.json'}, {out / 'bench.md'}, {out / 'latency_breakdown.png'}"
-    )
+    print(f"wrote {out / 'bench.json'}, {out / 'bench.md'}, {out / 'latency_breakdown.png'}")
     tmp_ctx.cleanup()
     return 0

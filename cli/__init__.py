@@ -1,5 +1,8 @@
 """The single entry point ``uniad``: one subcommand per stage of the life cycle.
 
+The top of the import layers: it names each package's ``cli`` module as a string and imports it
+when the parser is built; no package imports this one.
+
 Each package owns its subcommands in its own ``cli.py`` with a ``register(subparsers)``
 function. Those modules import nothing heavy at module level (no torch, no onnxruntime), so
 ``uniad serve`` never loads torch and ``uniad --help`` is fast.
@@ -13,10 +16,10 @@ import sys
 
 #: Packages that register subcommands, in the order they appear in ``--help``.
 _COMMAND_MODULES = (
-    "uniad.world.cli",  # world generate, world show
+    "uniad.world.cli",  # world generate, world show, world bench
     "uniad.model.cli",  # train, info
-    "uniad.export.cli",  # export
-    "uniad.metrics.cli",  # eval
+    "uniad.export.cli",  # export, quantize, release
+    "uniad.metrics.cli",  # eval, calibrate map|occ|tracks
     "uniad.service.cli",  # serve
     "uniad.clients.cli",  # replay
     "uniad.bench.cli",  # bench
@@ -26,7 +29,8 @@ _COMMAND_MODULES = (
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="uniad",
-        description="UniAD inference service: world, train, export, eval, serve, replay, bench.",
+        description="UniAD inference service: world, train, info, export, quantize, release, "
+        "eval, calibrate, serve, replay, bench.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:

@@ -1,6 +1,6 @@
 """``uniad eval``: replay every scene of a split through the served runtime and score it.
 
-What is served is what is measured: each keyframe goes through ``service.runtime.Runtime.step``
+What is served is what is measured: each keyframe goes through ``uniad.runtime.orchestrator.Runtime.step``
 (the ONNX graphs, the tracker, the collision optimizer) exactly as a client's frame would, and
 the metrics read the **result dict** (ARCHITECTURE.md schema). Per keyframe,
 :class:`Evaluator` feeds every accumulator of ``metrics.*`` from the result and the dataset's
@@ -313,7 +313,7 @@ def _check_instances(occ: dict[str, Any]) -> None:
         raise RuntimeError(
             "the occupancy instances rebuilt from the occ graph's logits differ from the result's "
             "merged occupancy: the runtime's merge rule changed; update "
-            "metrics.evaluate.occupancy_instances to match service.runtime"
+            "metrics.evaluate.occupancy_instances to match uniad.runtime.orchestrator"
         )
 
 
@@ -344,7 +344,7 @@ def evaluate_split(
     (``noisy_images``, seeded by ``noise_seed``) before the runtime sees it.
 
     Writes ``out_dir/tracking_submission.json`` and the devkit's output under
-    ``out_dir/tracking/``; the caller writes metrics.json / metrics.md (``metrics.report``).
+    ``out_dir/tracking/``; the caller writes metrics.json / metrics.md (``uniad.metrics.report``).
     """
     from tqdm import tqdm
 

@@ -7,8 +7,8 @@ Exact identities, for attention of a few queries over many keys (heads x queries
     sum_s p_s v_s = W_v (sum_s p_s m_s) + b_v sum_s p_s
 
 cost h * Q * D * S multiply-adds where projecting every key costs S * D * D. Shared by
-MapFormer's mask attention (the stuff head's one query on the BEV, ``model.map_former``) and the
-shared ``MultiheadAttention`` (the planner's one query on the BEV, ``model.layers``); both read
+MapFormer's mask attention (the stuff head's one query on the BEV, ``uniad.model.map_former``) and the
+shared ``MultiheadAttention`` (the planner's one query on the BEV, ``uniad.model.layers``); both read
 the memory channels first, (B, D, S), so neither product needs a transpose of an (S, D) tensor.
 """
 

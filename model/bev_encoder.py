@@ -226,7 +226,7 @@ class BEVEncoder(nn.Module):
         image_size_hw: model input image size (pixels of ``ego2img``).
         num_levels: image feature levels (FPN outputs).
         num_layers, num_heads, num_points_in_pillar, sca_points, tsa_points, ffn_dim: as
-            ``model.config.BEVConfig``.
+            ``uniad.model.config.BEVConfig``.
         can_bus_dim: length of the can-bus vector.
         num_cams: cameras (6).
     """

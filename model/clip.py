@@ -5,9 +5,9 @@ criterion's losses (the official ``forward_train``).
 previous BEV warped by ``prev2curr``, slot reference points compensated for ego motion (and
 moved by their predicted velocity). Between frames it keeps the training track slots
 (``TrainTracks``) with the training twin of the runtime's track lifecycle
-(``model.matcher``: slots follow GT instances, MOTR's random track drop and false-positive
+(``uniad.model.matcher``: slots follow GT instances, MOTR's random track drop and false-positive
 tracks, the ``TrainLifecycle`` options). Each frame's network outputs go to the criterion
-(``model.criterion``); the losses are averaged over the clip. In stage 2 the encoders run
+(``uniad.model.criterion``); the losses are averaged over the clip. In stage 2 the encoders run
 without a graph (they are frozen) and the motion, occupancy and planning heads see what the
 runtime gives them: the slots' decoded boxes and predicted labels, the live-slot mask, the map
 queries scoring at least ``MAP_QUERY_SCORE``.
@@ -86,14 +86,14 @@ class StreamCarry:
 
 @dataclass
 class TrainLifecycle:
-    """The training-time track lifecycle (``model.matcher.next_slots``), used in train mode only.
+    """The training-time track lifecycle (``uniad.model.matcher.next_slots``), used in train mode only.
 
     drop / fp_ratio: MOTR's random track drop and false-positive track rates; birth_score: the
     score a matched detection needs to be born as a training track (0: every matched detection
     is, as in MOTR); active_dist: a training track ends once its centre is that many metres off
     its instance (0: never); background_dist: a training track that far or farther off its
     instance is background in the loss and its instance is matched anew (0: never;
-    ``model.matcher.assign_targets``); false_births: unmatched detections scoring at least this
+    ``uniad.model.matcher.assign_targets``); false_births: unmatched detections scoring at least this
     are born as false training tracks, kept as background while the runtime would report them
     (0: never).
     """

@@ -1,15 +1,15 @@
 """The training criterion: every task's losses of one frame from the network's outputs and the
 frame's targets, apart from the network (as DETR keeps ``SetCriterion`` apart from ``DETR``).
 
-``UniADCriterion`` computes, per frame: the TrackFormer losses (``model.losses.track_loss``,
+``UniADCriterion`` computes, per frame: the TrackFormer losses (``uniad.model.losses.track_loss``,
 the official ``ClipMatcher``: focal + L1 per decoder layer, the ego query, the auxiliary
-trajectories and the BEV heatmap), the MapFormer losses (``model.losses.map_loss``), and in
+trajectories and the BEV heatmap), the MapFormer losses (``uniad.model.losses.map_loss``), and in
 stage 2 the MotionFormer, OccFormer and Planner losses (``motion_loss``, ``occ_loss``,
 ``planning_loss``). The track criterion itself is the network's ``criterion`` attribute, the
 official name: its ``code_weights`` are a tensor of every checkpoint, the official one included.
 
-The assignment of candidates to GT boxes (``model.matcher``) is the clip loop's
-(``model.clip``), since it also decides the next frame's track slots; the criterion takes it
+The assignment of candidates to GT boxes (``uniad.model.matcher``) is the clip loop's
+(``uniad.model.clip``), since it also decides the next frame's track slots; the criterion takes it
 as given: ``target`` per candidate for the track losses, the GT instance each slot follows for
 the motion and occupancy targets.
 """
@@ -144,7 +144,7 @@ class UniADCriterion:
 
     # --- MapFormer -----------------------------------------------------------------------------
     def map(self, map_out: dict[str, Any], fr: dict[str, Any]) -> dict[str, Tensor]:
-        """MapFormer losses (``model.losses.map_loss``); zero when the sample has no map."""
+        """MapFormer losses (``uniad.model.losses.map_loss``); zero when the sample has no map."""
         if not bool(torch.as_tensor(fr.get("has_map", True))):
             return {"map_cls": map_out["map_cls_logits"].sum() * 0.0}
         ds = self.map_mask_downsample

@@ -74,7 +74,7 @@ Frame = dict[str, Any]
 
 def normalize_images(images: np.ndarray) -> torch.Tensor:
     """(6, H, W, 3) uint8 RGB -> (6, 3, H, W) float32 normalised with IMAGE_MEAN_RGB / STD, by
-    the runtime's own ``service.preprocess.normalize_image`` (one normalisation for training
+    the runtime's own ``uniad.runtime.preprocess.normalize_image`` (one normalisation for training
     and serving)."""
     n, h, w, _ = images.shape
     out = np.empty((n, 3, h, w), np.float32)

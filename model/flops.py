@@ -2,7 +2,7 @@
 
 FLOPs are those of ``torch.utils.flop_counter.FlopCounterMode`` (2 x multiply-accumulates of
 matrix products and convolutions; element-wise ops, softmax, normalisation and ``grid_sample``
-are not counted) for one frame with ``model.graphs.example_inputs``: batch 1, six cameras, all
+are not counted) for one frame with ``uniad.model.graphs.example_inputs``: batch 1, six cameras, all
 detection queries and track slots, every agent slot. The count depends only on shapes, so the
 model can live on the meta device (no memory for the base config's weights).
 

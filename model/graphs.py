@@ -190,7 +190,7 @@ def build_graphs(model: UniAD) -> dict[str, nn.Module]:
     Each wrapper takes the model's current train / eval mode without changing its children
     (exporters switch to eval and restore the wrapper's mode recursively afterwards, so a
     wrapper left in the default training mode would turn dropout on in the shared modules).
-    Call ``model.eval()`` before exporting or running the graphs.
+    Call ``uniad.model.eval()`` before exporting or running the graphs.
     """
     return {name: build_graph(model, name) for name in GRAPHS}
 

@@ -249,7 +249,7 @@ class MultiheadAttention(nn.Module):
         q = q * (1.0 / math.sqrt(dh))
         # few queries against many keys (the planner's one query on the BEV: h * Q < D < S):
         # the key and value projections fold into the query and the result
-        # (``model.attention_fold``; short key sets keep the plain form: fewer, larger ops)
+        # (``uniad.model.attention_fold``; short key sets keep the plain form: fewer, larger ops)
         fold = h * nq < d < ns
         if fold:
             scores = folded_scores(q, wk, bk, key.transpose(1, 2))  # (B, h, Q, S)

@@ -148,7 +148,7 @@ class SegTransformer(nn.Module):
 
 
 class Mlp(nn.Module):
-    """timm ``Mlp`` of the mask blocks: fc1, GELU, fc2 (not DETR's ``model.layers.MLP``)."""
+    """timm ``Mlp`` of the mask blocks: fc1, GELU, fc2 (not DETR's ``uniad.model.layers.MLP``)."""
 
     def __init__(self, dim: int, hidden: int) -> None:
         super().__init__()

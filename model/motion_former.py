@@ -9,7 +9,7 @@ each through its own MLP, as the official ``MotionHead`` / ``MotionTransformerDe
 Parameter names are the official ones (``motion_head.*`` of ``uniad_base_e2e.pth``).
 
 The attention, transformer layers, FFN, MLPs and the sine embedding ``pos2posemb2d`` are the
-shared ones of ``model.layers``.
+shared ones of ``uniad.model.layers``.
 
 Frames: the ego frame of the current keyframe (x forward, y left). The agent frame has x along
 the agent's heading. Trajectories are predicted as per-step offsets, cumulative-summed, in the
@@ -247,7 +247,7 @@ class MotionHead(nn.Module):
         num_points: agent-goal deformable attention points per head and step group.
         ffn_dim: feed-forward width of every interaction layer.
         grid: the BEV grid (extent for point normalisation, H x W of ``bev``).
-        groups: class groups of the anchors (``model.anchors.MOTION_CLASS_GROUPS``).
+        groups: class groups of the anchors (``uniad.model.anchors.MOTION_CLASS_GROUPS``).
         dropout: dropout of the transformer layers (0.1 as official).
     """
 

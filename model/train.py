@@ -3,8 +3,8 @@
 Stage 1 trains tracking + mapping (image encoder, BEV encoder, TrackFormer, MapFormer);
 stage 2 trains all five tasks end to end with the image encoder and the BEV encoder frozen,
 as the paper does. Clips of ``queue_len`` consecutive keyframes (3, the official queue length)
-carry track ids from frame to frame inside ``model.clip.ClipLoop``, which returns the losses of
-``model.criterion``.
+carry track ids from frame to frame inside ``uniad.model.clip.ClipLoop``, which returns the losses of
+``uniad.model.criterion``.
 
 Everything needed to continue exactly is in the checkpoint: model, optimizer, scheduler, the
 torch / numpy / python RNG states and the data position (stage, epoch, index in the epoch's

@@ -6,12 +6,12 @@ Attribute names follow the official model where it has one (``query_interact``,
 the official ``img_backbone`` / ``img_neck`` live in ``image_encoder.backbone`` / ``.neck``, the
 official ``pts_bbox_head`` is split into ``bev_encoder`` (its ``transformer.encoder``, BEV
 queries and embeddings) and ``track_head`` (its decoder and branches, plus the official
-top-level ``query_embedding`` and ``reference_points``). ``model.checkpoint.official_mapping``
+top-level ``query_embedding`` and ``reference_points``). ``uniad.model.checkpoint.official_mapping``
 lists the correspondence tensor by tensor.
 
 Inference does not go through this class: the runtime orchestrator runs the per-task graphs of
-``model.graphs`` (the same modules). Training runs clips through it with ``model.clip``, whose
-losses come from ``model.criterion``; the network keeps only the official track criterion
+``uniad.model.graphs`` (the same modules). Training runs clips through it with ``uniad.model.clip``, whose
+losses come from ``uniad.model.criterion``; the network keeps only the official track criterion
 (``criterion``, the TrackFormer loss, whose ``code_weights`` are a checkpoint tensor).
 """
 

@@ -61,7 +61,7 @@ def bundled_models_dir() -> Path:
 def update_runtime(models_dir: str | Path, values: dict[str, Any], calibration: dict) -> Path:
     """Merge ``values`` into a model directory's manifest ``runtime`` block, with a record of
     how they were calibrated (``calibration``: ``{key: {data, split, keyframes, ...}}``); the
-    calibration scripts' ``--write``. Returns the manifest's path."""
+    ``--write`` of ``uniad calibrate``. Returns the manifest's path."""
     path = Path(models_dir) / MANIFEST_NAME
     manifest = json.loads(path.read_text())
     manifest.setdefault("runtime", {}).update({**values, **calibration})

@@ -30,14 +30,20 @@ def test_no_history_narrative_or_first_person(path: Path) -> None:
     for pattern, what in (
         (r"\b[Ss]ession \d", "a session number"),
         (r"\bsince session\b", "a session number"),
-        (r"\b[Rr]un \d{1,2}\b(?! (?:threads?|workers?|frames?|times?|s\b))", "a training-run number"),
+        (
+            r"\b[Rr]un \d{1,2}\b(?! (?:threads?|workers?|frames?|times?|s\b))",
+            "a training-run number",
+        ),
         (r"(?<![\w/'-])(?:I|I'm|I've|I'd)(?![\w/'-])", "first person"),
         (r"(?<![\w/-])(?:my|me|mine)(?![\w/-])", "first person"),
     ):
         problems += [f"{what}: {m.group(0)!r}" for m in re.finditer(pattern, prose)]
     for pattern, what in (
         (r"(?<![\w/.-])runs/", "a runs/ path no clone has"),
-        (r"\.\./shared|(?<![\w-])shared/(?:docs|reference|fidelity)", "a path outside the repository"),
+        (
+            r"\.\./shared|(?<![\w-])shared/(?:docs|reference|fidelity)",
+            "a path outside the repository",
+        ),
     ):
         problems += [f"{what}: {m.group(0)!r}" for m in re.finditer(pattern, text)]
     assert not problems, f"{path.name}: " + "; ".join(problems[:20])

@@ -413,6 +413,6 @@ def conventions_dict() -> dict[str, Any]:
 
 
 #: Map thing queries with a max class score below this are masked out of motion: the value the
-#: model is trained with (``uniad.model.uniad``) and the runtime's default (manifest ``runtime``
+#: model is trained with (``uniad.model.clip``) and the runtime's default (manifest ``runtime``
 #: ``motion_map_score``).
 MAP_QUERY_SCORE = 0.3

@@ -2,7 +2,7 @@
 
 For each decoder layer: sigmoid focal loss (gamma 2, alpha 0.25, weight 2.0) over all live
 candidates (detection queries and live track slots) with one-hot targets for the candidates
-assigned a GT box (``model.matcher.assign_targets``) and background elsewhere, and the L1 loss
+assigned a GT box (``uniad.model.matcher.assign_targets``) and background elsewhere, and the L1 loss
 (weight 0.25, ``code_weights`` 1 for the first 8 box-code channels and 0.2 for the velocity)
 between the assigned candidates' box codes and the encoded GT boxes; both normalised by the
 number of GT boxes. The ego query is supervised with the ego vehicle's own box and the ``car``
