@@ -2,7 +2,7 @@
 
 What is served is what is measured: each keyframe goes through ``uniad.runtime.orchestrator.Runtime.step``
 (the ONNX graphs, the tracker, the collision optimizer) exactly as a client's frame would, and
-the metrics read the **result dict** (ARCHITECTURE.md schema). Per keyframe,
+the metrics read the **result dict** (docs/ARCHITECTURE.md schema). Per keyframe,
 :class:`Evaluator` feeds every accumulator of ``metrics.*`` from the result and the dataset's
 ``Sample`` (ground truth in the same ego frame); per scene it scores the plans (they need the
 scene's future keyframes); at the end the devkit scores the tracking submission.
@@ -232,7 +232,7 @@ class Evaluator:
 
     # --- final -------------------------------------------------------------------------------
     def compute(self, tracking: dict[str, Any]) -> dict[str, Any]:
-        """The metrics.json dict (ARCHITECTURE.md keys plus details) with ``tracking`` given."""
+        """The metrics.json dict (docs/ARCHITECTURE.md keys plus details) with ``tracking`` given."""
         if self._scene:
             self.end_scene()
         motion = {k: acc.compute() for k, acc in self.motion.items()}

@@ -67,7 +67,7 @@ def _rot_z(yaw: float) -> np.ndarray:
 
 
 def submission_box(track: dict[str, Any], sample_token: str, ego2global: np.ndarray) -> dict | None:
-    """One result track (ego frame, ARCHITECTURE.md schema) -> a submission box (global frame).
+    """One result track (ego frame, docs/ARCHITECTURE.md schema) -> a submission box (global frame).
 
     Returns None for classes the devkit does not track (barrier, traffic cone, construction
     vehicle). ``ego2global`` (4, 4) is the keyframe's ego pose.

@@ -6,7 +6,7 @@ are not counted) for one frame with ``uniad.model.graphs.example_inputs``: batch
 detection queries and track slots, every agent slot. The count depends only on shapes, so the
 model can live on the meta device (no memory for the base config's weights).
 
-Modules (ARCHITECTURE.md, ``uniad info --json``): ``backbone`` (ResNet), ``neck`` (FPN),
+Modules (docs/ARCHITECTURE.md, ``uniad info --json``): ``backbone`` (ResNet), ``neck`` (FPN),
 ``bev_encoder`` (BEVFormer encoder, without backbone and neck), ``track`` (TrackFormer + memory
 bank + QIM: the ``track`` and ``track_update`` graphs), ``map``, ``motion``, ``occ``,
 ``planner``.

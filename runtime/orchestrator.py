@@ -29,7 +29,7 @@ so what is measured is what is served)::
    with ``overlap``) and ``occ``, thresholded and merged;
 7. ``_plan``: the collision optimizer ``uniad.planning.optimize_plan`` on the raw plan;
 8. ``_advance``: the state for the next frame; 9. ``_result``: the result dict
-   (ARCHITECTURE.md schema minus ``stream_id``).
+   (docs/ARCHITECTURE.md schema minus ``stream_id``).
 """
 
 from __future__ import annotations
@@ -513,7 +513,7 @@ class Runtime:
         include_map: bool,
         include_occupancy: bool,
     ) -> dict[str, Any]:
-        """The result dict of ARCHITECTURE.md (without ``stream_id``); ``timing`` is the
+        """The result dict of docs/ARCHITECTURE.md (without ``stream_id``); ``timing`` is the
         step's own timing dict, filled in until the step returns."""
         new = p.state
         n = agents.n

@@ -1,4 +1,4 @@
-"""Conversion of decoded model outputs into the result schema of ARCHITECTURE.md (numpy only).
+"""Conversion of decoded model outputs into the result schema of docs/ARCHITECTURE.md (numpy only).
 
 Occupancy and map masks use the run-length encoding of ``uniad.wire`` (``encoding: "rle"``,
 ``rle_encode``). Grid indexing is that of

@@ -7,7 +7,7 @@ Rules (values from ``uniad.conventions``):
 - A live slot is kept while it is hit or its missed time is < ``TRACK_MISS_S``; else it is
   freed (id 0, memory cleared).
 - Duplicates (not in the official runtime, which relies on the decoder's self-attention
-  alone): a hit slot whose centre lies within ``duplicate_radius`` of an older hit slot of its
+  alone): a hit slot whose centre lies within the duplicate radius of an older hit slot of its
   class (older: a lower id) is the same object tracked twice and is freed now; a detection
   candidate within that radius of a hit slot of its class, or of a candidate born before it in
   this frame, is not born. The radius is ``TRACK_DUPLICATE_M`` (the tracking metric's match
@@ -108,17 +108,12 @@ def update_tracks(
     return src
 
 
-def duplicate_radius(width_m: float) -> float:
-    """Metres within which another track of the class is the same object as a kept track whose
-    box is ``width_m`` wide: ``TRACK_DUPLICATE_M`` or the width, whichever is smaller."""
-    return min(TRACK_DUPLICATE_M, max(float(width_m), 0.0))
-
-
 def _near(
     cands: np.ndarray, anchors: np.ndarray, labels: np.ndarray, boxes: np.ndarray
 ) -> np.ndarray:
     """(len(cands), len(anchors)) bool: the candidate lies within the duplicate radius of the
-    anchor (a kept track or candidate, whose box width sets the radius) of its class."""
+    anchor of its class: ``TRACK_DUPLICATE_M`` or the anchor's box width (a kept track or
+    candidate), whichever is smaller."""
     gap = np.linalg.norm(boxes[cands, None, :2] - boxes[None, anchors, :2], axis=2)
     radius = np.minimum(TRACK_DUPLICATE_M, np.maximum(boxes[anchors, 3], 0.0))
     return (gap < radius[None, :]) & (labels[cands, None] == labels[None, anchors])

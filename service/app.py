@@ -112,7 +112,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         title="UniAD inference service",
         version="1.0",
         description="Six camera frames in, tracks, forecasts, occupancy and plan out "
-        '(ARCHITECTURE.md, Service contract). Errors are {"error": {"code", "message"}}.',
+        '(docs/ARCHITECTURE.md, Service contract). Errors are {"error": {"code", "message"}}.',
         lifespan=lifespan,
         responses={
             401: {"description": "missing or wrong X-API-Key"},

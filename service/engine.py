@@ -165,14 +165,6 @@ class Engine:
             if self.on_load_error is not None:
                 self.on_load_error(self._load_error)
 
-    def wait_ready(self, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.ready or self._load_error:
-                return self.ready
-            time.sleep(0.05)
-        return self.ready
-
     @property
     def ready(self) -> bool:
         return self._runtime is not None and not self._closed

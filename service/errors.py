@@ -1,6 +1,6 @@
 """The service's error type and the ``{"error": {"code", "message"}}`` body shared by HTTP and zenoh.
 
-Status codes (ARCHITECTURE.md, Service contract): 400 bad or missing image or meta, 401 missing
+Status codes (docs/ARCHITECTURE.md, Service contract): 400 bad or missing image or meta, 401 missing
 or wrong API key, 404 unknown stream, 409 a timestamp not after the stream's last one, 413
 payload too large, 422 schema violation, 503 overloaded / not ready (with Retry-After).
 """

@@ -194,7 +194,7 @@ class PlanPublic(BaseModel):
 
 
 class ResultPublic(BaseModel):
-    """One frame's result (ARCHITECTURE.md "Result"); identical over HTTP and zenoh."""
+    """One frame's result (docs/ARCHITECTURE.md "Result"); identical over HTTP and zenoh."""
 
     model_config = ConfigDict(extra="allow")
     stream_id: str

@@ -131,7 +131,7 @@ def command_from_future(lateral_offset_m: float) -> str:
     """The command for an ego whose position 3 s ahead is ``lateral_offset_m`` to the left (+y).
 
     "right" when the ego ends >= 2 m to the right, "left" when >= 2 m to the left, else
-    "straight" (ARCHITECTURE.md, Conventions).
+    "straight" (docs/ARCHITECTURE.md, Conventions).
     """
     if lateral_offset_m <= -COMMAND_LATERAL_THRESHOLD_M:
         return "right"

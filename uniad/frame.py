@@ -50,7 +50,7 @@ def pose_json(m: np.ndarray) -> dict[str, list[float]]:
 
 def sample_calibration(sample: Any) -> dict[str, dict[str, Any]]:
     """camera -> ``{intrinsic, translation, rotation}`` of a sample (``uniad.dataset.Sample``,
-    with or without images): the registration JSON of ARCHITECTURE.md, intrinsics for the
+    with or without images): the registration JSON of docs/ARCHITECTURE.md, intrinsics for the
     sample's images as loaded."""
     return {
         cam: {

@@ -1,6 +1,6 @@
 """Bird's-eye-view rendering of a result (OpenCV), forward up: what replay and the viewer draw.
 
-Drawn from the result JSON only (ARCHITECTURE.md "Result"), so any client can render what the
+Drawn from the result JSON only (docs/ARCHITECTURE.md "Result"), so any client can render what the
 service answered: the occupancy (now brightest, the future fading), the optional online map,
 every track as an oriented box with its id, its forecast modes (the most likely one thicker),
 and the plan (optimised in green, raw in grey) from the ego at the centre.

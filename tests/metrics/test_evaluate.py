@@ -21,7 +21,7 @@ GRID = BEVGrid().downsample(4)
 
 
 def _gt_result(sample: Any, shift_y: float = 0.0) -> dict[str, Any]:
-    """A result (ARCHITECTURE.md schema) that repeats the sample's ground truth; forecasts and
+    """A result (docs/ARCHITECTURE.md schema) that repeats the sample's ground truth; forecasts and
     plans shifted by ``shift_y`` metres."""
     boxes = sample.gt_boxes.astype(np.float64)
     ids = sample.gt_instance_ids
