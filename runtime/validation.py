@@ -1,6 +1,6 @@
 """Validation of what a client sends the runtime: images, calibration, ego pose, command.
 
-Torch-free (numpy + OpenCV). Every problem raises :class:`FrameError` with a stable ``code``
+Torch-free (numpy, OpenCV for decoding images, Pillow for reading their headers). Every problem raises :class:`FrameError` with a stable ``code``
 that the HTTP and zenoh layers map to their error responses, and a message that names what
 was wrong and how to fix it. Nothing here touches a stream's state.
 
@@ -11,12 +11,14 @@ Codes: ``missing_camera``, ``unknown_camera``, ``bad_image``, ``bad_calibration`
 
 from __future__ import annotations
 
+import io
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from uniad.conventions import CAMERAS, COMMANDS
 
@@ -97,23 +99,100 @@ def _quaternion(value: Any, what: str, code: str) -> np.ndarray:
     return q
 
 
+#: Calibration limits (docs/SERVICE.md "Security and limits"), the same in the HTTP / zenoh
+#: schemas (``uniad.service.schemas``). Focal lengths in pixels of the image size sent:
+#: a 1 px focal length is a 2x2-pixel image with a 90 degree field of view, 1e6 px a 1000 mm
+#: lens on 1 um pixels.
+MIN_FOCAL_PX = 1.0
+MAX_FOCAL_PX = 1e6
+#: Largest |skew|, |cx|, |cy| in pixels.
+MAX_PRINCIPAL_PX = 1e6
+#: Largest condition number of K (a rig's is 1e0..1e7; beyond, K is singular in float32).
+MAX_INTRINSIC_CONDITION = 1e10
+#: Largest |coordinate| of a camera's position in the ego frame, metres.
+MAX_SENSOR_OFFSET_M = 100.0
+#: A calibration rotation is a unit quaternion to within this much (it is then normalised).
+QUATERNION_NORM_TOLERANCE = 0.01
+
+
+def check_intrinsic(name: str, value: Any) -> np.ndarray:
+    """A pinhole K ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in pixels of the image sent:
+    finite, ``MIN_FOCAL_PX <= fx, fy <= MAX_FOCAL_PX``, ``|s|, |cx|, |cy| <=
+    MAX_PRINCIPAL_PX``, condition number at most ``MAX_INTRINSIC_CONDITION``; raises
+    ``bad_calibration`` naming the camera."""
+    what = f"camera {name} intrinsic"
+    k = _finite_array(value, (3, 3), what, "bad_calibration")
+    if k[1, 0] != 0 or not np.array_equal(k[2], [0.0, 0.0, 1.0]):
+        raise FrameError(
+            "bad_calibration",
+            f"{what} must be a pinhole camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
+            f"got {k.tolist()}; send K of the nuScenes calibrated_sensor camera_intrinsic",
+        )
+    fx, fy = float(k[0, 0]), float(k[1, 1])
+    if not (MIN_FOCAL_PX <= fx <= MAX_FOCAL_PX and MIN_FOCAL_PX <= fy <= MAX_FOCAL_PX):
+        raise FrameError(
+            "bad_calibration",
+            f"{what}: focal lengths fx={fx:g}, fy={fy:g} must be between {MIN_FOCAL_PX:g} and "
+            f"{MAX_FOCAL_PX:g} pixels; send them in pixels of the image size sent",
+        )
+    rest = np.abs(k[[0, 0, 1], [1, 2, 2]])
+    if float(rest.max()) > MAX_PRINCIPAL_PX:
+        raise FrameError(
+            "bad_calibration",
+            f"{what}: skew and principal point (s, cx, cy) = {k[[0, 0, 1], [1, 2, 2]].tolist()} "
+            f"must be within +-{MAX_PRINCIPAL_PX:g} pixels; send them in pixels of the image sent",
+        )
+    cond = float(np.linalg.cond(k))
+    if not cond <= MAX_INTRINSIC_CONDITION:
+        raise FrameError(
+            "bad_calibration",
+            f"{what} is ill-conditioned (condition number {cond:.3g} > "
+            f"{MAX_INTRINSIC_CONDITION:g}): the skew or principal point is implausibly large for "
+            "the focal lengths; send K in pixels of the image size sent",
+        )
+    return k
+
+
+def check_sensor_translation(name: str, value: Any) -> np.ndarray:
+    """Sensor-to-ego translation (3,) in metres, each coordinate within
+    ``MAX_SENSOR_OFFSET_M``; raises ``bad_calibration`` naming the camera."""
+    what = f"camera {name} translation"
+    t = _finite_array(value, (3,), what, "bad_calibration")
+    if float(np.abs(t).max()) > MAX_SENSOR_OFFSET_M:
+        raise FrameError(
+            "bad_calibration",
+            f"{what} {t.tolist()} puts the camera more than {MAX_SENSOR_OFFSET_M:g} m from the "
+            "ego origin; send the sensor-to-ego translation in metres",
+        )
+    return t
+
+
+def check_sensor_rotation(name: str, value: Any) -> np.ndarray:
+    """Sensor-to-ego rotation, a quaternion [w, x, y, z] of norm 1 to within
+    ``QUATERNION_NORM_TOLERANCE`` (normalised where it is used); raises ``bad_calibration``."""
+    what = f"camera {name} rotation"
+    q = _quaternion(value, what, "bad_calibration")
+    n = float(np.linalg.norm(q))
+    if not abs(n - 1.0) <= QUATERNION_NORM_TOLERANCE:
+        raise FrameError(
+            "bad_calibration",
+            f"{what} {q.tolist()} has norm {n:.6g}; send a unit quaternion [w, x, y, z] (norm "
+            f"1 within {QUATERNION_NORM_TOLERANCE:g})",
+        )
+    return q
+
+
 def parse_camera(name: str, cam: Any) -> CameraCalibration:
     """One camera from a :class:`CameraCalibration`, a ``uniad.conventions.Camera`` or a JSON
-    dict ``{"intrinsic": 3x3, "translation": [3], "rotation": [4]}``; raises ``bad_calibration``.
+    dict ``{"intrinsic": 3x3, "translation": [3], "rotation": [4]}``; raises ``bad_calibration``
+    naming the camera (``check_intrinsic``, ``check_sensor_translation``,
+    ``check_sensor_rotation``: a calibration that registers is one every frame can use).
     """
     if cam is None:
         raise FrameError("bad_calibration", f"camera {name}: no calibration given")
-    k = _finite_array(
-        _field(cam, "intrinsic"), (3, 3), f"camera {name} intrinsic", "bad_calibration"
-    )
-    if k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise FrameError(
-            "bad_calibration", f"camera {name} intrinsic: focal lengths fx, fy must be > 0"
-        )
-    t = _finite_array(
-        _field(cam, "translation"), (3,), f"camera {name} translation", "bad_calibration"
-    )
-    q = _quaternion(_field(cam, "rotation"), f"camera {name} rotation", "bad_calibration")
+    k = check_intrinsic(name, _field(cam, "intrinsic"))
+    t = check_sensor_translation(name, _field(cam, "translation"))
+    q = check_sensor_rotation(name, _field(cam, "rotation"))
     return CameraCalibration(k, t, q)
 
 
@@ -236,8 +315,6 @@ def check_timestamp(timestamp_us: Any) -> int:
 
 _JPEG_SOI = b"\xff\xd8\xff"
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
-# start-of-frame markers (baseline, progressive, ...): not DHT (C4), JPG (C8), DAC (CC)
-_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _REDUCED_FLAGS = {
     2: cv2.IMREAD_REDUCED_COLOR_2,
     4: cv2.IMREAD_REDUCED_COLOR_4,
@@ -245,35 +322,47 @@ _REDUCED_FLAGS = {
 }
 
 
+#: Formats the header reader accepts (Pillow's names); an MPO is a JPEG with more pictures after
+#: the first one, which is the one that is decoded.
+_HEADER_FORMATS = {"JPEG": "image/jpeg", "MPO": "image/jpeg", "PNG": "image/png"}
+
+
+def read_image_header(data: bytes) -> tuple[str, tuple[int, int]]:
+    """(media type, (height, width)) from a JPEG or PNG header, read with Pillow's lazy
+    ``Image.open`` (the header only: no pixel data is decoded or allocated).
+
+    Raises ``FrameError("bad_image")`` when the bytes are not a JPEG or PNG whose header
+    parses, and when the header declares more pixels than Pillow's decompression-bomb limit
+    (twice ``PIL.Image.MAX_IMAGE_PIXELS``, 178,956,970 pixels by default: such an image is
+    refused whatever the caller's own limit is).
+    """
+    media = image_media_type(bytes(data[:8]))
+    if media is None:
+        raise FrameError("bad_image", "not a JPEG or PNG file (unknown signature)")
+    try:
+        with Image.open(io.BytesIO(data), formats=[media.split("/")[1].upper()]) as im:
+            fmt, (w, h) = im.format, im.size
+    except Image.DecompressionBombError:
+        raise FrameError(
+            "bad_image",
+            f"the header declares more than {2 * (Image.MAX_IMAGE_PIXELS or 0)} pixels",
+        ) from None
+    except Exception as e:  # UnidentifiedImageError, SyntaxError, struct.error, OSError, ...
+        raise FrameError(
+            "bad_image", f"the {media} header does not parse ({type(e).__name__}: {e})"
+        ) from None
+    if fmt not in _HEADER_FORMATS or _HEADER_FORMATS[fmt] != media or h < 1 or w < 1:
+        raise FrameError("bad_image", f"the {media} header does not parse ({fmt}, {w}x{h})")
+    return media, (int(h), int(w))
+
+
 def encoded_image_size(data: bytes) -> tuple[int, int] | None:
-    """(height, width) from a JPEG or PNG header without decoding; None if not found."""
-    b = bytes(data[:65536]) if not isinstance(data, bytes) else data
-    if b.startswith(_PNG_SIG) and len(b) >= 24:
-        w, h = int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
-        return (h, w) if h > 0 and w > 0 else None
-    if not b.startswith(_JPEG_SOI):
+    """(height, width) from a JPEG or PNG header without decoding (``read_image_header``);
+    None where the header does not parse."""
+    try:
+        return read_image_header(data)[1]
+    except FrameError:
         return None
-    i, n = 2, len(b)
-    while i + 3 < n:
-        if b[i] != 0xFF:
-            return None
-        marker = b[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:  # markers without a length
-            i += 2
-            continue
-        seg = int.from_bytes(b[i + 2 : i + 4], "big")
-        if marker in _JPEG_SOF:
-            if i + 9 > n:
-                return None
-            h, w = int.from_bytes(b[i + 5 : i + 7], "big"), int.from_bytes(b[i + 7 : i + 9], "big")
-            return (h, w) if h > 0 and w > 0 else None
-        if marker == 0xDA or seg < 2:  # scan data before any frame header: not a valid JPEG
-            return None
-        i += 2 + seg
-    return None
 
 
 def jpeg_reduction(source_hw: tuple[int, int], min_hw: tuple[int, int]) -> int:
@@ -304,11 +393,17 @@ def decode_image(data: bytes, min_hw: tuple[int, int] | None = None) -> np.ndarr
     """
     if not isinstance(data, bytes | bytearray | memoryview) or len(data) == 0:
         raise FrameError("bad_image", "image is empty; send a JPEG or PNG file")
+    size = encoded_image_size(data) if min_hw is not None else None
+    return _decode(data, size, min_hw)
+
+
+def _decode(
+    data: bytes, size: tuple[int, int] | None, min_hw: tuple[int, int] | None
+) -> np.ndarray:
+    """cv2 decode -> RGB; a JPEG of header size ``size`` reduced as far as ``min_hw`` allows."""
     flag = cv2.IMREAD_COLOR
-    if min_hw is not None and bytes(data[:3]) == _JPEG_SOI:
-        size = encoded_image_size(data)
-        if size is not None:
-            flag = _REDUCED_FLAGS.get(jpeg_reduction(size, min_hw), cv2.IMREAD_COLOR)
+    if min_hw is not None and size is not None and bytes(data[:3]) == _JPEG_SOI:
+        flag = _REDUCED_FLAGS.get(jpeg_reduction(size, min_hw), cv2.IMREAD_COLOR)
     buf = np.frombuffer(data, dtype=np.uint8)
     img = cv2.imdecode(buf, flag | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
@@ -336,8 +431,12 @@ def decode_encoded_image(
     The decoding itself is ``decode_image`` (cv2), so a frame decoded here and a frame decoded
     by a direct runtime user with the same ``min_hw`` are the same pixels. With
     ``min_hw`` (the model input size; ``UNIAD_FAST_DECODE``) a large JPEG is decoded at a
-    reduced scale and the returned image is smaller than the size sent. The pixel limit is
-    checked on the header's size before decoding when the header can be read.
+    reduced scale and the returned image is smaller than the size sent.
+
+    Nothing is decoded before the header has been read (``read_image_header``, Pillow) and its
+    width x height checked against ``max_pixels``: bytes whose header does not parse, or
+    declares more pixels, are refused without allocating the image. A decode whose size is not
+    the header's (a file crafted to read differently) is refused as well.
     """
     if not data:
         raise FrameError("bad_image", f"image part {camera!r} is empty; send a JPEG or PNG")
@@ -347,27 +446,32 @@ def decode_encoded_image(
             f"image part {camera!r} is neither JPEG nor PNG (first bytes {data[:8]!r}); "
             "send the camera image encoded as JPEG or PNG",
         )
-    sent = encoded_image_size(data)
-    if sent is not None and sent[0] * sent[1] > max_pixels:
+    try:
+        _, sent = read_image_header(data)
+    except FrameError as e:
+        raise FrameError(
+            "bad_image",
+            f"image part {camera!r} was refused before decoding: {e.message}; send the camera "
+            f"image as a JPEG or PNG of at most {max_pixels} pixels (UNIAD_MAX_IMAGE_PIXELS)",
+        ) from None
+    if sent[0] * sent[1] > max_pixels:
         raise FrameError(
             "bad_image",
             f"image part {camera!r} is {sent[1]}x{sent[0]}, more than the "
-            f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS)",
+            f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS); send a smaller image",
         )
     try:
-        rgb = decode_image(data, min_hw)
+        rgb = _decode(data, sent, min_hw)
     except Exception as e:
         raise FrameError(
             "bad_image",
             f"image part {camera!r} could not be decoded ({len(data)} bytes): "
             f"{getattr(e, 'message', e)}; the JPEG/PNG is truncated or corrupt",
         ) from None
-    if rgb.shape[0] * rgb.shape[1] > max_pixels:
+    if rgb.shape[0] > sent[0] or rgb.shape[1] > sent[1]:  # the decoder read another header
         raise FrameError(
             "bad_image",
-            f"image part {camera!r} is {rgb.shape[1]}x{rgb.shape[0]}, more than the "
-            f"{max_pixels} pixels allowed (UNIAD_MAX_IMAGE_PIXELS)",
+            f"image part {camera!r} decodes to {rgb.shape[1]}x{rgb.shape[0]}, not the "
+            f"{sent[1]}x{sent[0]} its header declares; the JPEG/PNG is corrupt",
         )
-    if sent is None or sent[0] < rgb.shape[0] or sent[1] < rgb.shape[1]:
-        sent = (int(rgb.shape[0]), int(rgb.shape[1]))
     return rgb, sent

@@ -16,6 +16,10 @@ State safety
     returns a new one, so a rejected frame leaves the state exactly as it was.
 Expiry
     A reaper thread removes streams idle for longer than ``stream_idle_s``.
+Image cache
+    The last frame's encoded images of each stream (the viewer's camera endpoint) are kept
+    within ``image_cache_bytes`` over all streams together: beyond it the images of the
+    streams updated least recently are dropped (their results stay); 0 keeps none.
 
 Nothing here blocks a caller: ``submit_*`` return ``concurrent.futures.Future`` objects, which
 the HTTP routes await and the zenoh callbacks chain replies onto.
@@ -28,7 +32,7 @@ import logging
 import os
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -83,7 +87,8 @@ class _Stream:
     last_timestamp: int | None = None
     live_tracks: int = 0
     last_result: dict[str, Any] | None = None
-    last_images: dict[str, bytes] = field(default_factory=dict)
+    last_images: dict[str, bytes] = field(default_factory=dict)  # in the engine's image cache
+    last_images_bytes: int = 0
     last_used: float = field(default_factory=time.monotonic)
     pending: deque[_Job] = field(default_factory=deque)
     running: bool = False
@@ -110,6 +115,9 @@ class Engine:
         self._lock = threading.Lock()
         self._streams: dict[str, _Stream] = {}
         self._queued = 0
+        #: streams holding last-frame images, least recently updated first (under ``_lock``)
+        self._image_cache: OrderedDict[str, _Stream] = OrderedDict()
+        self._image_cache_bytes = 0
         self._pool = ThreadPoolExecutor(
             max_workers=settings.max_concurrent_streams, thread_name_prefix="uniad-stream"
         )
@@ -306,7 +314,8 @@ class Engine:
             stream.last_timestamp = None
             stream.live_tracks = 0
             stream.last_result = None
-            stream.last_images = {}
+            with self._lock:
+                self._uncache_images(stream)
             stream.version += 1
             return self._status(stream, created=created)
 
@@ -365,7 +374,9 @@ class Engine:
                 raise self._frame_error(e) from None
             timing = result["timing_ms"]
             try:  # serialised once, here; a result must be valid JSON (no NaN / inf)
-                out = RenderedResult({"stream_id": stream_id, **result})
+                out = RenderedResult(
+                    {"stream_id": stream_id, "request_id": meta.request_id, **result}
+                )
             except ValueError:
                 raise ServiceError(
                     422,
@@ -381,7 +392,8 @@ class Engine:
             stream.last_timestamp = summary["last_timestamp"]
             stream.live_tracks = int(summary["live_tracks"])
             stream.last_result = out
-            stream.last_images = dict(images)
+            with self._lock:
+                self._cache_images(stream, images)
             stream.version += 1
             self.metrics.observe_stages(timing)
             self.metrics.frames.labels(transport=transport).inc()
@@ -439,7 +451,8 @@ class Engine:
             stream.last_timestamp = summary["last_timestamp"]
             stream.live_tracks = int(summary["live_tracks"])
             stream.last_result = None
-            stream.last_images = {}
+            with self._lock:
+                self._uncache_images(stream)
             stream.version += 1
             return {"stream_id": stream_id, "restored_bytes": len(blob), "created": created}
 
@@ -481,6 +494,11 @@ class Engine:
             return stream.version, stream.last_result, dict(stream.last_images)
 
     @property
+    def image_cache_bytes(self) -> int:
+        """Bytes of encoded images the viewer's image cache holds now (all streams)."""
+        return self._image_cache_bytes
+
+    @property
     def queue_depth(self) -> int:
         return self._queued
 
@@ -501,9 +519,37 @@ class Engine:
             "cameras": list(stream.calibration or {}),
         }
 
+    def _cache_images(self, stream: _Stream, images: dict[str, bytes]) -> None:
+        """Keep ``images`` as the stream's last frame's, then drop the least recently updated
+        streams' images until the cache fits ``image_cache_bytes``. Under ``_lock``."""
+        self._uncache_images(stream)
+        limit = self.settings.image_cache_bytes
+        size = sum(len(b) for b in images.values())
+        if stream.deleted or size > limit:
+            return
+        stream.last_images, stream.last_images_bytes = dict(images), size
+        prev = self._image_cache.pop(stream.stream_id, None)  # a stream of the same id before
+        if prev is not None:
+            self._image_cache_bytes -= prev.last_images_bytes
+            prev.last_images, prev.last_images_bytes = {}, 0
+        self._image_cache[stream.stream_id] = stream
+        self._image_cache_bytes += size
+        while self._image_cache_bytes > limit:
+            _, old = self._image_cache.popitem(last=False)
+            self._image_cache_bytes -= old.last_images_bytes
+            old.last_images, old.last_images_bytes = {}, 0
+
+    def _uncache_images(self, stream: _Stream) -> None:
+        """Drop the stream's last-frame images from the cache. Under ``_lock``."""
+        if self._image_cache.get(stream.stream_id) is stream:
+            del self._image_cache[stream.stream_id]
+            self._image_cache_bytes -= stream.last_images_bytes
+        stream.last_images, stream.last_images_bytes = {}, 0
+
     def _remove(self, stream: _Stream) -> None:
         with self._lock:
             stream.deleted = True
+            self._uncache_images(stream)
             if self._streams.get(stream.stream_id) is stream:
                 del self._streams[stream.stream_id]
 
@@ -543,6 +589,7 @@ class Engine:
                     and now - s.last_used > self.settings.stream_idle_s
                 ):
                     s.deleted = True
+                    self._uncache_images(s)
                     del self._streams[sid]
                     gone.append(sid)
         for sid in gone:

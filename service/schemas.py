@@ -7,21 +7,45 @@ name exactly the six cameras of ``uniad.conventions.CAMERAS``.
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from uniad.conventions import CAMERAS
+from uniad.runtime.validation import (
+    MAX_FOCAL_PX,
+    MAX_INTRINSIC_CONDITION,
+    MAX_PRINCIPAL_PX,
+    MAX_SENSOR_OFFSET_M,
+    MIN_FOCAL_PX,
+    QUATERNION_NORM_TOLERANCE,
+    FrameError,
+    parse_camera,
+)
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vec2 = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
 Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 Quat = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
-Row3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
-Mat3 = Annotated[list[Row3], Field(min_length=3, max_length=3)]
-#: Stream ids travel in URL paths and zenoh keys: no '/', no wildcards, no spaces.
-STREAM_ID_PATTERN = r"^[A-Za-z0-9_\-.]{1,128}$"
+# --- stream ids (issue 29 part A): one grammar for HTTP paths and zenoh keys ------------------
+#: 1-128 letters, digits, '_', '-', '.', the first not a '.': never '.' or '..' (which
+#: URL-normalising clients rewrite) nor a hidden-file name; no '/', wildcards, spaces or control
+#: characters (a zenoh key chunk and a URL path segment as they are).
+_STREAM_ID = r"[A-Za-z0-9_\-][A-Za-z0-9_\-.]{0,127}"
+#: The grammar as a JSON-schema / OpenAPI pattern (ECMA-262: ``$`` is the end of the input;
+#: pydantic's Rust regex reads it the same way).
+STREAM_ID_PATTERN = rf"^{_STREAM_ID}$"
+#: The grammar for Python code, anchored with ``\A...\Z`` (Python's ``$`` also matches before a
+#: trailing newline); match with :func:`valid_stream_id`.
+STREAM_ID_RE = re.compile(rf"\A{_STREAM_ID}\Z")
+STREAM_ID_RULE = "1-128 letters, digits, '_', '-', '.', not starting with '.' (so not '.' or '..')"
+
+
+def valid_stream_id(value: object) -> bool:
+    """True when ``value`` is a stream id of the one grammar (``STREAM_ID_RE``, fullmatch)."""
+    return isinstance(value, str) and STREAM_ID_RE.fullmatch(value) is not None
 
 
 def _unit_quaternion(q: list[float]) -> list[float]:
@@ -30,30 +54,49 @@ def _unit_quaternion(q: list[float]) -> list[float]:
     return q
 
 
+# --- calibration (the runtime's checks, uniad.runtime.validation.parse_camera, as a schema) ---
+_Focal = Annotated[float, Field(ge=MIN_FOCAL_PX, le=MAX_FOCAL_PX, allow_inf_nan=False)]
+_Pixel = Annotated[float, Field(ge=-MAX_PRINCIPAL_PX, le=MAX_PRINCIPAL_PX, allow_inf_nan=False)]
+_Zero = Annotated[float, Field(ge=0.0, le=0.0)]
+_One = Annotated[float, Field(ge=1.0, le=1.0)]
+#: [[fx, s, cx], [0, fy, cy], [0, 0, 1]]
+Intrinsic = tuple[
+    tuple[_Focal, _Pixel, _Pixel], tuple[_Zero, _Focal, _Pixel], tuple[_Zero, _Zero, _One]
+]
+_Metres = Annotated[
+    float, Field(ge=-MAX_SENSOR_OFFSET_M, le=MAX_SENSOR_OFFSET_M, allow_inf_nan=False)
+]
+_QuatPart = Annotated[
+    float,
+    Field(ge=-1.0 - QUATERNION_NORM_TOLERANCE, le=1.0 + QUATERNION_NORM_TOLERANCE),
+]
+
+
 class CameraCalibration(BaseModel):
     """One camera: 3x3 intrinsic for the image size sent, sensor-to-ego translation (m) and
-    rotation quaternion [w, x, y, z] (nuScenes ``calibrated_sensor`` convention)."""
+    rotation quaternion [w, x, y, z] (nuScenes ``calibrated_sensor`` convention). A
+    calibration is refused at registration (422) unless it is one every frame can use: the
+    intrinsic a well-conditioned pinhole matrix (condition number at most 1e10), the camera
+    within 100 m of the ego origin, the rotation a unit quaternion (norm 1 +- 0.01)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    intrinsic: Mat3
-    translation: Vec3
-    rotation: Quat
-
-    @field_validator("rotation")
-    @classmethod
-    def _rotation(cls, v: list[float]) -> list[float]:
-        return _unit_quaternion(v)
-
-    @field_validator("intrinsic")
-    @classmethod
-    def _intrinsic(cls, v: list[list[float]]) -> list[list[float]]:
-        k = np.asarray(v, dtype=np.float64)
-        if k[0, 0] <= 0 or k[1, 1] <= 0:
-            raise ValueError(
-                f"intrinsic focal lengths must be positive, got fx={k[0, 0]}, fy={k[1, 1]}"
-            )
-        return v
+    intrinsic: Intrinsic = Field(
+        description=f"pinhole K [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels of the image "
+        f"size sent: {MIN_FOCAL_PX:g} <= fx, fy <= {MAX_FOCAL_PX:g}; |s|, |cx|, |cy| <= "
+        f"{MAX_PRINCIPAL_PX:g}; condition number at most {MAX_INTRINSIC_CONDITION:g}"
+    )
+    translation: list[_Metres] = Field(
+        min_length=3,
+        max_length=3,
+        description=f"sensor-to-ego [x, y, z] in metres, each within +-{MAX_SENSOR_OFFSET_M:g}",
+    )
+    rotation: list[_QuatPart] = Field(
+        min_length=4,
+        max_length=4,
+        description=f"sensor-to-ego quaternion [w, x, y, z] of norm 1 (within "
+        f"{QUATERNION_NORM_TOLERANCE:g}; it is normalised)",
+    )
 
 
 class Rig(BaseModel):
@@ -68,9 +111,19 @@ class Rig(BaseModel):
     CAM_BACK_LEFT: CameraCalibration
     CAM_BACK_RIGHT: CameraCalibration
 
+    @model_validator(mode="after")
+    def _plausible(self) -> Rig:
+        """The runtime's own checks (the condition number, which no schema can say)."""
+        for name in CAMERAS:
+            try:
+                parse_camera(name, getattr(self, name).model_dump())
+            except FrameError as e:
+                raise ValueError(e.message) from None
+        return self
+
     def to_calibration(self) -> dict[str, dict[str, Any]]:
         """The runtime's calibration dict: camera -> {intrinsic, translation, rotation} lists."""
-        return {name: getattr(self, name).model_dump() for name in CAMERAS}
+        return {name: getattr(self, name).model_dump(mode="json") for name in CAMERAS}
 
 
 assert tuple(Rig.model_fields) == CAMERAS  # one camera list, in uniad.conventions
@@ -102,6 +155,10 @@ class EgoPose(BaseModel):
         return _unit_quaternion(v)
 
 
+#: Longest ``FrameMeta.request_id`` (issue 29 part D).
+MAX_REQUEST_ID = 128
+
+
 class FrameMeta(BaseModel):
     """The ``meta`` part of a frame (HTTP multipart) or the meta fields of a zenoh frame."""
 
@@ -119,6 +176,14 @@ class FrameMeta(BaseModel):
     )
     include_map: bool = Field(default=False, description="add the online map to the result")
     include_occupancy: bool = Field(default=True, description="run OccFormer and add occupancy")
+    # issue 29 part D: a client-chosen id echoed in the result (and zenoh error objects)
+    request_id: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_REQUEST_ID,
+        description="client-chosen id of this frame (1-128 characters), echoed as the "
+        "result's request_id so that a client can match a result to its request",
+    )
 
 
 class ErrorDetail(BaseModel):
@@ -198,6 +263,9 @@ class ResultPublic(BaseModel):
 
     model_config = ConfigDict(extra="allow")
     stream_id: str
+    request_id: str | None = Field(
+        default=None, description="the frame's meta request_id; null when it had none"
+    )
     frame_index: int
     timestamp: int
     model: dict[str, Any]

@@ -2,7 +2,8 @@
 
 ``GET /v1/streams/{id}/bev.png`` renders the stream's latest result with ``uniad.render``
 (cached per stream until the next frame); ``GET /v1/streams/{id}/cameras/{camera}`` returns
-the camera image of the latest frame as it was sent. The page and its script carry no data and
+the camera image of the latest frame as it was sent, while the engine's last-frame image cache
+(``UNIAD_IMAGE_CACHE_BYTES``) still holds it. The page and its script carry no data and
 are open; the data endpoints need the API key when one is set (the page asks for it).
 """
 
@@ -31,15 +32,27 @@ def _static(name: str) -> str:
     return resources.files("uniad.service.static").joinpath(name).read_text(encoding="utf-8")
 
 
+#: The page loads only its own script, styles inline, images as blob: URLs, and data from this
+#: service; it cannot be framed by another site and sends no Referer.
+_PAGE_HEADERS = {
+    "Content-Security-Policy": "default-src 'self'; img-src 'self' blob:; "
+    "style-src 'self' 'unsafe-inline'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
+    "X-Frame-Options": "DENY",
+    "Referrer-Policy": "no-referrer",
+    "X-Content-Type-Options": "nosniff",
+}
+
+
 @page_router.get("/viewer", response_class=HTMLResponse)
 def viewer_page() -> HTMLResponse:
-    """The viewer page: pick a stream, see its BEV and camera images update live."""
-    return HTMLResponse(_static("viewer.html"))
+    """The viewer page: pick a stream, see its BEV and camera images update live. It takes the
+    API key only from its key field (never from the URL) and sends it as ``X-API-Key``."""
+    return HTMLResponse(_static("viewer.html"), headers=_PAGE_HEADERS)
 
 
 @page_router.get("/viewer/viewer.js", response_class=Response, include_in_schema=False)
 def viewer_script() -> Response:
-    return Response(_static("viewer.js"), media_type="text/javascript")
+    return Response(_static("viewer.js"), media_type="text/javascript", headers=_PAGE_HEADERS)
 
 
 @data_router.get(
@@ -84,7 +97,12 @@ def get_bev(
     response_class=Response,
     responses={
         200: {"content": {"image/jpeg": {}, "image/png": {}}},
-        404: {"model": ErrorPublic, "description": "unknown stream / camera or no frame yet"},
+        404: {
+            "model": ErrorPublic,
+            "description": "unknown stream / camera (unknown_stream, unknown_camera), or no "
+            "image (no_frame): no frame yet, or the images of the latest frame were dropped "
+            "from the last-frame image cache (UNIAD_IMAGE_CACHE_BYTES)",
+        },
     },
 )
 def get_camera_image(
@@ -92,18 +110,30 @@ def get_camera_image(
     camera: Annotated[str, Path(description="camera name, e.g. CAM_FRONT")],
     engine: EngineDep,
 ) -> Response:
-    """The camera image of the stream's latest frame, exactly as it was sent."""
+    """The camera image of the stream's latest frame, exactly as it was sent.
+
+    The service keeps the latest frame's images of the streams updated most recently, within
+    ``UNIAD_IMAGE_CACHE_BYTES`` over all streams (64 MiB by default; 0 keeps none); a stream
+    whose images were dropped answers 404 ``no_frame`` until its next frame."""
     if camera not in CAMERAS:
         raise ServiceError(
             404,
             "unknown_camera",
             f"unknown camera {camera!r}; expected one of {', '.join(CAMERAS)}",
         )
-    version, _, images = engine.latest(stream_id)
+    version, result, images = engine.latest(stream_id)
     data = images.get(camera)
-    if data is None:
+    if data is None and result is None:
         raise ServiceError(
             404, "no_frame", f"stream {stream_id!r} has no frame yet; POST one to .../frames"
+        )
+    if data is None:
+        raise ServiceError(
+            404,
+            "no_frame",
+            f"stream {stream_id!r}: the images of its latest frame are no longer kept (the "
+            "last-frame image cache, UNIAD_IMAGE_CACHE_BYTES, keeps the streams updated most "
+            "recently); they come back with the stream's next frame, or raise the setting",
         )
     return Response(
         data,
