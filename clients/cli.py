@@ -36,6 +36,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="queryable (infer) or put + result subscription (pubsub)",
     )
     p.add_argument("--api-key", metavar="KEY", help="X-API-Key for HTTP (default: $UNIAD_API_KEY)")
+    p.add_argument(
+        "--zenoh-user",
+        metavar="USER",
+        help="zenoh login where the service authenticates (default: $UNIAD_ZENOH_USER; the "
+        "password is read from $UNIAD_ZENOH_PASSWORD)",
+    )
+    p.add_argument(
+        "--zenoh-tls-root-ca", metavar="PEM", help="CA of the service's certificate (tls/ endpoint)"
+    )
+    p.add_argument("--zenoh-tls-cert", metavar="PEM", help="client certificate (mTLS)")
+    p.add_argument("--zenoh-tls-key", metavar="PEM", help="its private key")
     p.add_argument("--no-render", action="store_true", help="results.jsonl only (no PNG / MP4)")
     p.set_defaults(func=run)
 
@@ -58,11 +69,17 @@ def run(args: argparse.Namespace) -> int:
             from uniad.clients.zenoh_client import ZenohClient
             from uniad.wire import check_endpoint
 
+            user = args.zenoh_user or os.environ.get("UNIAD_ZENOH_USER") or None
             client = ZenohClient(
                 check_endpoint(args.zenoh),
                 stream_id,
                 prefix=args.zenoh_prefix,
                 mode=args.zenoh_mode,
+                user=user,
+                password=os.environ.get("UNIAD_ZENOH_PASSWORD") if user else None,
+                tls_root_ca=args.zenoh_tls_root_ca,
+                tls_cert=args.zenoh_tls_cert,
+                tls_key=args.zenoh_tls_key,
             )
         try:
             results = replay(

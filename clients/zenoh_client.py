@@ -9,9 +9,17 @@
 
 ``mode="infer"`` sends each frame as a query to ``{prefix}/{id}/infer`` and takes the reply;
 ``mode="pubsub"`` puts it on ``{prefix}/{id}/frame`` and waits for the result (or error object)
-with the same timestamp on ``{prefix}/{id}/result``. The session is a peer that connects to the
-given endpoint(s) only: no listening, multicast and gossip scouting off. Frames use the CBOR
-encoding of ``uniad.wire``.
+that carries the frame's ``request_id`` on ``{prefix}/{id}/result``: every frame gets one (a
+random 128-bit hex string unless the meta names one), and results of other requests -- older
+ones, other clients', or forged ones another peer publishes -- are skipped. The session is a
+peer (``session_mode="client"`` to go through a zenoh router) that connects to the given
+endpoint(s) only: no listening, multicast and gossip scouting off. Frames use the CBOR encoding
+of ``uniad.wire``.
+
+A service with zenoh authentication (docs/SERVICE.md, "Security and limits") needs the
+matching credentials: ``user`` / ``password`` (a line of its ``UNIAD_ZENOH_AUTH_FILE``) and/or,
+for ``tls/`` endpoints, ``tls_root_ca`` (the CA that signed the service's certificate) with
+``tls_cert`` / ``tls_key`` (a client certificate, where the service requires one).
 """
 
 from __future__ import annotations
@@ -19,7 +27,9 @@ from __future__ import annotations
 import json
 import queue
 import time
+import uuid
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -54,16 +64,36 @@ class ZenohClient:
         mode: str = "infer",
         timeout_s: float = 120.0,
         connect_timeout_s: float = 10.0,
+        *,
+        user: str | None = None,
+        password: str | None = None,
+        tls_root_ca: str | Path | None = None,
+        tls_cert: str | Path | None = None,
+        tls_key: str | Path | None = None,
+        session_mode: str = "peer",
     ) -> None:
         if mode not in ("infer", "pubsub"):
             raise ValueError(f"mode must be 'infer' or 'pubsub', got {mode!r}")
+        if session_mode not in ("peer", "client"):
+            raise ValueError(f"session_mode must be 'peer' or 'client', got {session_mode!r}")
         self.endpoints = [endpoint] if isinstance(endpoint, str) else list(endpoint)
         self.stream_id = stream_id
         self.prefix = prefix.strip("/")
         self.mode = mode
         self.timeout_s = timeout_s
+        self._credentials = bool(user) or tls_cert is not None
+        conf = zenoh_config(
+            listen=[],
+            connect=self.endpoints,
+            mode=session_mode,
+            user=user,
+            password=password,
+            tls_root_ca=tls_root_ca,
+            tls_cert=tls_cert,
+            tls_key=tls_key,
+        )
         try:
-            self.session = zenoh.open(zenoh_config(listen=[], connect=self.endpoints))
+            self.session = zenoh.open(conf)
         except Exception as e:
             raise ClientError(
                 "unreachable", f"cannot open a zenoh session to {self.endpoints}: {e}"
@@ -89,12 +119,30 @@ class ZenohClient:
                 del reply
                 return
             if time.monotonic() > deadline:
-                self.close()
-                raise ClientError(
-                    "unreachable",
-                    f"no UniAD service answers under {self.prefix}/ at {self.endpoints} within "
-                    f"{timeout_s} s; is `uniad serve` running with --zenoh-listen there?",
+                linked = bool(list(self.session.info.peers_zid())) or bool(
+                    list(self.session.info.routers_zid())
                 )
+                self.close()
+                if linked:
+                    why = (
+                        f"a zenoh link is up but no UniAD service answers under {self.prefix}/ "
+                        "(another prefix? or the service's access control denies these "
+                        "credentials)"
+                    )
+                else:
+                    why = (
+                        "no zenoh link could be opened: `uniad serve` is not listening there, or "
+                        "it refused the link because the credentials do not match its zenoh "
+                        "authentication ("
+                        + (
+                            "wrong user/password or certificate"
+                            if self._credentials
+                            else "it may require user/password credentials or a client certificate"
+                        )
+                        + "; a client with credentials cannot connect to a service without "
+                        "authentication either)"
+                    )
+                raise ClientError("unreachable", f"{self.endpoints} within {timeout_s} s: {why}")
             time.sleep(0.1)
 
     def _query(self, verb: str, payload: bytes | None, encoding: Any = None) -> bytes:
@@ -120,11 +168,19 @@ class ZenohClient:
     def send_frame(
         self, images: Mapping[str, bytes | np.ndarray], meta: Mapping[str, Any]
     ) -> dict[str, Any]:
-        """One frame -> the result dict (``ClientError`` for an error object)."""
-        payload = encode_frame(images, meta)
+        """One frame -> the result dict (``ClientError`` for an error object). The meta's
+        ``request_id`` (a fresh random one when it has none) comes back in the result."""
+        rid = str(meta.get("request_id") or uuid.uuid4().hex)
+        payload = encode_frame(images, {**meta, "request_id": rid})
         if self.mode == "infer":
-            return json.loads(self._query("infer", payload, _OCTET))
-        ts = int(meta["timestamp"])
+            out = json.loads(self._query("infer", payload, _OCTET))
+            if out.get("request_id") != rid:
+                raise ClientError(
+                    "bad_reply",
+                    f"the reply carries request_id {out.get('request_id')!r}, not {rid!r}; "
+                    "is the service older than this client?",
+                )
+            return out
         # BLOCK: zenoh's default for puts (DROP) loses a frame when the transmission queue is
         # full, and a result would never come
         self.session.put(
@@ -138,14 +194,16 @@ class ZenohClient:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise ClientError(
-                    "timeout", f"no result for timestamp {ts} within {self.timeout_s} s"
+                    "timeout", f"no result for request_id {rid} within {self.timeout_s} s"
                 )
             try:
                 obj = json.loads(self._results.get(timeout=left))
             except queue.Empty:
                 continue
-            if obj.get("timestamp") != ts:
-                continue  # an older answer (e.g. of a timed-out frame)
+            except ValueError:
+                continue  # not JSON: not the service's
+            if not isinstance(obj, dict) or obj.get("request_id") != rid:
+                continue  # another request's answer (older, another client's, or forged)
             if "error" in obj:
                 err = obj["error"]
                 raise ClientError(str(err["code"]), str(err["message"]), status=obj.get("status"))

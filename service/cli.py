@@ -37,6 +37,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--zenoh-prefix", metavar="PREFIX", help="zenoh key prefix (default uniad)")
     p.add_argument("--no-zenoh", action="store_true", help="HTTP only")
+    # issue 29 part D: zenoh access control (passwords only from $UNIAD_ZENOH_PASSWORD)
+    p.add_argument(
+        "--zenoh-auth-file",
+        metavar="FILE",
+        help="zenoh user/password dictionary ('user:password' lines): peers must log in",
+    )
+    p.add_argument(
+        "--zenoh-acl-file",
+        metavar="FILE",
+        help="JSON5 zenoh access_control object (default: generated with --zenoh-auth-file)",
+    )
+    p.add_argument(
+        "--zenoh-user",
+        metavar="USER",
+        help="the service's zenoh login on the links it opens (password: $UNIAD_ZENOH_PASSWORD)",
+    )
+    p.add_argument("--zenoh-tls-root-ca", metavar="PEM", help="CA for tls/ endpoints (mTLS)")
+    p.add_argument("--zenoh-tls-cert", metavar="PEM", help="service certificate (tls/)")
+    p.add_argument("--zenoh-tls-key", metavar="PEM", help="its private key")
     p.add_argument("--threads", type=int, help="onnxruntime threads per graph session")
     add_provider_arguments(p, defaults=False)
     p.add_argument(
@@ -47,6 +66,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--stream-idle-s", type=float, metavar="S", help="expire idle streams after S s")
     p.add_argument("--max-body-bytes", type=int, metavar="N", help="largest request body")
+    p.add_argument(
+        "--allowed-hosts",
+        metavar="NAMES",
+        help="comma-separated Host header names HTTP answers (default localhost, 127.0.0.1, "
+        "[::1] and --host; needed with --host 0.0.0.0 for clients that use another name)",
+    )
+    p.add_argument(
+        "--allowed-origins",
+        metavar="ORIGINS",
+        help="comma-separated browser origins (scheme://host:port) that may POST/PUT/DELETE",
+    )
     p.add_argument("--log-level", help="critical|error|warning|info|debug")
     p.set_defaults(func=run)
 
@@ -64,12 +94,20 @@ def settings_from_args(args: argparse.Namespace):  # -> Settings (imported lazil
         "zenoh_listen": args.zenoh_listen,
         "zenoh_connect": args.zenoh_connect,
         "zenoh_prefix": args.zenoh_prefix,
+        "zenoh_auth_file": args.zenoh_auth_file,
+        "zenoh_acl_file": args.zenoh_acl_file,
+        "zenoh_user": args.zenoh_user,
+        "zenoh_tls_root_ca": args.zenoh_tls_root_ca,
+        "zenoh_tls_cert": args.zenoh_tls_cert,
+        "zenoh_tls_key": args.zenoh_tls_key,
         "threads": args.threads,
         "provider": args.provider,
         "precision": args.precision,
         "max_concurrent_streams": args.max_concurrent_streams,
         "stream_idle_s": args.stream_idle_s,
         "max_body_bytes": args.max_body_bytes,
+        "allowed_hosts": args.allowed_hosts,
+        "allowed_origins": args.allowed_origins,
         "log_level": args.log_level,
     }
     if args.no_zenoh:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -34,12 +33,18 @@ from pydantic import ValidationError
 
 from uniad.service.engine import Engine
 from uniad.service.errors import ServiceError
-from uniad.service.schemas import STREAM_ID_PATTERN, FrameMeta, StreamCreate
-from uniad.service.settings import Settings
+from uniad.service.schemas import (
+    MAX_REQUEST_ID,
+    STREAM_ID_RE,
+    STREAM_ID_RULE,
+    FrameMeta,
+    StreamCreate,
+)
+from uniad.service.settings import Settings, is_loopback_endpoint, zenoh_usernames
 from uniad.wire import decode_frame, dumps_json, error_object, key, zenoh_config
 
 log = logging.getLogger("uniad.zenoh")
-_STREAM_RE = re.compile(STREAM_ID_PATTERN)
+_STREAM_RE = STREAM_ID_RE  # the HTTP path grammar, anchored \A...\Z (fullmatch)
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _OCTET = zenoh.Encoding.APPLICATION_OCTET_STREAM
 
@@ -63,13 +68,14 @@ class ZenohServer:
 
     # --- life cycle ---------------------------------------------------------------------------
     def start(self) -> ZenohServer:
-        conf = zenoh_config(listen=self.settings.zenoh_listen, connect=self.settings.zenoh_connect)
+        conf = session_config(self.settings)
         try:
             self.session = zenoh.open(conf)
         except Exception as e:
             raise RuntimeError(
                 f"could not open the zenoh session listening on {self.settings.zenoh_listen} "
-                f"({e}); is the port in use? choose another with --zenoh-listen or --no-zenoh"
+                f"({e}); is the port in use (choose another with --zenoh-listen or --no-zenoh), "
+                "or are the zenoh TLS / authentication files wrong?"
             ) from e
         p = self.prefix
         s = self.session
@@ -82,6 +88,14 @@ class ZenohServer:
             s.declare_queryable(f"{p}/*/status", self._on_status_query),
         ]
         log.info("zenoh listening on %s, keys %s/*/...", self.settings.zenoh_listen, p)
+        if not self.settings.zenoh_authenticated and not all(
+            is_loopback_endpoint(e) for e in self.settings.zenoh_listen
+        ):
+            log.warning(
+                "zenoh listens on %s without authentication: every zenoh peer can use every "
+                "stream; set UNIAD_ZENOH_AUTH_FILE (docs/SERVICE.md, Security and limits)",
+                self.settings.zenoh_listen,
+            )
         return self
 
     def stop_accepting(self) -> None:
@@ -103,11 +117,11 @@ class ZenohServer:
     def _stream_id(self, key_expr: Any) -> str:
         parts = str(key_expr)[len(self.prefix) + 1 :].split("/")
         sid = parts[0] if parts else ""
-        if not _STREAM_RE.match(sid):
+        if _STREAM_RE.fullmatch(sid) is None:
             raise ServiceError(
                 422,
                 "validation_error",
-                f"stream id {sid!r} in key {key_expr} is invalid: use 1-128 letters, digits, '_', '-', '.'",
+                f"stream id {sid!r} in key {str(key_expr)!r} is invalid: use {STREAM_ID_RULE}",
             )
         return sid
 
@@ -133,7 +147,12 @@ class ZenohServer:
             log.warning("could not publish on %s", key(self.prefix, stream_id, "result"))
 
     def _error(
-        self, e: BaseException, stream_id: str | None, source: str, ts: int | None
+        self,
+        e: BaseException,
+        stream_id: str | None,
+        source: str,
+        ts: int | None,
+        rid: str | None = None,
     ) -> dict[str, Any]:
         if isinstance(e, ServiceError):
             code, message, status = e.code, e.message, e.status
@@ -141,7 +160,7 @@ class ZenohServer:
             log.exception("zenoh %s failed", source, exc_info=e)
             code, message, status = "internal_error", f"{type(e).__name__}: {e}", 500
         self._count(source, status, code)
-        return error_object(code, message, stream_id, source, ts, status)
+        return error_object(code, message, stream_id, source, ts, status, request_id=rid)
 
     def _on_done(
         self, fut: Future, ok: Callable[[Any], None], err: Callable[[BaseException], None]
@@ -159,11 +178,18 @@ class ZenohServer:
     def _payload(obj: Any) -> bytes:
         return obj.payload.to_bytes() if obj.payload is not None else b""
 
-    def _parse_frame(self, payload: bytes) -> tuple[dict[str, bytes], FrameMeta]:
+    def _parse_frame(
+        self, payload: bytes, rid: list[str | None]
+    ) -> tuple[dict[str, bytes], FrameMeta]:
+        """The frame's images and meta; ``rid[0]`` is set to its request id as soon as the
+        CBOR decodes (so that an invalid meta's error object still carries it)."""
         try:
             images, meta = decode_frame(payload)
         except ValueError as e:
             raise ServiceError(400, "bad_frame", str(e)) from None
+        raw = meta.get("request_id")
+        if isinstance(raw, str) and 0 < len(raw) <= MAX_REQUEST_ID:
+            rid[0] = raw
         try:
             return images, FrameMeta.model_validate(meta)
         except ValidationError as e:
@@ -245,10 +271,11 @@ class ZenohServer:
     def _on_frame_sample(self, sample: Any) -> None:
         sid: str | None = None
         ts: int | None = None
+        rid: list[str | None] = [None]
         t0 = time.perf_counter()
         try:
             sid = self._stream_id(sample.key_expr)
-            images, meta = self._parse_frame(self._payload(sample))
+            images, meta = self._parse_frame(self._payload(sample), rid)
             ts = meta.timestamp
             fut = self.engine.submit_frame(sid, images, meta, "zenoh")
 
@@ -259,20 +286,23 @@ class ZenohServer:
                 ).observe(time.perf_counter() - t0)
                 self._publish(sid, result)
 
-            self._on_done(fut, ok, lambda e: self._publish(sid, self._error(e, sid, "frame", ts)))
+            self._on_done(
+                fut, ok, lambda e: self._publish(sid, self._error(e, sid, "frame", ts, rid[0]))
+            )
         except Exception as e:
             if sid is not None:
-                self._publish(sid, self._error(e, sid, "frame", ts))
+                self._publish(sid, self._error(e, sid, "frame", ts, rid[0]))
             else:
-                self._error(e, None, "frame", ts)
+                self._error(e, None, "frame", ts, rid[0])
 
     def _on_infer_query(self, query: Any) -> None:
         sid: str | None = None
         ts: int | None = None
+        rid: list[str | None] = [None]
         t0 = time.perf_counter()
         try:
             sid = self._stream_id(query.key_expr)
-            images, meta = self._parse_frame(self._payload(query))
+            images, meta = self._parse_frame(self._payload(query), rid)
             ts = meta.timestamp
             fut = self.engine.submit_frame(sid, images, meta, "zenoh")
 
@@ -284,10 +314,10 @@ class ZenohServer:
                 self._reply_json(query, result)
 
             self._on_done(
-                fut, ok, lambda e: self._reply_err(query, self._error(e, sid, "infer", ts))
+                fut, ok, lambda e: self._reply_err(query, self._error(e, sid, "infer", ts, rid[0]))
             )
         except Exception as e:
-            self._reply_err(query, self._error(e, sid, "infer", ts))
+            self._reply_err(query, self._error(e, sid, "infer", ts, rid[0]))
 
     # --- state and status ---------------------------------------------------------------------
     def _on_state_query(self, query: Any) -> None:
@@ -340,3 +370,78 @@ def _body(obj: dict[str, Any]) -> bytes:
     """The JSON bytes of a result or error (a result rendered by the engine carries them)."""
     body = getattr(obj, "body", None)
     return body if isinstance(body, bytes) else dumps_json(obj)
+
+
+# --- access control (issue 29 part D) ---------------------------------------------------------
+#: What a client may send to the service (ingress) and what the service sends it (egress), per
+#: message kind; the keys are ``{prefix}/`` + these. Everything else is denied.
+_CLIENT_INGRESS = {
+    "put": ["*/frame", "*/calibration"],
+    "delete": ["*/calibration"],
+    "query": ["*/calibration", "*/infer", "*/state", "*/status"],
+    "declare_subscriber": ["*/result"],
+}
+_SERVICE_EGRESS = {
+    "put": ["*/result"],
+    "reply": ["*/calibration", "*/infer", "*/state", "*/status"],
+    "declare_subscriber": ["*/frame", "*/calibration"],
+    "declare_queryable": ["*/calibration", "*/infer", "*/state", "*/status"],
+}
+
+
+def service_acl(prefix: str, usernames: list[str] | None = None) -> dict[str, Any]:
+    """Zenoh's ``access_control`` object for the service session: default deny; the subjects
+    (the given zenoh user names, or every peer whose link was accepted) may put frames and
+    calibrations, delete calibrations, query calibration / infer / state / status and subscribe
+    to results under ``prefix``; only the service publishes results and replies. Nothing else
+    (other keys, results or queryables from peers) passes."""
+    rules = []
+    for flow, table in (("ingress", _CLIENT_INGRESS), ("egress", _SERVICE_EGRESS)):
+        for message, keys in table.items():
+            rules.append(
+                {
+                    "id": f"{flow}-{message}",
+                    "permission": "allow",
+                    "flows": [flow],
+                    "messages": [message],
+                    "key_exprs": [f"{prefix}/{k}" for k in keys],
+                }
+            )
+    subject: dict[str, Any] = {"id": "clients"}
+    if usernames:
+        subject["usernames"] = list(usernames)
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [subject],
+        "policies": [{"rules": [r["id"] for r in rules], "subjects": ["clients"]}],
+    }
+
+
+def session_config(settings: Settings) -> Any:
+    """The service's zenoh config: its endpoints, user/password authentication
+    (``UNIAD_ZENOH_AUTH_FILE``, ``UNIAD_ZENOH_USER`` / ``_PASSWORD``), TLS
+    (``UNIAD_ZENOH_TLS_*``) and access control: ``UNIAD_ZENOH_ACL_FILE`` as given, else the
+    generated :func:`service_acl` whenever links are authenticated (the dictionary's users, or
+    every peer with a client certificate), else none (as before: loopback by default)."""
+    acl: dict[str, Any] | str | None = None
+    if settings.zenoh_acl_file is not None:
+        acl = settings.zenoh_acl_file.read_text(encoding="utf-8")
+    elif settings.zenoh_auth_file is not None:
+        names = zenoh_usernames(settings.zenoh_auth_file.read_text(encoding="utf-8"))
+        acl = service_acl(settings.zenoh_prefix, names)
+    elif settings.zenoh_mtls:
+        acl = service_acl(settings.zenoh_prefix)
+    password = settings.zenoh_password
+    return zenoh_config(
+        listen=settings.zenoh_listen,
+        connect=settings.zenoh_connect,
+        user=settings.zenoh_user,
+        password=password.get_secret_value() if password is not None else None,
+        auth_file=settings.zenoh_auth_file,
+        tls_root_ca=settings.zenoh_tls_root_ca,
+        tls_cert=settings.zenoh_tls_cert,
+        tls_key=settings.zenoh_tls_key,
+        access_control=acl,
+    )

@@ -12,15 +12,16 @@ docs/SERVICE.md) -- one CBOR (RFC 8949) map::
       "images": {"CAM_FRONT": h'ffd8...', ...},   # six byte strings, JPEG or PNG as encoded
       # optional, as in the HTTP meta part:
       "reset": false, "scene": "scene-0001", "cameras": {...calibration...},
-      "include_map": false, "include_occupancy": true
+      "include_map": false, "include_occupancy": true,
+      "request_id": "8f14e45f..."         # client-chosen, 1-128 characters, echoed in the result
     }
 
 Everything except ``format``, ``version`` and ``images`` is exactly the HTTP ``meta`` JSON, so
 both transports validate the same ``FrameMeta``. Results, calibrations, statuses and error
 objects travel as UTF-8 JSON. Error objects are ``{"error": {"code", "message"}}`` plus, over
 zenoh, ``status`` (the HTTP status of the same error), ``stream_id``, ``source`` (the verb that
-failed) and ``timestamp`` (of the frame, if known) so that a subscriber can match them to what
-it sent.
+failed), ``timestamp`` and ``request_id`` (of the frame, if known) so that a subscriber can match
+them to what it sent.
 
 Masks (occupancy, map) use one run-length encoding (``encoding: "rle"``): the binary array is
 flattened row-major (C order) over its shape (``[T, H, W]`` for occupancy, ``[H, W]`` for a map
@@ -34,6 +35,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import cbor2
@@ -132,9 +134,10 @@ def error_object(
     source: str | None = None,
     timestamp: int | None = None,
     status: int | None = None,
+    request_id: str | None = None,
 ) -> dict[str, Any]:
-    """The zenoh error object: ``{"error": {"code", "message"}}`` with where it came from and
-    ``status``, the HTTP status the same error has."""
+    """The zenoh error object: ``{"error": {"code", "message"}}`` with where it came from,
+    ``status`` (the HTTP status the same error has) and the frame's ``request_id`` if it had one."""
     out: dict[str, Any] = {"error": {"code": code, "message": message}}
     if status is not None:
         out["status"] = status
@@ -144,6 +147,8 @@ def error_object(
         out["source"] = source
     if timestamp is not None:
         out["timestamp"] = timestamp
+    if request_id is not None:
+        out["request_id"] = request_id
     return out
 
 
@@ -158,19 +163,76 @@ def key(prefix: str, stream_id: str, verb: str) -> str:
     return f"{prefix}/{stream_id}/{verb}"
 
 
-def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None) -> Any:
-    """A zenoh peer config that stays on the given endpoints: multicast and gossip scouting off.
+def zenoh_config(
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    *,
+    mode: str = "peer",
+    user: str | None = None,
+    password: str | None = None,
+    auth_file: str | Path | None = None,
+    tls_root_ca: str | Path | None = None,
+    tls_cert: str | Path | None = None,
+    tls_key: str | Path | None = None,
+    access_control: Mapping[str, Any] | str | None = None,
+) -> Any:
+    """A zenoh config that stays on the given endpoints: multicast and gossip scouting off.
 
     Network rule of this project: nothing leaves loopback unless the endpoints say so.
+
+    Access control, all zenoh's own mechanisms (off unless given):
+
+    - ``user`` / ``password``: this session's credentials (``transport/auth/usrpwd``), presented
+      on the links it opens; ``auth_file``: the dictionary (``user:password`` lines) against which
+      the links it accepts are authenticated: a peer without a matching login gets no session.
+      Zenoh 1.x requires both ends to agree: a peer with credentials cannot open a link to a
+      listener without a dictionary either.
+    - ``tls_root_ca`` / ``tls_cert`` / ``tls_key`` (PEM files, ``transport/link/tls``) for
+      ``tls/HOST:PORT`` endpoints: the certificate and key serve both the links this session
+      accepts and those it opens; with all three, client certificates signed by the root CA are
+      required (mTLS) and the peer's certificate common name is known to the access control.
+    - ``access_control``: zenoh's ``access_control`` object (``enabled``, ``default_permission``,
+      ``rules``, ``subjects``, ``policies``), as a mapping or JSON5 text.
     """
     import zenoh
 
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    if password is not None and not user:
+        raise ValueError("a zenoh password needs a user name too (user=...)")
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    usrpwd: dict[str, str] = {}
+    if user:
+        usrpwd["user"] = user
+        usrpwd["password"] = password or ""
+    if auth_file is not None:
+        usrpwd["dictionary_file"] = str(auth_file)
+    if usrpwd:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    tls: dict[str, Any] = {}
+    if tls_root_ca is not None:
+        tls["root_ca_certificate"] = str(tls_root_ca)
+    if (tls_cert is None) != (tls_key is None):
+        raise ValueError("a TLS certificate needs its private key and the other way round")
+    if tls_cert is not None and tls_key is not None:
+        tls.update(
+            listen_certificate=str(tls_cert),
+            listen_private_key=str(tls_key),
+            connect_certificate=str(tls_cert),
+            connect_private_key=str(tls_key),
+        )
+        if tls_root_ca is not None:
+            tls["enable_mtls"] = True
+    if tls:
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if access_control is not None:
+        text = access_control if isinstance(access_control, str) else json.dumps(access_control)
+        conf.insert_json5("access_control", text)
     return conf
 
 
