@@ -249,8 +249,12 @@ class Runtime:
         return StreamState.empty(self.model_name, self.sym, cal)
 
     def load_state(self, blob: bytes) -> StreamState:
-        """``StreamState.from_bytes`` plus the check that it fits this model (``bad_state``)."""
-        state = StreamState.from_bytes(blob)
+        """``StreamState.from_bytes`` plus the check that it fits this model (``bad_state``).
+
+        The model's name and shape symbols go to ``from_bytes``, so a snapshot of another model
+        (or a crafted one) is refused from its header and zip directory, before its arrays are
+        read (runtime/stream_state.py, module docstring)."""
+        state = StreamState.from_bytes(blob, sym=self.sym, model=self.model_name)
         state.check(self.model_name, self.sym)
         return state
 

@@ -12,7 +12,7 @@ from fastapi import Depends, Header, Path, Request
 from uniad.service.engine import Engine
 from uniad.service.errors import ServiceError
 from uniad.service.metrics import Metrics
-from uniad.service.schemas import STREAM_ID_PATTERN
+from uniad.service.schemas import STREAM_ID_PATTERN, STREAM_ID_RULE
 from uniad.service.settings import Settings
 
 
@@ -54,7 +54,7 @@ StreamId = Annotated[
     str,
     Path(
         pattern=STREAM_ID_PATTERN,
-        description="stream id: 1-128 letters, digits, '_', '-', '.'",
+        description=f"stream id: {STREAM_ID_RULE}; the same grammar as a zenoh key chunk",
         examples=["car-1"],
     ),
 ]

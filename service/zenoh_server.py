@@ -9,7 +9,8 @@ key                      zenoh operation           answer
 ``.../frame``            put (CBOR frame)          result JSON (or error object) on ``.../result``
 ``.../infer``            get with CBOR payload     reply: result JSON; ``reply_err``: error object
 ``.../state``            get (no payload)          reply: state snapshot bytes
-``.../state``            get with snapshot bytes   reply: restore status JSON
+``.../state``            get with snapshot bytes   reply: restore status JSON (413 above
+                                                   ``UNIAD_MAX_STATE_BYTES``, 400 ``bad_state``)
 ``.../status``           get                       reply: stream status JSON
 =======================  ========================  ==============================================
 
@@ -33,6 +34,7 @@ from pydantic import ValidationError
 
 from uniad.service.engine import Engine
 from uniad.service.errors import ServiceError
+from uniad.service.routers.state import state_too_large
 from uniad.service.schemas import (
     MAX_REQUEST_ID,
     STREAM_ID_RE,
@@ -325,6 +327,8 @@ class ZenohServer:
         try:
             sid = self._stream_id(query.key_expr)
             blob = self._payload(query)
+            if len(blob) > self.settings.max_state_bytes:
+                raise state_too_large(f"{len(blob)} bytes", self.settings.max_state_bytes)
             if blob:
                 fut = self.engine.submit_put_state(sid, blob)
 
