@@ -1,8 +1,13 @@
 """The service's error type and the ``{"error": {"code", "message"}}`` body shared by HTTP and zenoh.
 
-Status codes (docs/ARCHITECTURE.md, Service contract): 400 bad or missing image or meta, 401 missing
-or wrong API key, 404 unknown stream, 409 a timestamp not after the stream's last one, 413
-payload too large, 422 schema violation, 503 overloaded / not ready (with Retry-After).
+Status codes (docs/ARCHITECTURE.md, Service contract): 400 bad or missing image or meta (and
+``bad_host``: a Host header not in UNIAD_ALLOWED_HOSTS), 401 missing or wrong API key, 403
+``cross_origin`` (a browser's POST/PUT/DELETE from another origin), 404 unknown stream, 405 a
+method the path does not serve (with a complete ``Allow``), 408 ``request_timeout`` (the body
+did not arrive within UNIAD_BODY_TIMEOUT_S), 409 a timestamp not after the stream's last one,
+413 payload too large, 422 schema violation (JSON that does not parse or nests too deep
+included), 503 overloaded / not ready (with Retry-After). A 500 ``internal_error`` is a bug:
+it names no internals and carries ``Connection: close``.
 """
 
 from __future__ import annotations

@@ -9,7 +9,6 @@ The body is read whole (it is bounded by ``UNIAD_MAX_BODY_BYTES``) and split by
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 from fastapi import APIRouter, Request
@@ -17,6 +16,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 
 from uniad.conventions import CAMERAS
+from uniad.service import jsonsafe
 from uniad.service.deps import ApiKey, EngineDep, SettingsDep, StreamId, await_job
 from uniad.service.errors import ServiceError
 from uniad.service.multipart import MultipartError, boundary_of, parse_multipart
@@ -57,10 +57,11 @@ def validation_message(e: ValidationError, what: str) -> str:
 
 
 def parse_meta(raw: bytes | str) -> FrameMeta:
-    """JSON ``meta`` -> FrameMeta: 400 ``bad_meta`` if not a JSON object, 422 if off-schema."""
+    """JSON ``meta`` -> FrameMeta: 400 ``bad_meta`` if not a JSON object (or nested deeper than
+    ``jsonsafe.MAX_DEPTH``), 422 if off-schema."""
     try:
-        obj = json.loads(raw)
-    except (ValueError, UnicodeDecodeError) as e:
+        obj = jsonsafe.loads(raw)
+    except jsonsafe.JSONError as e:
         raise ServiceError(
             400,
             "bad_meta",

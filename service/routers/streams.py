@@ -1,15 +1,45 @@
-"""``/v1/streams``: register (calibration), status, list and delete streams."""
+"""``/v1/streams``: register (calibration), status, list and delete streams.
+
+The calibration body is parsed by :func:`uniad.service.jsonsafe.loads` (``BoundedJSONRoute``):
+bad JSON, bad UTF-8 and nesting deeper than ``jsonsafe.MAX_DEPTH`` are a 422
+``validation_error``, never a 500 or FastAPI's generic 400.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Coroutine
 from typing import Any
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
+from fastapi.routing import APIRoute
 
+from uniad.service import jsonsafe
 from uniad.service.deps import ApiKey, EngineDep, SettingsDep, StreamId, await_job
 from uniad.service.schemas import ErrorPublic, StreamCreate, StreamListPublic, StreamPublic
 
-router = APIRouter(prefix="/v1/streams", tags=["streams"], dependencies=ApiKey)
+
+class _BoundedJSONRequest(Request):
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            self._json = jsonsafe.loads(await self.body())  # JSONError: FastAPI's 422
+        return self._json
+
+
+class BoundedJSONRoute(APIRoute):
+    """A route whose JSON body is parsed with a nesting limit (FastAPI's custom route class)."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def bounded(request: Request) -> Response:
+            return await handler(_BoundedJSONRequest(request.scope, request.receive))
+
+        return bounded
+
+
+router = APIRouter(
+    prefix="/v1/streams", tags=["streams"], dependencies=ApiKey, route_class=BoundedJSONRoute
+)
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"model": ErrorPublic, "description": "unknown stream"},
@@ -27,7 +57,15 @@ def list_streams(engine: EngineDep) -> dict[str, Any]:
     "/{stream_id}",
     response_model=StreamPublic,
     status_code=200,
-    responses={201: {"model": StreamPublic, "description": "stream created"}, **_ERRORS},
+    responses={
+        201: {"model": StreamPublic, "description": "stream created"},
+        422: {
+            "model": ErrorPublic,
+            "description": "the body is not a JSON calibration of the six cameras (bad JSON, "
+            "not UTF-8, nested too deep, or off the schema)",
+        },
+        503: _ERRORS[503],
+    },
 )
 async def put_stream(
     stream_id: StreamId,

@@ -15,8 +15,13 @@ const cams = document.getElementById("cams");
 let shownVersion = null;
 let shownStream = null;
 
-keyInput.value = params.get("key") || localStorage.getItem("uniad-api-key") || "";
-keyInput.addEventListener("change", () => localStorage.setItem("uniad-api-key", keyInput.value));
+// The API key comes only from what the user types (never from the URL, where it would end up in
+// history, logs and Referer headers); it is kept for this tab only and sent as a header.
+keyInput.value = sessionStorage.getItem("uniad-api-key") || "";
+keyInput.addEventListener("change", () => {
+  sessionStorage.setItem("uniad-api-key", keyInput.value);
+  shownVersion = null;
+});
 
 for (const cam of CAMERA_GRID) {
   const fig = document.createElement("figure");
