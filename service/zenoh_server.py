@@ -22,7 +22,6 @@ or publication happens in the engine's worker thread when the future completes.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -32,6 +31,7 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
+from uniad.service import jsonsafe
 from uniad.service.engine import Engine
 from uniad.service.errors import ServiceError
 from uniad.service.routers.state import state_too_large
@@ -200,8 +200,8 @@ class ZenohServer:
     @staticmethod
     def _parse_calibration(payload: bytes) -> StreamCreate:
         try:
-            obj = json.loads(payload)
-        except (ValueError, UnicodeDecodeError) as e:
+            obj = jsonsafe.loads(payload)
+        except jsonsafe.JSONError as e:  # also too deep: no RecursionError reaches zenoh
             raise ServiceError(
                 400, "bad_calibration", f"calibration payload is not JSON ({e})"
             ) from None

@@ -143,6 +143,11 @@ def test_zenoh_errors_are_error_objects_and_leave_the_stream_untouched(
         raw_session.put("uniad/zerr/calibration", b"{not json")
         err = q.get(timeout=30)
         assert err["error"]["code"] == "bad_calibration" and err["source"] == "calibration"
+        raw_session.put(
+            "uniad/zerr/calibration", b'{"cameras": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+        )
+        err = q.get(timeout=30)  # nested beyond the parser: a 400 error object, not a crash
+        assert err["error"]["code"] == "bad_calibration" and err["status"] == 400
         with pytest.raises(ClientError) as e:
             c.register_stream({k: v for k, v in calibration.items() if k != "CAM_BACK"})
         assert e.value.code == "validation_error" and e.value.status == 422
