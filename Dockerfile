@@ -42,11 +42,13 @@ RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin uniad
 USER uniad
 
 # In a container the published ports need 0.0.0.0 (outside containers the defaults are loopback).
+# HTTP answers only the Host names localhost, 127.0.0.1 and [::1] by default: clients that use
+# another name need UNIAD_ALLOWED_HOSTS.
 # Zenoh on 0.0.0.0 is unauthenticated unless UNIAD_ZENOH_AUTH_FILE (mount a 'user:password'
 # dictionary) or UNIAD_ZENOH_TLS_ROOT_CA/_CERT/_KEY with tls/ endpoints are set; with
 # UNIAD_API_KEY set, `uniad serve` refuses to start without one of them (or
-# UNIAD_ZENOH_ENABLED=false, or UNIAD_ZENOH_ALLOW_UNAUTHENTICATED=true). docs/SERVICE.md,
-# "Security and limits".
+# UNIAD_ZENOH_ACL_FILE, UNIAD_ZENOH_ENABLED=false, or UNIAD_ZENOH_ALLOW_UNAUTHENTICATED=true).
+# docs/SERVICE.md, "Security and limits".
 ENV UNIAD_MODELS=/app/models/uniad-nano \
     UNIAD_HOST=0.0.0.0 \
     UNIAD_ZENOH_LISTEN=tcp/0.0.0.0:7447

@@ -176,9 +176,21 @@ class ZenohServer:
 
         fut.add_done_callback(done)
 
-    @staticmethod
-    def _payload(obj: Any) -> bytes:
-        return obj.payload.to_bytes() if obj.payload is not None else b""
+    def _payload(self, obj: Any, limit: int | None = None) -> bytes:
+        """The payload's bytes; 413 ``payload_too_large`` above ``limit`` (default the HTTP
+        body limit, ``UNIAD_MAX_BODY_BYTES``: the same frames and calibrations over both)."""
+        if obj.payload is None:
+            return b""
+        limit = self.settings.max_body_bytes if limit is None else limit
+        n = len(obj.payload)
+        if n > limit:
+            raise ServiceError(
+                413,
+                "payload_too_large",
+                f"zenoh payload of {n} bytes is more than the {limit} allowed "
+                "(UNIAD_MAX_BODY_BYTES); send smaller images",
+            )
+        return obj.payload.to_bytes()
 
     def _parse_frame(
         self, payload: bytes, rid: list[str | None]
@@ -326,9 +338,10 @@ class ZenohServer:
         sid: str | None = None
         try:
             sid = self._stream_id(query.key_expr)
-            blob = self._payload(query)
-            if len(blob) > self.settings.max_state_bytes:
-                raise state_too_large(f"{len(blob)} bytes", self.settings.max_state_bytes)
+            n = len(query.payload) if query.payload is not None else 0
+            if n > self.settings.max_state_bytes:
+                raise state_too_large(f"{n} bytes", self.settings.max_state_bytes)
+            blob = self._payload(query, self.settings.max_state_bytes)
             if blob:
                 fut = self.engine.submit_put_state(sid, blob)
 
@@ -448,4 +461,7 @@ def session_config(settings: Settings) -> Any:
         tls_cert=settings.zenoh_tls_cert,
         tls_key=settings.zenoh_tls_key,
         access_control=acl,
+        # zenoh refuses larger messages itself while receiving them (its default is 1 GiB), so
+        # no payload above the service's largest limit is ever held in memory
+        max_message_bytes=max(settings.max_body_bytes, settings.max_state_bytes) + (1 << 16),
     )

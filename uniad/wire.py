@@ -175,6 +175,7 @@ def zenoh_config(
     tls_cert: str | Path | None = None,
     tls_key: str | Path | None = None,
     access_control: Mapping[str, Any] | str | None = None,
+    max_message_bytes: int | None = None,
 ) -> Any:
     """A zenoh config that stays on the given endpoints: multicast and gossip scouting off.
 
@@ -191,6 +192,8 @@ def zenoh_config(
       ``tls/HOST:PORT`` endpoints: the certificate and key serve both the links this session
       accepts and those it opens; with all three, client certificates signed by the root CA are
       required (mTLS) and the peer's certificate common name is known to the access control.
+    - ``max_message_bytes``: the largest message this session receives
+      (``transport/link/rx/max_message_size``; zenoh's default is 1 GiB).
     - ``access_control``: zenoh's ``access_control`` object (``enabled``, ``default_permission``,
       ``rules``, ``subjects``, ``policies``), as a mapping or JSON5 text.
     """
@@ -206,6 +209,8 @@ def zenoh_config(
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    if max_message_bytes is not None:  # zenoh drops larger messages while receiving them
+        conf.insert_json5("transport/link/rx/max_message_size", json.dumps(int(max_message_bytes)))
     usrpwd: dict[str, str] = {}
     if user:
         usrpwd["user"] = user

@@ -199,3 +199,29 @@ def test_zenoh_client_reports_an_absent_service() -> None:
     with pytest.raises(ClientError) as e:
         ZenohClient(f"tcp/127.0.0.1:{free_port()}", "s", connect_timeout_s=1.0)
     assert e.value.code == "unreachable"
+
+
+def test_zenoh_frames_over_the_body_limit_are_413(nano_runtime, service_scene) -> None:
+    """The same payload limit as HTTP (``UNIAD_MAX_BODY_BYTES``): a larger frame is an error
+    object with status 413, and the stream goes on with the next frame."""
+    from tests.fixtures.service import free_port
+    from uniad.service.server import Service
+    from uniad.service.settings import Settings
+
+    calibration, frames = service_scene
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = Settings(
+        port=0, zenoh_listen=[endpoint], max_body_bytes=200_000, log_level="warning"
+    )
+    svc = Service(settings, runtime=nano_runtime).start()
+    try:
+        with ZenohClient(endpoint, "zbig") as c:
+            c.register_stream(calibration)
+            big = {**frames[0].images, "CAM_FRONT": frames[0].images["CAM_FRONT"] * 60}
+            assert len(encode_frame(big, frames[0].meta)) > 200_000
+            with pytest.raises(ClientError) as e:
+                c.send_frame(big, frames[0].meta)
+            assert e.value.code == "payload_too_large" and e.value.status == 413
+            assert c.send_frame(frames[0].images, frames[0].meta)["frame_index"] == 0
+    finally:
+        svc.stop()
