@@ -47,7 +47,7 @@ USER uniad
 # Zenoh on 0.0.0.0 is unauthenticated unless UNIAD_ZENOH_AUTH_FILE (mount a 'user:password'
 # dictionary) or UNIAD_ZENOH_TLS_ROOT_CA/_CERT/_KEY with tls/ endpoints are set; with
 # UNIAD_API_KEY set, `uniad serve` refuses to start without one of them (or
-# UNIAD_ZENOH_ACL_FILE, UNIAD_ZENOH_ENABLED=false, or UNIAD_ZENOH_ALLOW_UNAUTHENTICATED=true).
+# UNIAD_ZENOH_ENABLED=false, or UNIAD_ZENOH_ALLOW_UNAUTHENTICATED=true).
 # docs/SERVICE.md, "Security and limits".
 ENV UNIAD_MODELS=/app/models/uniad-nano \
     UNIAD_HOST=0.0.0.0 \

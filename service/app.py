@@ -327,7 +327,10 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
 
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, e: ServiceError) -> JSONResponse:
-        return error_response(e.status, e.code, e.message, e.headers)
+        headers = dict(e.headers)
+        if e.status == 500:  # a bug inside a job: close as the handler below does
+            headers["Connection"] = "close"
+        return error_response(e.status, e.code, e.message, headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, e: RequestValidationError) -> JSONResponse:

@@ -50,6 +50,11 @@ from uniad.service.schemas import FrameMeta, StreamCreate
 from uniad.service.settings import Settings
 
 log = logging.getLogger("uniad.service")
+#: What a bug answers: nothing of the internals (the log has the traceback).
+INTERNAL_ERROR_MESSAGE = (
+    "the service failed on this request (a bug; its log has the details); retry, and report it "
+    "if it persists"
+)
 
 
 class RenderedResult(dict):
@@ -272,11 +277,9 @@ class Engine:
             value = job.run(stream)
         except ServiceError as e:
             _resolve(job.future, error=e)
-        except Exception as e:  # never leave a future without an answer
+        except Exception:  # never leave a future without an answer
             log.exception("job of stream %s failed", stream.stream_id)
-            _resolve(
-                job.future, error=ServiceError(500, "internal_error", f"{type(e).__name__}: {e}")
-            )
+            _resolve(job.future, error=ServiceError(500, "internal_error", INTERNAL_ERROR_MESSAGE))
         else:
             _resolve(job.future, value=value)
         with self._lock:

@@ -355,9 +355,10 @@ class Settings(BaseSettings):
 
     @property
     def zenoh_authenticated(self) -> bool:
-        """Every zenoh link the service accepts is authenticated (or an ACL file says who may
-        do what)."""
+        """Every zenoh link the service accepts is authenticated: logins, or client
+        certificates on every listener (an ACL file alone authenticates nobody: its rules may
+        name interfaces or allow by default)."""
         tls_only = all(e.startswith(("tls/", "quic/")) for e in self.zenoh_listen)
-        return bool(self.zenoh_auth_file or self.zenoh_acl_file or (self.zenoh_mtls and tls_only))
+        return bool(self.zenoh_auth_file or (self.zenoh_mtls and tls_only))
 
     # --- end of part D ---

@@ -32,7 +32,7 @@ import zenoh
 from pydantic import ValidationError
 
 from uniad.service import jsonsafe
-from uniad.service.engine import Engine
+from uniad.service.engine import INTERNAL_ERROR_MESSAGE, Engine
 from uniad.service.errors import ServiceError
 from uniad.service.routers.state import state_too_large
 from uniad.service.schemas import (
@@ -160,7 +160,7 @@ class ZenohServer:
             code, message, status = e.code, e.message, e.status
         else:
             log.exception("zenoh %s failed", source, exc_info=e)
-            code, message, status = "internal_error", f"{type(e).__name__}: {e}", 500
+            code, message, status = "internal_error", INTERNAL_ERROR_MESSAGE, 500
         self._count(source, status, code)
         return error_object(code, message, stream_id, source, ts, status, request_id=rid)
 

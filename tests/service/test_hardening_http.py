@@ -394,3 +394,29 @@ def test_every_answered_status_is_documented(live_service, service_scene) -> Non
         documented = schema["paths"][template][method.lower()]["responses"]
         assert 400 <= r.status_code < 500, (method, path, r.status_code, r.text[:200])
         assert str(r.status_code) in documented, (method, template, r.status_code, r.text[:200])
+
+
+def test_a_bug_inside_a_frame_job_is_a_500_without_internals(
+    live_service, service_scene, monkeypatch
+) -> None:
+    """An exception the runtime did not expect (a bug) answers JSON 500 ``internal_error``
+    naming no exception text or path, with ``Connection: close``; the next request works."""
+    calibration, frames = service_scene
+    rt = live_service.engine.runtime
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("secret detail /srv/uniad/runtime.py")
+
+    with httpx.Client(base_url=live_service.url, timeout=60) as c:
+        c.put("/v1/streams/bug", json={"cameras": calibration}).raise_for_status()
+        monkeypatch.setattr(rt, "step", broken)
+        f = frames[0]
+        files = [(cam, (f"{cam}.jpg", f.images[cam], "image/jpeg")) for cam in f.images]
+        files.append(("meta", (None, json.dumps(f.meta))))
+        r = c.post("/v1/streams/bug/frames", files=files)
+        monkeypatch.undo()
+        assert r.status_code == 500 and r.json()["error"]["code"] == "internal_error"
+        assert "secret" not in r.text and "RuntimeError" not in r.text
+        assert r.headers.get("connection") == "close"
+        assert c.get("/v1/streams/bug").status_code == 200
+        c.delete("/v1/streams/bug")

@@ -260,9 +260,10 @@ def test_a_spoofed_result_is_not_taken_by_the_client(
         router.close()
 
 
-def test_settings_refuse_an_http_key_with_an_open_unauthenticated_zenoh_port() -> None:
+def test_settings_refuse_an_http_key_with_an_open_unauthenticated_zenoh_port(tmp_path) -> None:
     """``UNIAD_API_KEY`` with zenoh listening beyond loopback and no zenoh authentication would
-    leave every stream open over zenoh: refused at start-up, with what to set."""
+    leave every stream open over zenoh: refused at start-up, with what to set. An ACL file alone
+    authenticates nobody (it may allow by default), so it does not count."""
     from pydantic import ValidationError
 
     from uniad.service.settings import Settings
@@ -273,6 +274,12 @@ def test_settings_refuse_an_http_key_with_an_open_unauthenticated_zenoh_port() -
     Settings(api_key="k", zenoh_listen=["tcp/127.0.0.1:7447"])  # loopback: as before
     Settings(api_key="k", zenoh_listen=["tcp/0.0.0.0:7447"], zenoh_allow_unauthenticated=True)
     Settings(api_key="k", zenoh_enabled=False, zenoh_listen=["tcp/0.0.0.0:7447"])
+    acl = tmp_path / "acl.json5"
+    acl.write_text(
+        '{"enabled": true, "default_permission": "allow", "rules": [], "subjects": [], "policies": []}'
+    )
+    with pytest.raises(ValidationError):
+        Settings(api_key="k", zenoh_listen=["tcp/0.0.0.0:7447"], zenoh_acl_file=acl)
 
 
 def _certs(tmp: Path) -> Path:
