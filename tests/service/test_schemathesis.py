@@ -1,6 +1,7 @@
 """Property-based run of schemathesis against the live service's /openapi.json: whatever a
 client sends within (or around) the schema, the service never answers with a 5xx (other than
-a 503 overload answer) and every error has the ``{"error": {"code", "message"}}`` shape.
+a 503 overload answer), every error has the ``{"error": {"code", "message"}}`` shape, and every
+answer conforms to the schema (status, content type, body, headers).
 
 Bounded (``MAX_EXAMPLES`` per operation, derandomised) to stay well under a minute on two
 cores; random bodies rarely decode as images, so the model itself seldom runs. The operations
@@ -16,9 +17,20 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from schemathesis.specs.openapi import checks
 
 pytestmark = pytest.mark.slow
 MAX_EXAMPLES = 25
+#: Every answer conforms to the schema: documented status, content type, body schema, headers
+#: and ``Allow`` of a 405. (Positive-data acceptance is not among them: a schema cannot say
+#: which bytes are a state snapshot, or which JPEGs decode.)
+CONFORMANCE = [
+    checks.status_code_conformance,
+    checks.content_type_conformance,
+    checks.response_schema_conformance,
+    checks.response_headers_conformance,
+    checks.allow_header_conformance,
+]
 #: Operations of the contract (the test fails if the schema loses one).
 OPERATIONS = [
     "GET /healthz", "GET /readyz", "GET /metrics", "GET /v1/models", "GET /v1/streams",
@@ -57,6 +69,7 @@ def test_no_server_error(operations, live_service, label: str) -> None:
         case = data.draw(op.as_strategy())
         response = case.call(base_url=live_service.url, timeout=60)
         seen.append(response.status_code)
+        case.validate_response(response, checks=CONFORMANCE)
         assert response.status_code < 500 or response.status_code == 503, (
             f"{case.method} {case.formatted_path} -> {response.status_code}: {response.text[:500]}"
         )
