@@ -23,6 +23,12 @@ class BackboneConfig:
     out_stages: tuple[int, ...] = (2, 3, 4)  # ResNet stages fed to the FPN (C3, C4, C5)
     frozen_stages: int = 1  # stem + stage 1 frozen, as the official config
     norm_eval: bool = True  # BatchNorm in eval mode during training (official)
+    # "pytorch": a bottleneck's stride on its 3x3 conv2; "caffe" (official UniAD / mmdet
+    # style='caffe'): the stride on the first 1x1 conv1
+    style: str = "pytorch"
+    # 1-based stages whose 3x3 convolutions are modulated deformable convolutions (DCNv2,
+    # official UniAD: stages 3 and 4); () = plain convolutions
+    dcn_stages: tuple[int, ...] = ()
 
 
 @dataclass
@@ -144,6 +150,10 @@ class OptimizerConfig:
 @dataclass
 class UniADConfig:
     name: str = "base"
+    # "project": this project's own conventions (ego frame, RGB ImageNet normalisation, ...);
+    # "official": the official UniAD's (LiDAR frame, BGR caffe normalisation, padding, can_bus,
+    # lifecycle, head quirks); a converted official checkpoint uses it (docs/OFFICIAL.md)
+    conventions: str = "project"
     embed_dims: int = 256  # D
     image_size_hw: tuple[int, int] = (928, 1600)  # model input (H, W)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
@@ -204,6 +214,20 @@ def base() -> UniADConfig:
     """The paper's model (supplementary notation table); shapes match ``uniad_base_e2e.pth``."""
     # 12000 of the 40000 BEV queries per camera: the default rig's cameras see at most 9885
     return UniADConfig(name="base", bev=BEVConfig(sca_max_queries=12000))
+
+
+def official(image_size_hw: tuple[int, int] = (928, 1600)) -> UniADConfig:
+    """The official ``uniad_base_e2e`` model with the official conventions (``uniad convert``).
+
+    ``image_size_hw`` is the network input: 928 x 1600 is the official 900 x 1600 image padded
+    at the bottom to a multiple of 32; a smaller size resizes the images first.
+    """
+    cfg = base()
+    cfg.name = "official"
+    cfg.conventions = "official"
+    cfg.image_size_hw = tuple(image_size_hw)
+    cfg.backbone = BackboneConfig(style="caffe", dcn_stages=(3, 4))
+    return cfg
 
 
 def tiny() -> UniADConfig:
@@ -271,7 +295,7 @@ def nano() -> UniADConfig:
     )
 
 
-CONFIGS = {"base": base, "tiny": tiny, "nano": nano}
+CONFIGS = {"base": base, "tiny": tiny, "nano": nano, "official": official}
 
 
 def get_config(name: str) -> UniADConfig:
