@@ -21,7 +21,7 @@ run: venv
 	$(VENV)/bin/uniad serve
 
 test: venv
-	$(VENV)/bin/python -m pytest -q -ra
+	$(VENV)/bin/python -m pytest -q -ra --durations=25
 
 lint: venv
 	$(VENV)/bin/ruff check .
