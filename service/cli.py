@@ -78,7 +78,43 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="comma-separated browser origins (scheme://host:port) that may POST/PUT/DELETE",
     )
     p.add_argument("--log-level", help="critical|error|warning|info|debug")
+    # cluster (docs/SCALING.md)
+    p.add_argument(
+        "--zenoh-mode",
+        choices=("peer", "client"),
+        help="zenoh session mode (default peer; client: connect to a router, listen nowhere)",
+    )
+    p.add_argument(
+        "--cluster-store",
+        metavar="URL",
+        help="Redis URL of the cluster's state store (redis://127.0.0.1:6379/0): run as a "
+        "cluster worker (docs/SCALING.md)",
+    )
+    p.add_argument("--worker-id", metavar="ID", help="this worker's id (default HOSTNAME-PID)")
     p.set_defaults(func=run)
+
+    r = subparsers.add_parser(
+        "router",
+        help="a zenoh router: the meeting point of cluster workers and clients",
+        description="Run a zenoh router (zenoh-python in router mode, multicast and gossip "
+        "scouting off) until SIGINT / SIGTERM. Cluster workers (uniad serve --zenoh-mode client "
+        "--zenoh-connect ENDPOINT --cluster-store URL) and zenoh clients connect to it "
+        "(docs/SCALING.md).",
+    )
+    r.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        help="listen endpoint (repeatable; default tcp/127.0.0.1:7447)",
+    )
+    r.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        help="another router to link to (repeatable; routers on several machines)",
+    )
+    r.add_argument("--log-level", default="info", help="critical|error|warning|info|debug")
+    r.set_defaults(func=run_router)
 
 
 def settings_from_args(args: argparse.Namespace):  # -> Settings (imported lazily)
@@ -109,6 +145,9 @@ def settings_from_args(args: argparse.Namespace):  # -> Settings (imported lazil
         "allowed_hosts": args.allowed_hosts,
         "allowed_origins": args.allowed_origins,
         "log_level": args.log_level,
+        "zenoh_mode": args.zenoh_mode,
+        "cluster_store": args.cluster_store,
+        "worker_id": args.worker_id,
     }
     if args.no_zenoh:
         overrides["zenoh_enabled"] = False
@@ -131,5 +170,23 @@ def run(args: argparse.Namespace) -> int:
         Service(settings).run()
     except RuntimeError as e:
         print(f"uniad serve: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_router(args: argparse.Namespace) -> int:
+    """``uniad router``: a zenoh router on the given endpoints until SIGINT / SIGTERM."""
+    from uniad.service.cluster import run_router as serve_router
+    from uniad.wire import check_endpoint
+
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        listen = [check_endpoint(e) for e in (args.listen or ["tcp/127.0.0.1:7447"])]
+        connect = [check_endpoint(e) for e in (args.connect or [])]
+        serve_router(listen, connect)
+    except Exception as e:  # an endpoint in use or malformed
+        print(f"uniad router: {e}", file=sys.stderr)
         return 1
     return 0

@@ -61,9 +61,42 @@ class RenderedResult(dict):
     """A result dict with its JSON body (``body``: compact UTF-8, NaN / inf rejected with
     ``ValueError``), rendered once in the worker thread and sent as is by HTTP and zenoh."""
 
-    def __init__(self, result: dict[str, Any]) -> None:
+    def __init__(self, result: dict[str, Any], body: bytes | None = None) -> None:
         super().__init__(result)
-        self.body: bytes = json.dumps(result, allow_nan=False, separators=(",", ":")).encode()
+        self.body: bytes = (
+            body
+            if body is not None
+            else json.dumps(result, allow_nan=False, separators=(",", ":")).encode()
+        )
+
+    @classmethod
+    def of_body(cls, body: bytes) -> RenderedResult:
+        """A result that arrived rendered (from the store or another worker), sent unchanged."""
+        return cls(json.loads(body), bytes(body))
+
+
+_JSON = "application/json"
+_OCTET = "application/octet-stream"
+
+
+def _mapped(fut: Future, fn: Callable[[Any], Any]) -> Future:
+    """A future of ``fn(fut.result())`` (or of ``fut``'s exception)."""
+    out: Future = Future()
+
+    def done(f: Future) -> None:
+        e = f.exception()
+        if e is not None:
+            out.set_exception(e)
+            return
+        try:
+            out.set_result(fn(f.result()))
+        except Exception as err:  # an unreadable reply of the other worker
+            out.set_exception(
+                ServiceError(502, "bad_gateway", f"unreadable answer of the owning worker: {err}")
+            )
+
+    fut.add_done_callback(done)
+    return out
 
 
 def _resolve(fut: Future, value: Any = None, error: BaseException | None = None) -> None:
@@ -99,6 +132,7 @@ class _Stream:
     running: bool = False
     version: int = 0  # bumped on every change, so viewers can cache renderings
     deleted: bool = False
+    seq: str | None = None  # cluster: the store record's sequence this copy of the state is at
 
 
 class Engine:
@@ -138,6 +172,10 @@ class Engine:
         self._closed = False
         #: Called with the message when loading the models fails (``uniad serve`` exits then).
         self.on_load_error: Callable[[str], None] | None = None
+        #: cluster mode (``uniad.service.cluster.Cluster``, docs/SCALING.md): requests for
+        #: streams owned by another worker are forwarded, and every state change is written to
+        #: the store before it is answered
+        self.cluster: Any = None
         self.metrics.bind_gauges(lambda: float(len(self._streams)), lambda: float(self._queued))
 
     # --- life cycle ---------------------------------------------------------------------------
@@ -298,11 +336,23 @@ class Engine:
                 stream.pending.clear()
 
     # --- operations ---------------------------------------------------------------------------
-    def submit_register(self, stream_id: str, body: StreamCreate) -> Future:
-        """Register or replace a stream's calibration (fresh temporal state). -> status dict."""
+    def _forwarded(self, stream_id: str, route: bool) -> bool:
+        """Whether a request must go to the stream's owner (cluster mode, another worker)."""
+        return self.cluster is not None and route and not self.cluster.is_owner(stream_id)
+
+    def _forward_json(self, stream_id: str, verb: str, payload: bytes | None, enc: Any) -> Future:
+        return _mapped(self.cluster.forward(stream_id, verb, payload, enc), json.loads)
+
+    def submit_register(self, stream_id: str, body: StreamCreate, route: bool = True) -> Future:
+        """Register or replace a stream's calibration (fresh temporal state). -> status dict.
+
+        ``route``: in cluster mode, forward to the stream's owner when it is another worker
+        (the zenoh server passes False: it answers only what this worker owns or was sent)."""
+        if self._forwarded(stream_id, route):
+            payload = json.dumps(body.model_dump(mode="json")).encode()
+            return self._forward_json(stream_id, "calibration", payload, _JSON)
         rt = self.runtime
-        with self._lock:
-            created = stream_id not in self._streams
+        created = self._is_new(stream_id)
 
         def run(stream: _Stream) -> dict[str, Any]:
             calibration = body.to_calibration()
@@ -311,6 +361,8 @@ class Engine:
             except Exception as e:
                 self._drop_if_empty(stream)
                 raise self._frame_error(e, default_code="invalid_calibration") from None
+            if self.cluster is not None:
+                stream.seq = self._commit(stream, None, state, None, None, clear=True)
             stream.state = state
             stream.calibration = calibration
             stream.frames_processed = 0
@@ -330,8 +382,21 @@ class Engine:
         images: dict[str, bytes],
         meta: FrameMeta,
         transport: str = "http",
+        route: bool = True,
     ) -> Future:
-        """Queue one frame (encoded images as received). -> result dict (with ``stream_id``)."""
+        """Queue one frame (encoded images as received). -> result dict (with ``stream_id``).
+
+        Cluster mode: forwarded to the owner (``route``, see :meth:`submit_register`); on the
+        owner the stream's state is brought up to the store's first, a frame whose timestamp
+        already has a stored result is answered with it (not run twice), and the new state
+        is written to the store before the result is returned."""
+        if self._forwarded(stream_id, route):
+            from uniad.wire import encode_frame
+
+            payload = encode_frame(images, meta.model_dump(mode="json", exclude_unset=True))
+            return _mapped(
+                self.cluster.forward(stream_id, "infer", payload, _OCTET), RenderedResult.of_body
+            )
         rt = self.runtime
         try:  # once per request, before it is queued: the frame's parts are the six cameras
             check_camera_names(
@@ -341,6 +406,10 @@ class Engine:
             raise ServiceError(400, err.code, err.message) from None
 
         def run(stream: _Stream) -> dict[str, Any]:
+            if self.cluster is not None:
+                cached = self._sync(stream, meta.timestamp)
+                if cached is not None:
+                    return RenderedResult.of_body(cached)
             if stream.state is None:
                 raise unknown_stream(stream_id)
             queue_ms = (time.perf_counter() - t_enq) * 1000.0
@@ -387,6 +456,16 @@ class Engine:
                     "the model produced non-finite numbers for this frame; check that the "
                     "calibration and the ego pose are in metres and of plausible magnitude",
                 ) from None
+            if self.cluster is not None:  # stored before it is answered (or refused: conflict)
+                stream.seq = self._commit(
+                    stream,
+                    stream.seq,
+                    new_state,
+                    meta.timestamp,
+                    out.body,
+                    clear=bool(result.get("reset")),
+                    calibration=calibration,
+                )
             stream.state = new_state
             if calibration is not None:
                 stream.calibration = calibration
@@ -403,7 +482,7 @@ class Engine:
             return out
 
         t_enq = time.perf_counter()
-        return self._submit(stream_id, run, is_frame=True)
+        return self._submit(stream_id, run, is_frame=True, create=self.cluster is not None)
 
     def _decode_all(
         self, images: dict[str, bytes], min_hw: tuple[int, int] | None
@@ -419,22 +498,26 @@ class Engine:
         }
         return {c: f.result() for c, f in futs.items()}
 
-    def submit_get_state(self, stream_id: str) -> Future:
+    def submit_get_state(self, stream_id: str, route: bool = True) -> Future:
         """-> the stream's state snapshot (bytes), after the frames queued before it."""
+        if self._forwarded(stream_id, route):
+            return self.cluster.forward(stream_id, "state", None)
 
         def run(stream: _Stream) -> bytes:
+            if self.cluster is not None:
+                self._sync(stream, None)
             if stream.state is None:
                 raise unknown_stream(stream_id)
             return bytes(stream.state.to_bytes())
 
-        return self._submit(stream_id, run, is_frame=False)
+        return self._submit(stream_id, run, is_frame=False, create=self.cluster is not None)
 
-    def submit_put_state(self, stream_id: str, blob: bytes) -> Future:
+    def submit_put_state(self, stream_id: str, blob: bytes, route: bool = True) -> Future:
         """Restore (or create) a stream from a snapshot. -> status dict."""
+        if self._forwarded(stream_id, route):
+            return self._forward_json(stream_id, "state", bytes(blob), _OCTET)
         rt = self.runtime
-
-        with self._lock:
-            created = stream_id not in self._streams
+        created = self._is_new(stream_id)
 
         def run(stream: _Stream) -> dict[str, Any]:
             try:
@@ -447,6 +530,8 @@ class Engine:
                     f"the body is not a state snapshot of this service ({type(e).__name__}: {e}); "
                     f"send the bytes of GET /v1/streams/{{id}}/state unchanged",
                 ) from None
+            if self.cluster is not None:
+                stream.seq = self._commit(stream, None, state, None, None, clear=True)
             stream.state = state
             stream.calibration = state.calibration
             summary = state.summary()
@@ -461,18 +546,27 @@ class Engine:
 
         return self._submit(stream_id, run, is_frame=False, create=True)
 
-    def submit_delete(self, stream_id: str) -> Future:
+    def submit_delete(self, stream_id: str, route: bool = True) -> Future:
         """End a stream after its queued jobs and free its state. -> status dict."""
+        if self._forwarded(stream_id, route):
+            return self._forward_json(stream_id, "delete", None, None)
 
         def run(stream: _Stream) -> dict[str, Any]:
+            if self.cluster is not None:
+                self._sync(stream, None)
+                if stream.state is None:
+                    raise unknown_stream(stream_id)
+                self.cluster.store.delete(stream_id)
             status = self._status(stream, created=False)
             self._remove(stream)
             return status
 
-        return self._submit(stream_id, run, is_frame=False)
+        return self._submit(stream_id, run, is_frame=False, create=self.cluster is not None)
 
     # --- reads (no queueing) -------------------------------------------------------------------
     def status(self, stream_id: str) -> dict[str, Any]:
+        if self.cluster is not None:
+            return self._cluster_status(stream_id)
         with self._lock:
             stream = self._streams.get(stream_id)
             if stream is None or (stream.state is None and not stream.pending):
@@ -508,6 +602,95 @@ class Engine:
     @property
     def live_streams(self) -> int:
         return len(self._streams)
+
+    # --- cluster (docs/SCALING.md) --------------------------------------------------------------
+    def _is_new(self, stream_id: str) -> bool:
+        """No such stream yet (in cluster mode: in the store, whichever worker wrote it)."""
+        if self.cluster is not None:
+            return self.cluster.store.record(stream_id) is None
+        with self._lock:
+            return stream_id not in self._streams
+
+    def _sync(self, stream: _Stream, timestamp: int | None) -> bytes | None:
+        """Bring ``stream`` to the store's latest snapshot (loaded when this copy is older);
+        -> the stored result of ``timestamp`` if that frame was already processed, else None.
+        A stream the store does not have is dropped here (``unknown_stream`` follows)."""
+        rec = self.cluster.store.fetch(stream.stream_id, timestamp, stream.seq)
+        if rec is None:
+            stream.state, stream.seq = None, None
+            self._drop_if_empty(stream)
+            raise unknown_stream(stream.stream_id)
+        if rec.state is not None:
+            state = self.runtime.load_state(rec.state)
+            stream.state, stream.seq = state, rec.seq
+            stream.calibration = state.calibration
+            summary = state.summary()
+            stream.frames_processed = int(summary["frames_processed"])
+            stream.last_timestamp = summary["last_timestamp"]
+            stream.live_tracks = int(summary["live_tracks"])
+            stream.last_result = None
+            with self._lock:
+                self._uncache_images(stream)
+            stream.version += 1
+            log.info("stream %s loaded from the store (seq %s)", stream.stream_id, rec.seq)
+        return rec.result
+
+    def _commit(
+        self,
+        stream: _Stream,
+        expected: str | None,
+        state: Any,
+        timestamp: int | None,
+        body: bytes | None,
+        *,
+        clear: bool,
+        calibration: dict[str, Any] | None = None,
+    ) -> str:
+        """Write ``state`` to the store (compare-and-set on ``expected``; None: overwrite).
+        -> the new sequence; 503 ``conflict`` when another worker wrote first."""
+        cams = calibration or getattr(state, "calibration", None) or stream.calibration or {}
+        seq = self.cluster.store.commit(
+            stream.stream_id,
+            expected,
+            bytes(state.to_bytes()),
+            timestamp=timestamp,
+            result=body,
+            worker=self.cluster.worker_id,
+            summary=state.summary(),
+            cameras=list(cams),
+            clear_results=clear,
+        )
+        if seq is None:
+            stream.seq = None  # reload before the next job
+            raise ServiceError(
+                503,
+                "conflict",
+                f"stream {stream.stream_id!r} was changed by another worker meanwhile (its "
+                "owner moved); retry the request",
+                headers={"Retry-After": str(self.settings.retry_after_s)},
+            )
+        return seq
+
+    def _cluster_status(self, stream_id: str) -> dict[str, Any]:
+        rec = self.cluster.store.record(stream_id)
+        if rec is None:
+            raise unknown_stream(stream_id)
+        with self._lock:
+            local = self._streams.get(stream_id)
+            depth = len(local.pending) if local is not None else 0
+            if local is not None:
+                local.last_used = time.monotonic()
+        updated = float(rec["updated"] or time.time())
+        return {
+            "stream_id": stream_id,
+            "created": False,
+            "frames_processed": int(rec["frames"] or 0),
+            "last_timestamp": int(rec["ts"]) if rec["ts"] else None,
+            "live_tracks": int(rec["tracks"] or 0),
+            "queue_depth": depth,
+            "idle_s": round(max(0.0, time.time() - updated), 3),
+            "cameras": [c for c in rec["cameras"].split(",") if c],
+        }
 
     # --- helpers ------------------------------------------------------------------------------
     def _status(self, stream: _Stream, created: bool) -> dict[str, Any]:

@@ -198,9 +198,16 @@ class Service:
         return f"http://{'[' + host + ']' if ':' in host else host}:{self.port}"
 
     def _open(self) -> _Server:
+        if self.settings.cluster_store is not None:
+            from uniad.service.cluster import open_cluster
+
+            self.engine.cluster = open_cluster(self.settings)
         self.engine.start()
         if self.settings.zenoh_enabled:
             self.zenoh = ZenohServer(self.engine, self.settings).start()
+        if self.engine.cluster is not None:
+            t = threading.Thread(target=self._join_cluster, name="uniad-join", daemon=True)
+            t.start()
         self._sock = bind_socket(self.settings.host, self.settings.port)
         config = uvicorn.Config(
             self.app,
@@ -211,6 +218,16 @@ class Service:
         )
         self._server = _Server(config)
         return self._server
+
+    def _join_cluster(self) -> None:
+        """Declare this worker's liveliness token once the models are loaded (a worker owns
+        streams only when it can run them)."""
+        while not self.engine.ready:
+            if self.engine.load_error or self.engine._closed:
+                return
+            time.sleep(0.05)
+        if self.zenoh is not None and self.zenoh.session is not None:
+            self.engine.cluster.attach(self.zenoh.session)
 
     def run(self) -> None:
         """Serve until SIGINT / SIGTERM, then close everything. Raises ``RuntimeError`` when the
@@ -269,7 +286,10 @@ class Service:
         self._close()
 
     def _close(self) -> None:
-        # Stop taking zenoh work, let the engine answer what it accepted, then close zenoh.
+        # Leave the cluster (the others take the streams over), stop taking zenoh work, let the
+        # engine answer what it accepted, then close zenoh.
+        if self.engine.cluster is not None:
+            self.engine.cluster.leave()
         if self.zenoh is not None:
             self.zenoh.stop_accepting()
         self.engine.close()

@@ -130,7 +130,7 @@ class Settings(BaseSettings):
     # --- end of part B ---
     # --- issue 29 part A (snapshots): the largest accepted state snapshot ---------------------
     # A snapshot's size follows from the model's shapes: 0.69 MiB for the bundled nano model,
-    # 3.2 MiB for tiny, 39.8 MiB (41,763,865 bytes) for base, where both this limit and
+    # 3.2 MiB for tiny, 39.8 MiB (41,764,156 bytes) for base, where both this limit and
     # UNIAD_MAX_BODY_BYTES (HTTP) must be raised, e.g. to 48 MiB (50331648).
     max_state_bytes: int = Field(
         default=8 * 1024 * 1024,
@@ -199,6 +199,78 @@ class Settings(BaseSettings):
         "zenoh authentication (every zenoh peer can then use every stream)",
     )
     # --- end of part D ---
+    # --- cluster (docs/SCALING.md): workers on one zenoh network, state in a store -----------
+    zenoh_mode: str = Field(
+        default="peer",
+        description="zenoh session mode: peer (listens on UNIAD_ZENOH_LISTEN) or client (only "
+        "connects to UNIAD_ZENOH_CONNECT, a zenoh router: the cluster topology)",
+    )
+    cluster_store: str | None = Field(
+        default=None,
+        description="Redis URL (redis://HOST:PORT/DB) of the cluster's state store; when set "
+        "this process is a cluster worker: it announces itself with a zenoh liveliness token, "
+        "owns the streams that rendezvous-hash to it, forwards the others to their owner and "
+        "writes every stream's snapshot to the store after each frame",
+    )
+    worker_id: str | None = Field(
+        default=None,
+        description="this worker's name in the cluster (letters, digits, '_', '-', '.'); "
+        "unset: HOSTNAME-PID",
+    )
+
+    @field_validator("zenoh_mode")
+    @classmethod
+    def _zenoh_mode(cls, v: str) -> str:
+        v = v.strip().lower()
+        if v not in ("peer", "client"):
+            raise ValueError(f"invalid zenoh mode {v!r}: peer or client")
+        return v
+
+    @field_validator("cluster_store")
+    @classmethod
+    def _cluster_store(cls, v: str | None) -> str | None:
+        if v is None or not v.strip():
+            return None
+        v = v.strip()
+        if not re.fullmatch(r"rediss?://[^\s/]+(/\d+)?", v):
+            raise ValueError(
+                f"invalid cluster store {v!r}: use a Redis URL, redis://127.0.0.1:6379/0"
+            )
+        return v
+
+    @field_validator("worker_id")
+    @classmethod
+    def _worker_id(cls, v: str | None) -> str | None:
+        if v is not None and not re.fullmatch(r"[A-Za-z0-9_\-][A-Za-z0-9_\-.]{0,63}", v):
+            raise ValueError(
+                f"invalid worker id {v!r}: 1-64 letters, digits, '_', '-', '.' (not first)"
+            )
+        return v
+
+    @model_validator(mode="after")
+    def _cluster(self) -> Settings:
+        if self.cluster_store is not None and not self.zenoh_enabled:
+            raise ValueError(
+                "UNIAD_CLUSTER_STORE needs zenoh (the workers find each other and forward "
+                "frames over it): drop --no-zenoh / UNIAD_ZENOH_ENABLED=false"
+            )
+        if self.zenoh_mode == "client" and not self.zenoh_connect:
+            raise ValueError(
+                "UNIAD_ZENOH_MODE=client needs UNIAD_ZENOH_CONNECT (the zenoh router, e.g. "
+                "tcp/127.0.0.1:7447 of `uniad router`)"
+            )
+        return self
+
+    @property
+    def cluster_worker_id(self) -> str:
+        """This worker's id: ``worker_id``, else HOSTNAME-PID (sanitised)."""
+        if self.worker_id:
+            return self.worker_id
+        import os
+        import socket
+
+        host = re.sub(r"[^A-Za-z0-9_\-]", "-", socket.gethostname())[:40] or "worker"
+        return f"{host}-{os.getpid()}"
 
     @field_validator("zenoh_listen", "zenoh_connect", mode="before")
     @classmethod

@@ -89,7 +89,19 @@ class ZenohServer:
             s.declare_queryable(f"{p}/*/state", self._on_state_query),
             s.declare_queryable(f"{p}/*/status", self._on_status_query),
         ]
-        log.info("zenoh listening on %s, keys %s/*/...", self.settings.zenoh_listen, p)
+        cluster = self.engine.cluster
+        if cluster is not None:  # requests other workers forward to this one (docs/SCALING.md)
+            w = cluster.worker_prefix(cluster.worker_id)
+            self._entities += [
+                s.declare_queryable(f"{w}/*/calibration", self._on_calibration_query),
+                s.declare_queryable(f"{w}/*/infer", self._on_infer_query),
+                s.declare_queryable(f"{w}/*/state", self._on_state_query),
+                s.declare_queryable(f"{w}/*/delete", self._on_delete_query),
+            ]
+        if self.settings.zenoh_mode == "client":
+            log.info("zenoh client of %s, keys %s/*/...", self.settings.zenoh_connect, p)
+        else:
+            log.info("zenoh listening on %s, keys %s/*/...", self.settings.zenoh_listen, p)
         if not self.settings.zenoh_authenticated and not all(
             is_loopback_endpoint(e) for e in self.settings.zenoh_listen
         ):
@@ -117,8 +129,9 @@ class ZenohServer:
 
     # --- helpers ------------------------------------------------------------------------------
     def _stream_id(self, key_expr: Any) -> str:
+        # {prefix}/{sid}/{verb}, or {prefix}/@cluster/{worker}/{sid}/{verb} (forwarded)
         parts = str(key_expr)[len(self.prefix) + 1 :].split("/")
-        sid = parts[0] if parts else ""
+        sid = parts[-2] if len(parts) >= 2 else ""
         if _STREAM_RE.fullmatch(sid) is None:
             raise ServiceError(
                 422,
@@ -126,6 +139,16 @@ class ZenohServer:
                 f"stream id {sid!r} in key {str(key_expr)!r} is invalid: use {STREAM_ID_RULE}",
             )
         return sid
+
+    def _elsewhere(self, key_expr: Any, stream_id: str) -> bool:
+        """Cluster mode: a request on a public key for a stream another worker owns (that
+        worker answers it; every worker receives it). Forwarded requests are always served."""
+        cluster = self.engine.cluster
+        if cluster is None:
+            return False
+        if str(key_expr).startswith(cluster.worker_prefix(cluster.worker_id) + "/"):
+            return False
+        return not cluster.is_owner(stream_id)
 
     def _count(self, verb: str, status: int, code: str | None = None) -> None:
         m = self.engine.metrics
@@ -243,8 +266,10 @@ class ZenohServer:
         sid: str | None = None
         try:
             sid = self._stream_id(sample.key_expr)
+            if self._elsewhere(sample.key_expr, sid):
+                return
             if sample.kind == zenoh.SampleKind.DELETE:
-                fut = self.engine.submit_delete(sid)
+                fut = self.engine.submit_delete(sid, route=False)
                 self._on_done(
                     fut,
                     lambda _: self._count("calibration", 200),
@@ -252,7 +277,7 @@ class ZenohServer:
                 )
                 return
             body = self._parse_calibration(self._payload(sample))
-            fut = self.engine.submit_register(sid, body)
+            fut = self.engine.submit_register(sid, body, route=False)
             self._on_done(
                 fut,
                 lambda _: self._count("calibration", 200),
@@ -268,8 +293,11 @@ class ZenohServer:
         sid: str | None = None
         try:
             sid = self._stream_id(query.key_expr)
+            if self._elsewhere(query.key_expr, sid):
+                query.drop()
+                return
             body = self._parse_calibration(self._payload(query))
-            fut = self.engine.submit_register(sid, body)
+            fut = self.engine.submit_register(sid, body, route=False)
 
             def ok(status: dict[str, Any]) -> None:
                 self._count("calibration", 201 if status["created"] else 200)
@@ -289,9 +317,11 @@ class ZenohServer:
         t0 = time.perf_counter()
         try:
             sid = self._stream_id(sample.key_expr)
+            if self._elsewhere(sample.key_expr, sid):
+                return
             images, meta = self._parse_frame(self._payload(sample), rid)
             ts = meta.timestamp
-            fut = self.engine.submit_frame(sid, images, meta, "zenoh")
+            fut = self.engine.submit_frame(sid, images, meta, "zenoh", route=False)
 
             def ok(result: dict[str, Any]) -> None:
                 self._count("frame", 200)
@@ -316,9 +346,12 @@ class ZenohServer:
         t0 = time.perf_counter()
         try:
             sid = self._stream_id(query.key_expr)
+            if self._elsewhere(query.key_expr, sid):
+                query.drop()
+                return
             images, meta = self._parse_frame(self._payload(query), rid)
             ts = meta.timestamp
-            fut = self.engine.submit_frame(sid, images, meta, "zenoh")
+            fut = self.engine.submit_frame(sid, images, meta, "zenoh", route=False)
 
             def ok(result: dict[str, Any]) -> None:
                 self._count("infer", 200)
@@ -338,12 +371,15 @@ class ZenohServer:
         sid: str | None = None
         try:
             sid = self._stream_id(query.key_expr)
+            if self._elsewhere(query.key_expr, sid):
+                query.drop()
+                return
             n = len(query.payload) if query.payload is not None else 0
             if n > self.settings.max_state_bytes:
                 raise state_too_large(f"{n} bytes", self.settings.max_state_bytes)
             blob = self._payload(query, self.settings.max_state_bytes)
             if blob:
-                fut = self.engine.submit_put_state(sid, blob)
+                fut = self.engine.submit_put_state(sid, blob, route=False)
 
                 def restored(out: dict[str, Any]) -> None:
                     self._count("state", 201 if out["created"] else 200)
@@ -355,7 +391,7 @@ class ZenohServer:
                     lambda e: self._reply_err(query, self._error(e, sid, "state", None)),
                 )
             else:
-                fut = self.engine.submit_get_state(sid)
+                fut = self.engine.submit_get_state(sid, route=False)
 
                 def snapshot(data: bytes) -> None:
                     self._count("state", 200)
@@ -376,11 +412,31 @@ class ZenohServer:
         sid: str | None = None
         try:
             sid = self._stream_id(query.key_expr)
+            if self._elsewhere(query.key_expr, sid):
+                query.drop()
+                return
             status = self.engine.status(sid)
             self._count("status", 200)
             self._reply_json(query, status)
         except Exception as e:
             self._reply_err(query, self._error(e, sid, "status", None))
+
+    def _on_delete_query(self, query: Any) -> None:
+        """A delete forwarded by another worker (cluster): reply the final status."""
+        sid: str | None = None
+        try:
+            sid = self._stream_id(query.key_expr)
+            fut = self.engine.submit_delete(sid, route=False)
+
+            def ok(status: dict[str, Any]) -> None:
+                self._count("delete", 200)
+                self._reply_json(query, status)
+
+            self._on_done(
+                fut, ok, lambda e: self._reply_err(query, self._error(e, sid, "delete", None))
+            )
+        except Exception as e:
+            self._reply_err(query, self._error(e, sid, "delete", None))
 
 
 def _body(obj: dict[str, Any]) -> bytes:
@@ -451,9 +507,11 @@ def session_config(settings: Settings) -> Any:
     elif settings.zenoh_mtls:
         acl = service_acl(settings.zenoh_prefix)
     password = settings.zenoh_password
+    client = settings.zenoh_mode == "client"
     return zenoh_config(
-        listen=settings.zenoh_listen,
+        listen=[] if client else settings.zenoh_listen,
         connect=settings.zenoh_connect,
+        mode=settings.zenoh_mode,
         user=settings.zenoh_user,
         password=password.get_secret_value() if password is not None else None,
         auth_file=settings.zenoh_auth_file,
