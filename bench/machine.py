@@ -118,10 +118,32 @@ def _relu_first(node: Any, index: int = 0) -> list[Any]:
     return [helper.make_node("Relu", [src], [f"{src}_relu"]), node]
 
 
+#: Longest time one matmul of a torch peak measurement may take, seconds. A dtype without
+#: hardware support (bf16 on a CPU without AVX512-BF16 or AMX: well under 1 GFLOP/s, where one
+#: 2048^3 matmul takes over a minute) is measured on a smaller square matrix instead. Such a
+#: path runs a smaller matrix at least as fast (AMD EPYC, 1 thread, torch bf16: 0.8-1.0 GFLOP/s
+#: at 256-448, 0.55 at 1024, about 0.2 at 2048), so the figure is still its best rate.
+PEAK_MATMUL_BUDGET_S = 1.0
+#: Size of the probe matmul that predicts the time of the full one, and the smallest size used.
+PEAK_MATMUL_MIN_N = 256
+
+
+def peak_matmul_size(n: int, probe_gflops: float, budget_s: float = PEAK_MATMUL_BUDGET_S) -> int:
+    """The size (multiple of 64, ``PEAK_MATMUL_MIN_N`` .. ``n``) of the square matmul a peak is
+    measured on: ``n`` where one ``n x n x n`` matmul at ``probe_gflops`` takes at most
+    ``budget_s``, else the largest size that does."""
+    if probe_gflops <= 0 or 2.0 * n**3 / (probe_gflops * 1e9) <= budget_s:
+        return n
+    fit = int((budget_s * probe_gflops * 1e9 / 2.0) ** (1.0 / 3.0))
+    return max(PEAK_MATMUL_MIN_N, min(n, fit // 64 * 64))
+
+
 def torch_matmul_peak(
     dtype: str, n: int = 2048, threads: int | None = None, repeats: int = 5
 ) -> float | None:
-    """GFLOP/s of an n x n x n torch CPU matmul in ``dtype`` ("float32" or "bfloat16")."""
+    """GFLOP/s of an n x n x n torch CPU matmul in ``dtype`` ("float32" or "bfloat16"); a
+    ``PEAK_MATMUL_MIN_N`` matmul first predicts its time, and a dtype too slow for ``n`` within
+    ``PEAK_MATMUL_BUDGET_S`` is measured at the size ``peak_matmul_size`` picks."""
     try:
         import torch
     except ImportError:
@@ -129,6 +151,10 @@ def torch_matmul_peak(
     if threads:
         torch.set_num_threads(threads)
     dt = getattr(torch, dtype)
+    m = min(n, PEAK_MATMUL_MIN_N)
+    pa, pb = torch.randn(m, m).to(dt), torch.randn(m, m).to(dt)
+    probe = _time_best(lambda: pa @ pb, 1)
+    n = peak_matmul_size(n, 2.0 * m**3 / probe / 1e9 if probe > 0 else 0.0)
     a = torch.randn(n, n).to(dt)
     b = torch.randn(n, n).to(dt)
     sec = _time_best(lambda: a @ b, repeats)
