@@ -84,10 +84,22 @@ def register(subparsers: Any) -> None:
         "--streams", default="1,2,4,8", help="concurrent stream counts (default 1,2,4,8)"
     )
     p.add_argument("--service-frames", type=int, default=8, help="frames per stream (default 8)")
+    p.add_argument(
+        "--cluster",
+        type=int,
+        metavar="N",
+        help="instead of the rest: the service over 1..N local cluster workers (Redis, uniad "
+        "router, N uniad serve; --streams' largest count of streams, --service-frames each) "
+        "and the failover pause (docs/SCALING.md); writes bench_cluster.json and .md",
+    )
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.cluster:
+        from uniad.bench.cluster import cluster_bench
+
+        return cluster_bench(args)
     from uniad.bench.runner import run_bench
 
     return run_bench(args)

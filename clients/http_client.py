@@ -9,6 +9,12 @@
 
 Errors of the service raise :class:`uniad.wire.ClientError` with the HTTP status, the error
 code and its message.
+
+Cluster (docs/SCALING.md): ``HttpClient([url_a, url_b, ...], "car-1", retry_s=30)`` sends to
+the first worker and, when a worker cannot be reached or answers that the stream is moving
+(``uniad.clients.retry``), sends the same request again -- to the next URL when the connection
+failed -- for up to ``retry_s`` seconds. A retried frame keeps its timestamp and meta, so the
+cluster answers it once.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from uniad.clients.retry import with_retry
 from uniad.wire import ClientError, encode_images
 
 
@@ -54,26 +61,59 @@ def _raise_for_error(r: httpx.Response) -> None:
 
 
 class HttpClient:
-    """One stream of the service over HTTP. ``api_key``: sent as ``X-API-Key`` when given."""
+    """One stream of the service over HTTP. ``api_key``: sent as ``X-API-Key`` when given.
+
+    ``base_url``: one URL, or several workers of a cluster (tried in turn); ``retry_s``: how
+    long to retry a request whose worker is unreachable or whose stream is moving (0: never).
+    """
 
     def __init__(
         self,
-        base_url: str,
+        base_url: str | list[str],
         stream_id: str,
         api_key: str | None = None,
         timeout_s: float = 120.0,
+        retry_s: float = 0.0,
     ) -> None:
-        self.base_url = base_url.rstrip("/")
+        urls = [base_url] if isinstance(base_url, str) else list(base_url)
+        if not urls:
+            raise ValueError("HttpClient needs at least one base URL")
+        self.urls = [u.rstrip("/") for u in urls]
+        self._at = 0
+        self.base_url = self.urls[0]
         self.stream_id = stream_id
+        self.retry_s = float(retry_s)
+        #: requests sent again (connection failures and retryable errors), for reports
+        self.retries = 0
         headers = {"X-API-Key": api_key} if api_key else {}
-        self._http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout_s)
+        self._http = httpx.Client(headers=headers, timeout=timeout_s)
         self._path = f"/v1/streams/{stream_id}"
+
+    def _request(self, method: str, path: str, **kwargs: object) -> httpx.Response:
+        """One request to the current worker, retried as the class docstring says; raises
+        ``ClientError`` for an error answer (``unreachable`` when no worker answered)."""
+
+        def once() -> httpx.Response:
+            try:
+                r = self._http.request(method, self.base_url + path, **kwargs)  # type: ignore[arg-type]
+            except httpx.TransportError as e:
+                raise ClientError(
+                    "unreachable", f"{self.base_url}: {type(e).__name__}: {e}"
+                ) from None
+            _raise_for_error(r)
+            return r
+
+        def next_worker(e: ClientError) -> None:
+            self.retries += 1
+            if e.code == "unreachable" and len(self.urls) > 1:
+                self._at = (self._at + 1) % len(self.urls)
+                self.base_url = self.urls[self._at]
+
+        return with_retry(once, self.retry_s, on_retry=next_worker)
 
     def register_stream(self, calibration: Mapping[str, Any]) -> dict[str, Any]:
         """PUT the six cameras' calibration; -> stream status (``created`` true if it is new)."""
-        r = self._http.put(self._path, json=calibration_json(calibration))
-        _raise_for_error(r)
-        return r.json()
+        return self._request("PUT", self._path, json=calibration_json(calibration)).json()
 
     def send_frame(
         self, images: Mapping[str, bytes | np.ndarray], meta: Mapping[str, Any]
@@ -92,42 +132,33 @@ class HttpClient:
                     (f"{cam}.{'png' if png else 'jpg'}", data, f"image/{'png' if png else 'jpeg'}"),
                 )
             )
-        r = self._http.post(
-            f"{self._path}/frames", files=files, data={"meta": json.dumps(dict(meta))}
+        r = self._request(
+            "POST", f"{self._path}/frames", files=files, data={"meta": json.dumps(dict(meta))}
         )
-        _raise_for_error(r)
         return r.json()
 
     def status(self) -> dict[str, Any]:
-        r = self._http.get(self._path)
-        _raise_for_error(r)
-        return r.json()
+        return self._request("GET", self._path).json()
 
     def get_state(self) -> bytes:
         """The stream's state snapshot (bytes)."""
-        r = self._http.get(f"{self._path}/state")
-        _raise_for_error(r)
-        return r.content
+        return self._request("GET", f"{self._path}/state").content
 
     def put_state(self, blob: bytes) -> dict[str, Any]:
         """Restore the stream (creating it if needed) from a snapshot."""
-        r = self._http.put(
+        r = self._request(
+            "PUT",
             f"{self._path}/state",
             content=blob,
             headers={"Content-Type": "application/octet-stream"},
         )
-        _raise_for_error(r)
         return r.json()
 
     def delete_stream(self) -> dict[str, Any]:
-        r = self._http.delete(self._path)
-        _raise_for_error(r)
-        return r.json()
+        return self._request("DELETE", self._path).json()
 
     def models(self) -> dict[str, Any]:
-        r = self._http.get("/v1/models")
-        _raise_for_error(r)
-        return r.json()
+        return self._request("GET", "/v1/models").json()
 
     def close(self) -> None:
         """Close the connection pool (the stream stays registered on the service)."""

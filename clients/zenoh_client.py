@@ -20,6 +20,11 @@ A service with zenoh authentication (docs/SERVICE.md, "Security and limits") nee
 matching credentials: ``user`` / ``password`` (a line of its ``UNIAD_ZENOH_AUTH_FILE``) and/or,
 for ``tls/`` endpoints, ``tls_root_ca`` (the CA that signed the service's certificate) with
 ``tls_cert`` / ``tls_key`` (a client certificate, where the service requires one).
+
+Cluster (docs/SCALING.md): connect to the zenoh router with ``session_mode="client"``, and give
+``retry_s`` > 0: a query that ends without any reply (its worker died or the stream is moving)
+or with a retryable error (``uniad.clients.retry``) is sent again, unchanged -- a frame keeps
+its timestamp and ``request_id`` -- for up to ``retry_s`` seconds (mode ``infer``).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import numpy as np
 import zenoh
 
 from uniad.clients.http_client import calibration_json
+from uniad.clients.retry import with_retry
 from uniad.wire import ClientError, dumps_json, encode_frame, key, zenoh_config
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
@@ -71,6 +77,7 @@ class ZenohClient:
         tls_cert: str | Path | None = None,
         tls_key: str | Path | None = None,
         session_mode: str = "peer",
+        retry_s: float = 0.0,
     ) -> None:
         if mode not in ("infer", "pubsub"):
             raise ValueError(f"mode must be 'infer' or 'pubsub', got {mode!r}")
@@ -81,6 +88,9 @@ class ZenohClient:
         self.prefix = prefix.strip("/")
         self.mode = mode
         self.timeout_s = timeout_s
+        self.retry_s = float(retry_s)
+        #: queries sent again (no reply, or a retryable error), for reports
+        self.retries = 0
         self._credentials = bool(user) or tls_cert is not None
         conf = zenoh_config(
             listen=[],
@@ -150,13 +160,26 @@ class ZenohClient:
         if payload is not None:
             kwargs["payload"] = payload
             kwargs["encoding"] = encoding
-        for reply in self.session.get(self._key(verb), **kwargs):
-            if reply.ok is not None:
-                return reply.ok.payload.to_bytes()
-            raise _error_from(reply.err.payload.to_bytes())
-        raise ClientError(
-            "timeout", f"no reply on {self._key(verb)} within {self.timeout_s} s", status=None
-        )
+
+        def once() -> bytes:
+            t0 = time.monotonic()
+            for reply in self.session.get(self._key(verb), **kwargs):
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+                raise _error_from(reply.err.payload.to_bytes())
+            early = time.monotonic() - t0 < self.timeout_s
+            raise ClientError(
+                "no_reply" if self.retry_s > 0 and early else "timeout",
+                f"no reply on {self._key(verb)} within {self.timeout_s} s"
+                if not early
+                else f"the query on {self._key(verb)} ended without a reply",
+                status=None,
+            )
+
+        def count(_: ClientError) -> None:
+            self.retries += 1
+
+        return with_retry(once, self.retry_s, on_retry=count)
 
     # --- the client interface -----------------------------------------------------------------
     def register_stream(self, calibration: Mapping[str, Any]) -> dict[str, Any]:
