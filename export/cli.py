@@ -6,6 +6,7 @@
                  [--opset 17] [--simplify] [--parity-frames N]
     uniad quantize [--models DIR] --out DIR [--data ROOT] [--frames N]
     uniad release --checkpoint CKPT --out DIR [--sca-max-queries N] [--bf16-graphs G1,G2|none]
+    uniad convert --official PTH --anchors PKL [--image-size HxW] --out DIR
 
 Heavy modules (torch, onnx, the model) are imported inside the command function only.
 """
@@ -51,6 +52,32 @@ def register(subparsers: Any) -> None:
         "orchestrator and write DIR/parity.json (0: skip)",
     )
     p.set_defaults(func=run_export)
+
+    c = subparsers.add_parser(
+        "convert",
+        help="convert the official uniad_base_e2e.pth into a servable model directory",
+        description="Read an official UniAD checkpoint (uniad_base_e2e.pth or the one-level "
+        "seg variant) and its motion anchors, and write DIR/checkpoint.pt, one standard-operator "
+        "ONNX graph per task and manifest.json; the model keeps the official conventions "
+        "(docs/OFFICIAL.md). Then: uniad serve --models DIR.",
+    )
+    c.add_argument("--official", type=Path, required=True, help="official checkpoint (.pth)")
+    c.add_argument(
+        "--anchors",
+        type=Path,
+        required=True,
+        help="official motion anchors, motion_anchor_infos_mode6.pkl "
+        "({'anchors_all': [4 arrays of (6, 12, 2)]})",
+    )
+    c.add_argument(
+        "--image-size",
+        default="900x1600",
+        metavar="HxW",
+        help="resize the camera images to HxW before padding to a multiple of 32 (default "
+        "900x1600, the official size: network input 928x1600); smaller is faster, less exact",
+    )
+    c.add_argument("--out", type=Path, required=True, help="output model directory")
+    c.set_defaults(func=run_convert)
 
     q = subparsers.add_parser(
         "quantize",
@@ -203,6 +230,42 @@ def run_quantize(args: argparse.Namespace) -> int:
         f"int8 {m['model']['name']} {m['model']['version']}: {total / 1e6:.1f} MB, "
         f"calibrated on {len(frames)} frames of {where}, {time.perf_counter() - t0:.1f} s "
         f"-> {args.out}"
+    )
+    return 0
+
+
+def parse_hw(text: str) -> tuple[int, int]:
+    """``"HxW"`` -> (H, W) with both in [32, 4096]; ValueError naming the expected form."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"expected HxW such as 448x800, got {text!r}") from None
+    if not (32 <= h <= 4096 and 32 <= w <= 4096):
+        raise ValueError(f"image size {h}x{w} out of range: each side in [32, 4096]")
+    return h, w
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    from uniad.export.official import ConvertError, convert
+
+    t0 = time.perf_counter()
+    try:
+        hw = parse_hw(args.image_size)
+    except ValueError as e:
+        print(f"uniad convert: --image-size: {e}", file=sys.stderr)
+        return 2
+    try:
+        manifest = convert(args.official, args.anchors, args.out, hw)
+    except ConvertError as e:
+        print(f"uniad convert: {e}", file=sys.stderr)
+        return 2
+    size = sum(p.stat().st_size for p in Path(args.out).iterdir() if p.is_file())
+    print(
+        f"converted {args.official} as {manifest['model']['name']} "
+        f"{manifest['model']['version']} ({hw[0]}x{hw[1]} images, network input "
+        f"{manifest['config']['image_size_hw'][0]}x{manifest['config']['image_size_hw'][1]}) "
+        f"-> {args.out} ({size / 1e6:.1f} MB, {time.perf_counter() - t0:.1f} s); serve it with "
+        f"uniad serve --models {args.out}"
     )
     return 0
 

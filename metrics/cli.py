@@ -24,6 +24,47 @@ TRACK_SLOT_OFFSETS = "-0.15,0,0.15,0.3"
 def register(subparsers: argparse._SubParsersAction) -> None:
     _register_eval(subparsers)
     _register_calibrate(subparsers)
+    _register_trace(subparsers)
+
+
+def _register_trace(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "trace",
+        help="run a scene through a converted official model and write each stage's tensors",
+        description="Run keyframes of a dataroot scene through the served runtime of a model "
+        "converted with uniad convert, and write per keyframe fN/ the stage tensors under the "
+        "official model's key names, shapes and frame (metrics/trace.py), to hold against a run "
+        "of the official code (docs/OFFICIAL.md).",
+    )
+    p.add_argument("--models", type=Path, required=True, help="a uniad convert output directory")
+    p.add_argument("--data", type=Path, required=True, help="nuScenes-format dataroot")
+    p.add_argument("--scene", required=True, help="scene name, e.g. scene-0000")
+    p.add_argument("--start", type=int, default=0, help="first keyframe (default 0)")
+    p.add_argument("--frames", type=int, default=3, help="keyframes to run (default 3)")
+    p.add_argument(
+        "--precision", default="fp32", choices=["fp32", "bf16", "auto"], help="graph precision"
+    )
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument("--out", type=Path, required=True, help="output .npz")
+    p.set_defaults(func=_run_trace)
+
+
+def _run_trace(args: argparse.Namespace) -> int:
+    from uniad.metrics.trace import trace
+
+    if args.frames < 1 or args.start < 0:
+        print("uniad trace: --frames must be >= 1 and --start >= 0", file=sys.stderr)
+        return 2
+    try:
+        info = trace(
+            args.models, args.data, args.scene, args.frames, args.out, start=args.start,
+            precision=args.precision, threads=args.threads,
+        )  # fmt: skip
+    except (ValueError, FileNotFoundError) as e:
+        print(f"uniad trace: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {info['keys']} arrays of {info['frames']} keyframes to {info['path']}")
+    return 0
 
 
 def _register_eval(subparsers: argparse._SubParsersAction) -> None:

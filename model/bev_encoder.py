@@ -15,6 +15,14 @@ Differences from the official ``BEVFormerEncoder`` (same tensors, same math othe
   per-camera results by the visibility mask (the official code gathers the visible queries per
   camera, a data-dependent shape); the averaged result is the same.
 * Points are projected with ``ego2img`` (ego frame, not the LiDAR frame), see docs/DESIGN.md.
+
+With ``temporal="official"`` (config ``conventions = "official"``, a converted official
+checkpoint) the first two differences go: the previous BEV is rotated about the grid centre
+by the ``can_bus`` yaw change (nearest neighbour, as torchvision's ``rotate``) and the TSA
+reference points of both queues are shifted by ``bev_shift`` (``uniad.official.bev_shift``);
+the official encoder shifts its 2-D reference points in place, so the current queue and a
+frame without history sample at the shifted points as well. ``ego2img`` is then the official
+``lidar2img`` (LiDAR frame).
 """
 
 from __future__ import annotations
@@ -251,8 +259,12 @@ class BEVEncoder(nn.Module):
         can_bus_dim: int = 18,
         num_cams: int = NUM_CAMS,
         sca_max_queries: int = 0,
+        temporal: str = "warp",
     ) -> None:
         super().__init__()
+        if temporal not in ("warp", "official"):
+            raise ValueError(f"temporal must be 'warp' or 'official', got {temporal!r}")
+        self.temporal = temporal
         if sca_points % num_points_in_pillar:
             raise ValueError(
                 f"sca_points {sca_points} must be a multiple of num_points_in_pillar "
@@ -375,6 +387,32 @@ class BEVEncoder(nn.Module):
         out = F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return out.flatten(2).transpose(1, 2)
 
+    def rotate_prev_bev(self, prev_bev: Tensor, angle_deg: Tensor) -> Tensor:
+        """The official alignment of the previous BEV: rotate it by ``angle_deg`` (B,) degrees
+        (counter-clockwise in grid coordinates) about the grid centre, nearest neighbour, zeros
+        outside, as ``torchvision.transforms.functional.rotate(img, angle, center=(W/2, H/2))``.
+
+        (B, HW, D) -> (B, HW, D).
+        """
+        b, hw, d = prev_bev.shape
+        h, w = self.bev_h, self.bev_w
+        # the angle's cosine and sine in float64 and the grid in float32, as torchvision
+        # (its affine matrix in Python floats, the grid as a float32 matmul): equal cells
+        rot = -angle_deg.to(torch.float64) * (torch.pi / 180.0)
+        cos, sin = torch.cos(rot).to(prev_bev.dtype), torch.sin(rot).to(prev_bev.dtype)
+        # output pixel centres relative to the image centre, as torchvision's affine grid
+        xs = torch.arange(w, dtype=prev_bev.dtype, device=prev_bev.device) - (w * 0.5 - 0.5)
+        ys = torch.arange(h, dtype=prev_bev.dtype, device=prev_bev.device) - (h * 0.5 - 0.5)
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        gx, gy = gx[None], gy[None]
+        c, s_ = cos.view(b, 1, 1), sin.view(b, 1, 1)
+        sx = gx * (c / (0.5 * w)) + gy * (s_ / (0.5 * w))
+        sy = gx * (-s_ / (0.5 * h)) + gy * (c / (0.5 * h))
+        grid = torch.stack([sx, sy], -1)  # (B, H, W, 2)
+        img = prev_bev.transpose(1, 2).reshape(b, d, h, w)
+        out = F.grid_sample(img, grid, mode="nearest", padding_mode="zeros", align_corners=False)
+        return out.flatten(2).transpose(1, 2)
+
     def flatten_feats(self, feats: list[Tensor]) -> tuple[list[Tensor], SpatialShapes]:
         """[(B, 6, D, h, w)] -> one value per level, (B * 6, D, h * w), channels first as the
         maps come, with camera and level embeddings (the spatial cross-attention projects them
@@ -396,8 +434,9 @@ class BEVEncoder(nn.Module):
         ego2img: Tensor,
         prev_bev: Tensor,
         prev_bev_valid: Tensor,
-        prev2curr: Tensor,
+        prev2curr: Tensor | None,
         can_bus: Tensor,
+        bev_shift: Tensor | None = None,
     ) -> Tensor:
         """Compute the BEV feature B.
 
@@ -407,7 +446,9 @@ class BEVEncoder(nn.Module):
             prev_bev: (B, HW, D) previous frame's BEV (anything finite when invalid).
             prev_bev_valid: (B,) 1.0 if ``prev_bev`` is real, 0.0 on a first frame.
             prev2curr: (B, 4, 4) previous ego frame -> current ego frame.
-            can_bus: (B, 18) ``uniad.ego_motion.can_bus_vector``.
+            can_bus: (B, 18) ``uniad.ego_motion.can_bus_vector`` (official: the model
+                ``can_bus`` of ``uniad.official``; its last value is the yaw change in degrees).
+            bev_shift: (B, 2) official only: the TSA reference-point shift (x, y).
 
         Returns:
             bev: (B, HW, D), row-major over (H, W).
@@ -425,7 +466,15 @@ class BEVEncoder(nn.Module):
         value, shapes = self.flatten_feats(feats)
         ref_cam, bev_mask = self.project(ego2img)
         v = prev_bev_valid.to(q0.dtype).view(b, 1, 1)
-        warped = self.warp_prev_bev(prev_bev, prev2curr)
+        if self.temporal == "official":
+            if bev_shift is None:
+                raise ValueError("the official BEV encoder needs bev_shift (B, 2)")
+            warped = self.rotate_prev_bev(prev_bev, can_bus[:, -1])
+            ref_2d = ref_2d + bev_shift.to(ref_2d.dtype)[:, None, None, :]
+        else:
+            if prev2curr is None:
+                raise ValueError("the BEV encoder needs prev2curr (B, 4, 4)")
+            warped = self.warp_prev_bev(prev_bev, prev2curr)
         x = q0
         for layer in self.encoder.layers:
             prev = v * warped + (1 - v) * x
@@ -489,4 +538,5 @@ def build_bev_encoder(cfg: UniADConfig) -> BEVEncoder:
         ffn_dim=c.ffn_dim,
         can_bus_dim=c.can_bus_dim,
         sca_max_queries=c.sca_max_queries,
+        temporal="official" if cfg.conventions == "official" else "warp",
     )

@@ -76,7 +76,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         keys = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(
             f"{path} is not a uniad checkpoint (needs 'config' and 'model', has {keys}); an "
-            "official UniAD .pth must be converted with model.checkpoint.convert_official_state_dict"
+            "official UniAD .pth is converted with `uniad convert --official PTH --anchors PKL "
+            "--out DIR`"
         )
     if ckpt.get("format", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: unknown checkpoint format {ckpt.get('format')!r}")
@@ -138,8 +139,8 @@ OFFICIAL_ALIASES: dict[str, str] = {
 UNMAPPED_OFFICIAL: list[tuple[str, str]] = [
     (
         r"^img_backbone\.layer[34]\.\d+\.conv2\.conv_offset\.",
-        "DCNv2 offset branch (an mmcv CUDA op); this backbone uses a plain 3x3 convolution with "
-        "the same conv2.weight, so a converted model runs the DCN layers with zero offsets",
+        "DCNv2 offset branch: mapped in the official config (backbone dcn_stages (3, 4)); a "
+        "config without DCN stages has a plain 3x3 conv2 with the same conv2.weight",
     ),
     (
         r"^pts_bbox_head\.transformer\.reference_points\.",

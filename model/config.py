@@ -14,6 +14,7 @@ from typing import Any
 
 from uniad import graph_spec
 from uniad.conventions import CLASSES, MAP_STUFF_CLASSES, MAP_THING_CLASSES, BEVGrid
+from uniad.official import NUSCENES_IMAGE_HW, padded_hw
 
 
 @dataclass
@@ -156,6 +157,9 @@ class UniADConfig:
     conventions: str = "project"
     embed_dims: int = 256  # D
     image_size_hw: tuple[int, int] = (928, 1600)  # model input (H, W)
+    # official conventions only: images are resized to this (H, W), then zero-padded at the
+    # bottom and right to image_size_hw (PadMultiViewImage); None: resized to image_size_hw
+    image_resize_hw: tuple[int, int] | None = None
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     neck: NeckConfig = field(default_factory=NeckConfig)
     bev: BEVConfig = field(default_factory=BEVConfig)
@@ -216,16 +220,18 @@ def base() -> UniADConfig:
     return UniADConfig(name="base", bev=BEVConfig(sca_max_queries=12000))
 
 
-def official(image_size_hw: tuple[int, int] = (928, 1600)) -> UniADConfig:
+def official(resize_hw: tuple[int, int] = NUSCENES_IMAGE_HW) -> UniADConfig:
     """The official ``uniad_base_e2e`` model with the official conventions (``uniad convert``).
 
-    ``image_size_hw`` is the network input: 928 x 1600 is the official 900 x 1600 image padded
-    at the bottom to a multiple of 32; a smaller size resizes the images first.
+    ``resize_hw``: the size images are resized to (default the nuScenes 900 x 1600: no
+    resize); the network input ``image_size_hw`` is that size padded to a multiple of 32
+    (928 x 1600 by default, 448 x 800 stays).
     """
     cfg = base()
     cfg.name = "official"
     cfg.conventions = "official"
-    cfg.image_size_hw = tuple(image_size_hw)
+    cfg.image_resize_hw = (int(resize_hw[0]), int(resize_hw[1]))
+    cfg.image_size_hw = padded_hw(resize_hw)
     cfg.backbone = BackboneConfig(style="caffe", dcn_stages=(3, 4))
     return cfg
 

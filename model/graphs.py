@@ -22,6 +22,7 @@ from uniad.geometry import ego2img, transform
 from uniad.graph_spec import GRAPHS, graph_specs
 from uniad.model.config import UniADConfig
 from uniad.model.uniad import UniAD
+from uniad.official import lidar2ego_matrix
 
 
 class BEVEncoderGraph(nn.Module):
@@ -42,6 +43,30 @@ class BEVEncoderGraph(nn.Module):
     ) -> tuple[Tensor]:
         feats = self.image_encoder(images)
         return (self.bev_encoder(feats, ego2img, prev_bev, prev_bev_valid, prev2curr, can_bus),)
+
+
+class OfficialBEVEncoderGraph(nn.Module):
+    """``bev_encoder`` of an official-conventions model: image backbone + FPN + BEV encoder
+    -> ``(bev, img_feat_l0, ...)`` (the FPN levels are outputs for ``uniad trace``)."""
+
+    def __init__(self, model: UniAD) -> None:
+        super().__init__()
+        self.image_encoder, self.bev_encoder = model.image_encoder, model.bev_encoder
+
+    def forward(
+        self,
+        images: Tensor,
+        lidar2img: Tensor,
+        prev_bev: Tensor,
+        prev_bev_valid: Tensor,
+        can_bus: Tensor,
+        bev_shift: Tensor,
+    ) -> tuple[Tensor, ...]:
+        feats = self.image_encoder(images)
+        bev = self.bev_encoder(
+            feats, lidar2img, prev_bev, prev_bev_valid, None, can_bus, bev_shift=bev_shift
+        )
+        return (bev, *feats)
 
 
 class TrackGraph(nn.Module):
@@ -199,7 +224,10 @@ def build_graph(model: UniAD, graph: str) -> nn.Module:
     """One graph wrapper; raises with the known names for an unknown graph."""
     if graph not in _WRAPPERS:
         raise ValueError(f"unknown graph {graph!r}; expected one of {', '.join(GRAPHS)}")
-    wrapper = _WRAPPERS[graph](model)
+    wrappers = _WRAPPERS
+    if graph == "bev_encoder" and model.bev_encoder.temporal == "official":
+        wrappers = {**_WRAPPERS, "bev_encoder": OfficialBEVEncoderGraph}
+    wrapper = wrappers[graph](model)
     wrapper.training = model.training  # this module only; see build_graphs
     return wrapper
 
@@ -256,6 +284,11 @@ def _example(
 
     if name == "ego2img":
         return torch.from_numpy(rig_ego2img(tuple(cfg["image_size_hw"])))[None]
+    if name == "lidar2img":
+        e2i = rig_ego2img(tuple(cfg["image_size_hw"])).astype(np.float64)
+        return torch.from_numpy((e2i @ lidar2ego_matrix()).astype(np.float32))[None]
+    if name == "bev_shift":
+        return torch.tensor([[0.004, -0.01]])
     if name == "prev_bev_valid":
         return torch.ones(shape)
     if name == "prev2curr":
@@ -264,6 +297,10 @@ def _example(
         m[0, 0], m[0, 1], m[1, 0], m[1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
         m[0, 3] = -1.0  # the ego moved 1 m forward: old points are 1 m further back
         return m[None]
+    if name == "can_bus" and cfg.get("conventions") == "official":
+        v = torch.zeros(shape)  # uniad.official layout: a 2 m step at yaw 90 deg, 1.5 deg turn
+        v[0, [0, 1, 3, 13, 16, 17]] = torch.tensor([0.1, 2.0, 1.0, 4.0, np.pi / 2, 1.5])
+        return v
     if name == "can_bus":
         v = torch.zeros(shape)
         v[0, [0, 4, 5, 10, 11, 13]] = torch.tensor([1.0, 2.0, 2.0, 0.5, 1.0, 1.0])

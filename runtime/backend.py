@@ -151,8 +151,13 @@ class OnnxBackend:
             self.output_names[name] = outs
             self.input_dtypes[name] = {e["name"]: np.dtype(e["dtype"]) for e in g["inputs"]}
 
-    def run(self, graph: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def run(
+        self, graph: str, inputs: dict[str, np.ndarray], outputs: list[str] | None = None
+    ) -> dict[str, np.ndarray]:
+        """``outputs``: fetch only these (default all; an official model's image features
+        are fetched only for a trace)."""
         dtypes = self.input_dtypes[graph]
         feeds = {n: np.asarray(inputs[n], dtype=dtypes[n]) for n in self.input_names[graph]}
-        outs = self.sessions[graph].run(self.output_names[graph], feeds)
-        return dict(zip(self.output_names[graph], outs, strict=True))
+        names = self.output_names[graph] if outputs is None else outputs
+        outs = self.sessions[graph].run(names, feeds)
+        return dict(zip(names, outs, strict=True))

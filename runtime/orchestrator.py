@@ -53,7 +53,16 @@ from uniad.conventions import (
 from uniad.ego_motion import can_bus_vector, prev2curr
 from uniad.frame import Frame
 from uniad.geometry import transform
-from uniad.graph_spec import graph_specs, symbols, velocity_update
+from uniad.graph_spec import graph_specs, official, symbols, velocity_update
+from uniad.official import (
+    LIDAR2EGO_ROTATION,
+    LIDAR2EGO_TRANSLATION,
+    bev_shift,
+    can_bus_delta,
+    can_bus_raw,
+    lidar2ego_matrix,
+    motion_signals_step,
+)
 from uniad.planning import optimize_plan
 from uniad.runtime.backend import Backend, OnnxBackend, freeze_heap, overlap_threads
 from uniad.runtime.decode import (
@@ -74,7 +83,7 @@ from uniad.runtime.manifest import (
     load_manifest,
     manifest_summary,
 )
-from uniad.runtime.preprocess import CellsSeenCheck, preprocess_cameras
+from uniad.runtime.preprocess import CellsSeenCheck, preprocess_cameras, preprocess_official
 from uniad.runtime.providers import default_provider, resolve_provider
 from uniad.runtime.result import forecasts_json, map_json, occupancy_json, tracks_json
 from uniad.runtime.stream_state import StateError, StreamState, reset_reason
@@ -133,6 +142,7 @@ class Prepared:
     ego2img: np.ndarray
     reset_reason: str | None
     scene: str | None
+    bev_shift: np.ndarray | None = None  # official conventions: (2,) the TSA shift
 
 
 class Runtime:
@@ -191,6 +201,11 @@ class Runtime:
             float(self.config["bev"]["z_range"][1]),
         )
         self.velocity_update = velocity_update(self.config["track"])
+        #: official UniAD conventions (uniad.official): LiDAR frame, caffe BGR images, padding
+        self.official = official(self.config)
+        self.lidar2ego = lidar2ego_matrix(*self.settings_lidar2ego())
+        rz = self.config.get("image_resize_hw")
+        self.resize_hw = tuple(int(v) for v in rz) if rz else tuple(self.config["image_size_hw"])
         self.model_name = str(self.manifest["model"]["name"])
         self.model_version = str(self.manifest["model"]["version"])
         #: the manifest's runtime block (thresholds, offsets, optimizer), parsed once
@@ -284,6 +299,17 @@ class Runtime:
         timing: Timing = {}
         p = self.prepare(state, frame)
         timing["preprocess"] = _ms(t_start)
+        if trace is not None:  # what the graphs' inputs were made from, at full precision
+            trace["prepare"] = {
+                "inputs": {},
+                "outputs": {
+                    "can_bus": np.array(p.can_bus, np.float64),
+                    ("lidar2img" if self.official else "ego2img"): np.array(p.ego2img[0]),
+                    "command": np.array(p.command, np.int64),
+                    "prev2curr": np.array(p.prev2curr),
+                    **({"bev_shift": np.array(p.bev_shift)} if p.bev_shift is not None else {}),
+                },
+            }
         bev = self._encode_bev(p, timing, trace)
         map_job = self._submit("map", {"bev": bev}, timing, trace)  # beside tracking (overlap)
         tracked = self._track(p, bev, timing, trace)
@@ -333,9 +359,13 @@ class Runtime:
             )
         reason = reset_reason(state, ts, bool(frame.reset), frame.scene)
         ego2global = transform(pos.tolist(), quat.tolist())
-        imgs, e2i = preprocess_cameras(
-            frame.images, calib, (self.sym["Hi"], self.sym["Wi"]), sent_hw
-        )
+        net_hw = (self.sym["Hi"], self.sym["Wi"])
+        if self.official:
+            imgs, e2i = preprocess_official(
+                frame.images, calib, self.lidar2ego, self.resize_hw, net_hw, sent_hw
+            )
+        else:
+            imgs, e2i = preprocess_cameras(frame.images, calib, net_hw, sent_hw)
         self._cells_seen.check(e2i[0])
 
         new = state.copy()
@@ -345,14 +375,53 @@ class Runtime:
         prev_pose = new.prev_ego2global
         dt = 0.0 if prev_pose is None else (ts - int(new.last_timestamp_us or 0)) / 1e6
         p2c = np.eye(4) if prev_pose is None else prev2curr(prev_pose, ego2global)
-        can = can_bus_vector(prev_pose, ego2global, dt)
+        shift = None
+        if self.official:
+            can, shift = self._official_can_bus(new, ego2global, pos, quat, dt)
+            # the official model's track references live in the LiDAR frame
+            p2c = np.linalg.inv(self.lidar2ego) @ p2c @ self.lidar2ego
+        else:
+            can = can_bus_vector(prev_pose, ego2global, dt)
         if prev_pose is not None and new.track_mask.any():
             m = new.track_mask
             vel = new.track_boxes[m, BOX_VELOCITY] if self.velocity_update else None
             new.track_ref[m] = compensate_refs(
                 new.track_ref[m], p2c, self.grid, self.z_range, vel, dt
             )
-        return Prepared(new, ts, cmd, ego2global, dt, p2c, can, imgs, e2i, reason, frame.scene)
+        return Prepared(
+            new, ts, cmd, ego2global, dt, p2c, can, imgs, e2i, reason, frame.scene, shift
+        )
+
+    def _official_can_bus(
+        self,
+        new: StreamState,
+        ego2global: np.ndarray,
+        pos: np.ndarray,
+        quat: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The model ``can_bus`` of an official model and its TSA shift; updates
+        ``new.official_prev`` (``uniad.official``: signals from the poses by backward
+        differences, then ``forward_test``'s deltas)."""
+        op = new.official_prev
+        prev_pose = new.prev_ego2global
+        prev_vel = op[4:7].copy() if op[7] else None
+        sig = motion_signals_step(ego2global, prev_pose, dt, prev_vel)
+        raw = can_bus_raw(pos, quat, sig["velocity"], sig["acceleration"], sig["rotation_rate"])
+        can, prev_pos, prev_angle = can_bus_delta(raw, op[0:3], float(op[3]))
+        op[0:3], op[3] = prev_pos, prev_angle
+        op[4:7], op[7] = sig["velocity"], 1.0 if prev_pose is not None else 0.0
+        g = self.grid
+        shift = bev_shift(can, (g.x_max - g.x_min) / g.nx, (self.sym["H"], self.sym["W"]))
+        return can, shift
+
+    def settings_lidar2ego(self) -> tuple[list[float], list[float]]:
+        """The model's LiDAR extrinsic (translation, w x y z rotation): the manifest's
+        ``runtime.lidar2ego``, else the nuScenes LIDAR_TOP calibration."""
+        block = self.manifest.get("runtime", {}).get("lidar2ego") or {}
+        t = block.get("translation", LIDAR2EGO_TRANSLATION)
+        q = block.get("rotation", LIDAR2EGO_ROTATION)
+        return [float(v) for v in t], [float(v) for v in q]
 
     def _encode_bev(self, p: Prepared, timing: Timing, trace: Trace | None) -> np.ndarray:
         """The ``bev_encoder`` graph -> B (1, H*W, D)."""
@@ -364,6 +433,12 @@ class Runtime:
             "prev2curr": p.prev2curr[None].astype(F32),
             "can_bus": p.can_bus[None].astype(F32),
         }
+        if self.official:
+            inputs["lidar2img"] = inputs.pop("ego2img").astype(F32)
+            inputs["bev_shift"] = np.asarray(p.bev_shift, F32)[None]
+            del inputs["prev2curr"]
+            fetch = None if trace is not None else ["bev"]
+            return self._run("bev_encoder", inputs, timing, trace, fetch)["bev"]
         return self._run("bev_encoder", inputs, timing, trace)["bev"]
 
     def _track(self, p: Prepared, bev: np.ndarray, timing: Timing, trace: Trace | None) -> Tracked:
@@ -585,9 +660,14 @@ class Runtime:
         inputs: dict[str, np.ndarray],
         timing: dict[str, float],
         trace: dict[str, dict[str, dict[str, np.ndarray]]] | None,
+        fetch: list[str] | None = None,
     ) -> dict[str, np.ndarray]:
+        """One graph; ``fetch``: only these outputs, where the backend can (``OnnxBackend``)."""
         t0 = time.perf_counter()
-        out = self.backend.run(graph, inputs)
+        if fetch is not None and isinstance(self.backend, OnnxBackend):
+            out = self.backend.run(graph, inputs, fetch)
+        else:
+            out = self.backend.run(graph, inputs)
         timing[graph] = _ms(t0)
         if trace is not None:
             trace[graph] = {

@@ -15,6 +15,7 @@ import numpy as np
 
 from uniad.conventions import CAMERAS, BEVGrid, normalize_image
 from uniad.geometry import bev_cells_seen, ego2img, transform
+from uniad.official import IMAGE_MEAN_BGR, lidar2img, resize_scale
 from uniad.runtime.validation import CameraCalibration, FrameError
 
 
@@ -61,6 +62,46 @@ def preprocess_cameras(
         k = scaled_intrinsic(cal.intrinsic, sent_hw, size_hw)
         sensor2ego = transform(cal.translation.tolist(), cal.rotation.tolist())
         proj[0, i] = ego2img(k, sensor2ego).astype(np.float32)
+    return imgs, proj
+
+
+def preprocess_official(
+    images: Mapping[str, np.ndarray],
+    calibration: Mapping[str, CameraCalibration],
+    lidar2ego: np.ndarray,
+    resize_hw: tuple[int, int],
+    net_hw: tuple[int, int],
+    source_hw: Mapping[str, tuple[int, int]] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Six validated RGB images -> the inputs of an official-conventions ``bev_encoder``.
+
+    As the official test pipeline: the image as float32 BGR, resized to ``resize_hw`` with
+    bilinear interpolation on the float image (``mmcv.imresize``; skipped at that size), minus
+    the caffe means (std 1), zero-padded at the bottom and the right to ``net_hw``; and
+    ``lidar2img`` for the resized image (``diag(W/W0, H/H0, 1, 1) @ K4 @ inv(cam2ego) @
+    lidar2ego``, float64, then float32). ``source_hw`` as for :func:`preprocess_cameras`.
+
+    Returns ``images`` (1, 6, 3, Hn, Wn) float32 and ``lidar2img`` (1, 6, 4, 4) float64 (the
+    graph takes it as float32, as the official model casts it).
+    """
+    rh, rw = resize_hw
+    hn, wn = net_hw
+    if rh > hn or rw > wn:
+        raise ValueError(f"resize size {resize_hw} exceeds the network input {net_hw}")
+    imgs = np.zeros((1, len(CAMERAS), 3, hn, wn), np.float32)
+    proj = np.empty((1, len(CAMERAS), 4, 4), np.float64)
+    mean = np.asarray(IMAGE_MEAN_BGR, np.float32)
+    for i, name in enumerate(CAMERAS):
+        bgr = np.ascontiguousarray(images[name][..., ::-1], dtype=np.float32)
+        if bgr.shape[:2] != (rh, rw):
+            bgr = cv2.resize(bgr, (rw, rh), interpolation=cv2.INTER_LINEAR)
+        imgs[0, i, :, :rh, :rw] = (bgr - mean).transpose(2, 0, 1)
+        cal = calibration[name]
+        img = images[name]
+        sent_hw = source_hw[name] if source_hw is not None else (img.shape[0], img.shape[1])
+        cam2ego = transform(cal.translation.tolist(), cal.rotation.tolist())
+        m = resize_scale(sent_hw, resize_hw) @ lidar2img(cal.intrinsic, cam2ego, lidar2ego)
+        proj[0, i] = m
     return imgs, proj
 
 

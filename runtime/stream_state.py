@@ -62,7 +62,7 @@ from uniad.runtime.validation import MAX_GLOBAL_M, CameraCalibration, FrameError
 
 STATE_MAGIC = b"UNIADSS1"
 STATE_FORMAT = "uniad-stream-state"
-STATE_VERSION = 1
+STATE_VERSION = 2
 
 #: Array fields of StreamState with their dtype (shape symbols in the class docstring).
 ARRAY_FIELDS: dict[str, str] = {
@@ -77,7 +77,13 @@ ARRAY_FIELDS: dict[str, str] = {
     "memory": "float32",
     "memory_mask": "float32",
     "prev_bev": "float32",
+    "official_prev": "float64",
 }
+#: ``official_prev``: what an official-conventions model keeps of the previous frame
+#: (``uniad.official``): the can_bus position (0-2) and yaw in degrees (3) that the next
+#: frame's deltas subtract (they survive a reset, as in the official model), the previous
+#: interval's ego-frame velocity (4-6) and 1.0 when it is known (7). Zeros for other models.
+OFFICIAL_PREV_LEN = 8
 #: Arrays a snapshot holds only with ``has_prev_pose`` / ``has_calibration``: (dtype, shape).
 POSE_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {"prev_ego2global": ("float64", (4, 4))}
 CALIBRATION_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
@@ -139,6 +145,7 @@ def array_shapes(sym: dict[str, int]) -> dict[str, tuple[int, ...]]:
         "memory": (nt, mem, d),
         "memory_mask": (nt, mem),
         "prev_bev": (hw, d),
+        "official_prev": (OFFICIAL_PREV_LEN,),
     }
 
 
@@ -165,7 +172,8 @@ class StreamState:
       threshold
     - ``memory`` (Nt, L, D) float32 and ``memory_mask`` (Nt, L) float32: memory bank, newest last
 
-    BEV and ego motion: ``prev_bev`` (HW, D) float32 with ``prev_bev_valid``;
+    BEV and ego motion: ``prev_bev`` (HW, D) float32 with ``prev_bev_valid``; ``official_prev``
+    (8,) float64 (``OFFICIAL_PREV_LEN``; official-conventions models only, else zeros);
     ``prev_ego2global`` (4, 4) float64 or None; ``last_timestamp_us`` int or None.
     Book-keeping: ``next_track_id`` (ids start at 1 and never repeat within a stream),
     ``frame_index`` (frames accepted so far), ``scene`` (the scene name of the last frame or
@@ -184,6 +192,7 @@ class StreamState:
     memory: np.ndarray
     memory_mask: np.ndarray
     prev_bev: np.ndarray
+    official_prev: np.ndarray
     prev_bev_valid: bool = False
     prev_ego2global: np.ndarray | None = None
     last_timestamp_us: int | None = None
@@ -215,13 +224,16 @@ class StreamState:
             memory=np.zeros((nt, mem, d), np.float32),
             memory_mask=np.zeros((nt, mem), np.float32),
             prev_bev=np.zeros((hw, d), np.float32),
+            official_prev=np.zeros((OFFICIAL_PREV_LEN,), np.float64),
             calibration=calibration,
         )
 
     def reset_temporal(self) -> None:
         """Forget tracks, memory, previous BEV and pose (in place); keep ids, index, calibration."""
         for name in ARRAY_FIELDS:
-            getattr(self, name)[...] = 0
+            if name != "official_prev":
+                getattr(self, name)[...] = 0
+        self.official_prev[4:] = 0  # the velocity; the delta base (0-3) carries on
         self.prev_bev_valid = False
         self.prev_ego2global = None
         self.last_timestamp_us = None
@@ -586,7 +598,8 @@ def _check_values(
             raise StateError(f"state field {name} contains NaN or infinity")
     shapes = {n: arrays[n].shape for n in ARRAY_FIELDS}
     nt = shapes["track_mask"]
-    if len(nt) != 1 or any(shapes[n][:1] != nt for n in ARRAY_FIELDS if n != "prev_bev"):
+    per_slot = [n for n in ARRAY_FIELDS if n not in ("prev_bev", "official_prev")]
+    if len(nt) != 1 or any(shapes[n][:1] != nt for n in per_slot):
         raise StateError(f"state track fields disagree on the number of slots: {shapes}")
     mask_bytes = arrays["track_mask"].view(np.uint8)
     if (mask_bytes > 1).any():
@@ -609,6 +622,16 @@ def _check_values(
         raise StateError("state field track_missed_s must be >= 0 (seconds)")
     if "prev_ego2global" in arrays:
         _check_pose(arrays["prev_ego2global"])
+    op = arrays["official_prev"]
+    if op.shape != (OFFICIAL_PREV_LEN,) or op[7] not in (0.0, 1.0):
+        raise StateError(
+            f"state field official_prev must be {OFFICIAL_PREV_LEN} numbers ending in 0 or 1"
+        )
+    if (np.abs(op[:3]) > MAX_GLOBAL_M).any() or abs(op[3]) > 360.0 or (np.abs(op[4:7]) > 1e4).any():
+        raise StateError(
+            f"state field official_prev: position beyond {MAX_GLOBAL_M:g} m, yaw beyond 360 "
+            "degrees or velocity beyond 1e4 m/s"
+        )
 
 
 def _check_pose(m: np.ndarray) -> None:

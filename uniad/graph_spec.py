@@ -44,6 +44,44 @@ def velocity_update(track: Mapping[str, Any]) -> bool:
     return bool(track.get("velocity_update", False))
 
 
+def official(cfg: Mapping[str, Any]) -> bool:
+    """Whether a config dict uses the official UniAD conventions (``uniad.official``)."""
+    return cfg.get("conventions", "project") == "official"
+
+
+def image_feature_hw(cfg: Mapping[str, Any]) -> list[tuple[int, int]]:
+    """(h, w) of each FPN level for the config's input size: stride 2 ** (first out stage + 1)
+    doubling per level, every stride-2 step rounding up (as the ResNet convolutions do)."""
+    hi, wi = (int(v) for v in cfg["image_size_hw"])
+    first = int(cfg["backbone"]["out_stages"][0]) + 1
+    out = []
+    for k in range(int(cfg["neck"]["num_outs"])):
+        st = 2 ** (first + k)
+        out.append((-(-hi // st), -(-wi // st)))
+    return out
+
+
+def official_bev_encoder(cfg: Mapping[str, Any], s: Mapping[str, int]) -> dict[str, Any]:
+    """The official model's ``bev_encoder`` graph: BGR caffe-normalised, padded images and
+    ``lidar2img`` (LiDAR frame); the official can_bus and TSA shift instead of ``prev2curr``;
+    the FPN levels as extra outputs (``uniad trace`` reads them; serving does not)."""
+    D, HW, f = s["D"], s["H"] * s["W"], "float32"
+    feats = [
+        (f"img_feat_l{k}", (1, 6, D, h, w), f) for k, (h, w) in enumerate(image_feature_hw(cfg))
+    ]
+    return {
+        "inputs": [
+            ("images", (1, 6, 3, s["Hi"], s["Wi"]), f),  # BGR minus the means, padded
+            ("lidar2img", (1, 6, 4, 4), f),  # LiDAR -> pixels of the resized image
+            ("prev_bev", (1, HW, D), f),
+            ("prev_bev_valid", (1,), f),
+            ("can_bus", (1, s["CAN"]), f),  # uniad.official: model can_bus (after deltas)
+            ("bev_shift", (1, 2), f),  # uniad.official.bev_shift
+        ],
+        "outputs": [("bev", (1, HW, D), f), *feats],
+    }
+
+
 def symbols(cfg: dict[str, Any]) -> dict[str, int]:
     """Numeric values of the shape symbols for a config dict (``UniADConfig.to_dict()``)."""
     t, m, mo = cfg["track"], cfg["map"], cfg["motion"]
@@ -81,18 +119,21 @@ def graph_specs(
     D, H, W = s["D"], s["H"], s["W"]
     HW = H * W
     f, i64 = "float32", "int64"
+    bev_encoder = {
+        "inputs": [
+            ("images", (1, 6, 3, s["Hi"], s["Wi"]), f),  # normalised RGB, CAMERAS order
+            ("ego2img", (1, 6, 4, 4), f),  # ego -> pixels of the model input size
+            ("prev_bev", (1, HW, D), f),  # previous frame's bev (zeros on a first frame)
+            ("prev_bev_valid", (1,), f),  # 1.0 if prev_bev is real, 0.0 on a first frame
+            ("prev2curr", (1, 4, 4), f),  # previous ego frame -> current ego frame
+            ("can_bus", (1, s["CAN"]), f),  # uniad.ego_motion.can_bus_vector
+        ],
+        "outputs": [("bev", (1, HW, D), f)],  # B, row-major over (H, W)
+    }
+    if official(cfg):
+        bev_encoder = official_bev_encoder(cfg, s)
     return {
-        "bev_encoder": {
-            "inputs": [
-                ("images", (1, 6, 3, s["Hi"], s["Wi"]), f),  # normalised RGB, CAMERAS order
-                ("ego2img", (1, 6, 4, 4), f),  # ego -> pixels of the model input size
-                ("prev_bev", (1, HW, D), f),  # previous frame's bev (zeros on a first frame)
-                ("prev_bev_valid", (1,), f),  # 1.0 if prev_bev is real, 0.0 on a first frame
-                ("prev2curr", (1, 4, 4), f),  # previous ego frame -> current ego frame
-                ("can_bus", (1, s["CAN"]), f),  # uniad.ego_motion.can_bus_vector
-            ],
-            "outputs": [("bev", (1, HW, D), f)],  # B, row-major over (H, W)
-        },
+        "bev_encoder": bev_encoder,
         "track": {
             "inputs": [
                 ("bev", (1, HW, D), f),

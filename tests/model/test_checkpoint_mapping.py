@@ -131,7 +131,7 @@ def test_save_and_load_round_trip(tmp_path):
     with pytest.raises(ValueError, match="must not override"):
         save_checkpoint(tmp_path / "b.pt", model, cfg, extra={"model": {}})
     torch.save({"state_dict": {}}, tmp_path / "official.pth")
-    with pytest.raises(ValueError, match="convert_official_state_dict"):
+    with pytest.raises(ValueError, match="uniad convert"):
         load_checkpoint(tmp_path / "official.pth")
     with pytest.raises(FileNotFoundError, match="uniad train"):
         load_checkpoint(tmp_path / "missing.pt")
