@@ -22,7 +22,11 @@ class FPN(nn.Module):
         num_outs: output levels. Fewer than the inputs keeps the ``num_outs`` finest: every
             input still feeds them through the top-down path, the coarser outputs get no
             3x3 conv (nano: C3 + C4 -> P3 only, stride 8 with C4's context).
-        relu_before_extra_convs: apply ReLU before each extra conv (the official config does).
+        relu_before_extra_convs: apply ReLU before the extra convs (the official config does).
+        relu_before_first_extra: with ``relu_before_extra_convs``, also before the first extra
+            conv. mmdet's FPN (the official model) feeds the first extra conv the last output
+            as it is and applies the ReLU only before the later ones: False there (config
+            ``conventions = "official"``); True in the project's own configs.
 
     Forward: list of (N, C_i, h_i, w_i) -> list of ``num_outs`` maps (N, D, h, w), finest first.
     """
@@ -34,12 +38,14 @@ class FPN(nn.Module):
         out_channels: int,
         num_outs: int,
         relu_before_extra_convs: bool = True,
+        relu_before_first_extra: bool = True,
     ) -> None:
         super().__init__()
         if num_outs < 1:
             raise ValueError(f"num_outs must be >= 1, got {num_outs}")
         self.num_ins, self.num_outs = len(in_channels), num_outs
         self.relu_before_extra_convs = relu_before_extra_convs
+        self.relu_before_first_extra = relu_before_first_extra
         self.lateral_convs = nn.ModuleList(ConvModule(c, out_channels, 1) for c in in_channels)
         convs = [
             ConvModule(out_channels, out_channels, 3, padding=1)
@@ -64,7 +70,10 @@ class FPN(nn.Module):
             )
         outs = [self.fpn_convs[i](laterals[i]) for i in range(min(self.num_outs, self.num_ins))]
         for i in range(self.num_ins, self.num_outs):
-            x = outs[-1].relu() if self.relu_before_extra_convs else outs[-1]
+            relu = self.relu_before_extra_convs and (
+                i > self.num_ins or self.relu_before_first_extra
+            )
+            x = outs[-1].relu() if relu else outs[-1]
             outs.append(self.fpn_convs[i](x))
         return outs
 
@@ -75,4 +84,5 @@ def build_neck(cfg: UniADConfig, in_channels: list[int]) -> FPN:
         in_channels=list(in_channels),
         out_channels=cfg.neck.out_channels,
         num_outs=cfg.neck.num_outs,
+        relu_before_first_extra=cfg.conventions != "official",
     )
