@@ -20,7 +20,7 @@ _COMMAND_MODULES = (
     "uniad.model.cli",  # train, info
     "uniad.export.cli",  # export, quantize, release
     "uniad.metrics.cli",  # eval, calibrate map|occ|tracks
-    "uniad.service.cli",  # serve
+    "uniad.service.cli",  # serve, router
     "uniad.clients.cli",  # replay
     "uniad.bench.cli",  # bench
 )
@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="uniad",
         description="UniAD inference service: world, train, info, export, quantize, release, "
-        "eval, calibrate, serve, replay, bench.",
+        "eval, calibrate, serve, router, replay, bench.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:

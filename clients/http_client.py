@@ -86,7 +86,8 @@ class HttpClient:
         #: requests sent again (connection failures and retryable errors), for reports
         self.retries = 0
         headers = {"X-API-Key": api_key} if api_key else {}
-        self._http = httpx.Client(headers=headers, timeout=timeout_s)
+        # base_url: relative paths go to the first worker; requests name the current one
+        self._http = httpx.Client(base_url=self.urls[0], headers=headers, timeout=timeout_s)
         self._path = f"/v1/streams/{stream_id}"
 
     def _request(self, method: str, path: str, **kwargs: object) -> httpx.Response:

@@ -4,6 +4,7 @@ router (`uniad router`) and `uniad serve` workers; clients over HTTP (any worker
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 import threading
@@ -140,7 +141,32 @@ def test_store_compare_and_set_and_results_by_timestamp(redis_url: str) -> None:
     assert st.fetch("s", 40, None) is None
 
 
+def test_cluster_settings_are_validated() -> None:
+    from pydantic import ValidationError
+
+    from uniad.service.settings import Settings
+
+    ok = Settings(
+        zenoh_mode="client",
+        zenoh_connect=["tcp/127.0.0.1:7447"],
+        cluster_store="redis://127.0.0.1:6379/0",
+        worker_id="w-1",
+    )
+    assert ok.cluster_worker_id == "w-1"
+    assert Settings().cluster_store is None and Settings().zenoh_mode == "peer"
+    for bad, why in (
+        ({"zenoh_mode": "client"}, "needs UNIAD_ZENOH_CONNECT"),
+        ({"cluster_store": "http://x"}, "Redis URL"),
+        ({"cluster_store": "redis://127.0.0.1:6379/0", "zenoh_enabled": False}, "needs zenoh"),
+        ({"worker_id": "a/b"}, "invalid worker id"),
+        ({"zenoh_mode": "router"}, "peer or client"),
+    ):
+        with pytest.raises(ValidationError, match=why):
+            Settings(**bad)
+
+
 # --- through real processes -------------------------------------------------------------------
+@pytest.mark.slow
 def test_three_workers_twelve_streams_http_and_zenoh_answer_every_frame_once_in_order(
     cluster: LocalCluster, scene30: tuple[dict, list], reference30: list[dict]
 ) -> None:
@@ -282,3 +308,47 @@ def test_kill_9_of_the_owner_mid_stream_loses_no_frame_and_answers_none_twice(
     finally:
         h.close()
         z.close()
+
+
+def test_back_pressure_of_the_owner_reaches_the_http_client_of_another_worker(
+    cluster: LocalCluster, scene30: tuple[dict, list]
+) -> None:
+    """More frames of one stream at once than the owner queues (UNIAD_MAX_QUEUE_PER_STREAM=8),
+    all sent to a worker that does not own it: the excess gets the owner's 503 `overloaded`
+    with Retry-After through the hop, and nothing else fails but by the stream's own rules."""
+    import httpx
+
+    calibration, frames = scene30
+    live = _alive(cluster)
+    sid = next(s for s in (f"bp-{i}" for i in range(100)) if rendezvous_owner(s, live) != live[0])
+    url = cluster.workers[live[0]].url
+    HttpClient(url, sid).register_stream(calibration)
+    fr = frames[0]
+    files = [(c, (f"{c}.jpg", b, "image/jpeg")) for c, b in fr.images.items()]
+    answers: list[httpx.Response] = []
+    lock = threading.Lock()
+
+    def post(i: int) -> None:
+        meta = {**fr.meta, "timestamp": fr.meta["timestamp"] + i}
+        r = httpx.post(
+            f"{url}/v1/streams/{sid}/frames",
+            files=files,
+            data={"meta": json.dumps(meta)},
+            timeout=120,
+        )
+        with lock:
+            answers.append(r)
+
+    threads = [threading.Thread(target=post, args=(i,)) for i in range(24)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    codes = sorted(r.status_code for r in answers)
+    busy = [r for r in answers if r.status_code == 503]
+    assert busy, codes
+    assert all(r.json()["error"]["code"] == "overloaded" for r in busy)
+    assert all(r.headers.get("retry-after") for r in busy)
+    assert set(codes) <= {200, 409, 503}, codes  # 409: a later timestamp arrived first
+    assert any(c == 200 for c in codes)
+    HttpClient(url, sid).delete_stream()
