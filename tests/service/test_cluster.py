@@ -310,6 +310,32 @@ def test_kill_9_of_the_owner_mid_stream_loses_no_frame_and_answers_none_twice(
         z.close()
 
 
+def test_a_frame_sent_again_is_answered_from_the_store_not_run_twice(
+    cluster: LocalCluster, scene30: tuple[dict, list], reference30: list[dict]
+) -> None:
+    """The same frame (stream, timestamp) sent again -- what a client does when the worker
+    that had it died -- over HTTP or zenoh gets the stored answer; the stream is not stepped
+    again (a single process would answer 409 non_monotonic_timestamp)."""
+    calibration, frames = scene30
+    live = _alive(cluster)
+    sid = "again-0"
+    other = next(w for w in live if w != rendezvous_owner(sid, live))
+    with (
+        HttpClient(cluster.workers[other].url, sid) as h,
+        ZenohClient(cluster.router, sid, session_mode="client") as z,
+    ):
+        h.register_stream(calibration)
+        meta = {**frames[0].meta, "request_id": "frame-0"}
+        first = h.send_frame(frames[0].images, meta)
+        assert z.send_frame(frames[0].images, meta) == first
+        assert h.send_frame(frames[0].images, meta) == first
+        assert h.status()["frames_processed"] == 1
+        second = z.send_frame(frames[1].images, frames[1].meta)
+        assert [strip_timing(first), strip_timing(second)] == reference30[:2]
+        assert h.status()["frames_processed"] == 2
+        h.delete_stream()
+
+
 def test_back_pressure_of_the_owner_reaches_the_http_client_of_another_worker(
     cluster: LocalCluster, scene30: tuple[dict, list]
 ) -> None:
