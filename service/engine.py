@@ -575,11 +575,13 @@ class Engine:
             return self._status(stream, created=False)
 
     def list_streams(self) -> list[dict[str, Any]]:
+        """Every stream this process holds (in cluster mode: those it owns now)."""
+        cluster = self.cluster
         with self._lock:
             return [
                 self._status(s, created=False)
                 for s in sorted(self._streams.values(), key=lambda s: s.stream_id)
-                if s.state is not None
+                if s.state is not None and (cluster is None or cluster.is_owner(s.stream_id))
             ]
 
     def latest(self, stream_id: str) -> tuple[int, dict[str, Any] | None, dict[str, bytes]]:
