@@ -93,7 +93,11 @@ def _service_run(
     cal: dict[str, Any],
     label: str,
 ) -> dict[str, Any]:
-    """``streams`` clients, each sending ``frames`` in order on its own stream (closed loop)."""
+    """``streams`` clients, each sending ``frames`` in order on its own stream (closed loop).
+
+    Frames per second counts the frames alone: every client is connected (a zenoh session
+    opens and waits for the service's declarations, an HTTP client does not) and its stream
+    registered before the clock starts, so that the transports are compared on frames."""
     from uniad.clients.http_client import HttpClient
     from uniad.clients.zenoh_client import ZenohClient
 
@@ -103,11 +107,27 @@ def _service_run(
     lost = [0]
     lock = threading.Lock()
 
+    ready = threading.Barrier(streams + 1)
+
     def client(k: int) -> None:
         sid = f"bench-{transport}-{label}-{streams}-{k}"
-        c = HttpClient(server.url, sid) if transport == "http" else ZenohClient(server.zenoh, sid)
+        c: Any = None
         try:
+            c = (
+                HttpClient(server.url, sid)
+                if transport == "http"
+                else ZenohClient(server.zenoh, sid)
+            )
             c.register_stream(cal)
+        except Exception:  # noqa: BLE001 - the stream's frames are counted lost
+            with lock:
+                lost[0] += len(frames)
+            if c is not None:
+                c.close()
+            return
+        finally:
+            ready.wait()
+        try:
             for fr in frames:
                 t0 = time.perf_counter()
                 try:
@@ -126,10 +146,11 @@ def _service_run(
         finally:
             c.close()
 
-    t0 = time.perf_counter()
     threads = [threading.Thread(target=client, args=(k,)) for k in range(streams)]
     for t in threads:
         t.start()
+    ready.wait()
+    t0 = time.perf_counter()
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0

@@ -106,6 +106,18 @@ class Fetched:
     result: bytes | None
 
 
+def _store_unavailable(url: str, e: Exception) -> Exception:
+    from uniad.service.errors import ServiceError
+
+    return ServiceError(
+        503,
+        "store_unavailable",
+        f"the cluster store {url} did not answer ({type(e).__name__}: {e}); nothing was "
+        "changed, retry shortly",
+        headers={"Retry-After": "1"},
+    )
+
+
 class StateStore:
     """Every stream's latest snapshot in Redis (keys ``{namespace}:stream:{id}``, a hash with
     ``seq``, ``state``, ``ts``, ``worker``, ``frames``, ``tracks``, ``cameras``, ``updated``;
@@ -130,6 +142,7 @@ class StateStore:
         self._r = redis.Redis.from_url(
             url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s
         )
+        self._errors = (redis.RedisError, OSError)
         self._fetch = self._r.register_script(_FETCH)
         self._commit = self._r.register_script(_COMMIT)
 
@@ -148,11 +161,15 @@ class StateStore:
         return [f"{n}:stream:{stream_id}", f"{n}:results:{stream_id}", f"{n}:seq"]
 
     def fetch(self, stream_id: str, timestamp: int | None, local_seq: str | None) -> Fetched | None:
-        """None when the store has no such stream; else :class:`Fetched`."""
-        seq, state, res = self._fetch(
-            keys=self._keys(stream_id)[:2],
-            args=["" if timestamp is None else str(int(timestamp)), local_seq or ""],
-        )
+        """None when the store has no such stream; else :class:`Fetched`. 503
+        ``store_unavailable`` (``ServiceError``) when Redis does not answer."""
+        try:
+            seq, state, res = self._fetch(
+                keys=self._keys(stream_id)[:2],
+                args=["" if timestamp is None else str(int(timestamp)), local_seq or ""],
+            )
+        except self._errors as e:
+            raise _store_unavailable(self.url, e) from None
         if not seq:
             return None
         return Fetched(seq.decode(), bytes(state) or None, bytes(res) or None)
@@ -173,7 +190,26 @@ class StateStore:
         """Write the snapshot if the record's sequence is still ``expected_seq`` (None: write
         whatever is there, a registration or a restore). -> the new sequence, None on a
         conflict (another worker wrote first)."""
-        new = self._commit(
+        try:
+            new = self._commit_script(stream_id, expected_seq, state, timestamp, result, worker,
+                                      summary, cameras, clear_results)  # fmt: skip
+        except self._errors as e:
+            raise _store_unavailable(self.url, e) from None
+        return new.decode() if new else None
+
+    def _commit_script(
+        self,
+        stream_id: str,
+        expected_seq: str | None,
+        state: bytes,
+        timestamp: int | None,
+        result: bytes | None,
+        worker: str,
+        summary: dict[str, Any],
+        cameras: list[str],
+        clear_results: bool,
+    ) -> Any:
+        return self._commit(
             keys=self._keys(stream_id),
             args=[
                 "*" if expected_seq is None else expected_seq,
@@ -190,12 +226,14 @@ class StateStore:
                 f"{time.time():.3f}",
             ],
         )
-        return new.decode() if new else None
 
     def record(self, stream_id: str) -> dict[str, str] | None:
         """The stream's record without its snapshot (for status), or None."""
         fields = ("seq", "ts", "worker", "frames", "tracks", "cameras", "updated")
-        values = self._r.hmget(self._keys(stream_id)[0], fields)
+        try:
+            values = self._r.hmget(self._keys(stream_id)[0], fields)
+        except self._errors as e:
+            raise _store_unavailable(self.url, e) from None
         if values[0] is None:
             return None
         return {
@@ -203,7 +241,10 @@ class StateStore:
         }
 
     def delete(self, stream_id: str) -> None:
-        self._r.delete(*self._keys(stream_id)[:2])
+        try:
+            self._r.delete(*self._keys(stream_id)[:2])
+        except self._errors as e:
+            raise _store_unavailable(self.url, e) from None
 
     def close(self) -> None:
         self._r.close()

@@ -617,7 +617,11 @@ class Engine:
         """Bring ``stream`` to the store's latest snapshot (loaded when this copy is older);
         -> the stored result of ``timestamp`` if that frame was already processed, else None.
         A stream the store does not have is dropped here (``unknown_stream`` follows)."""
-        rec = self.cluster.store.fetch(stream.stream_id, timestamp, stream.seq)
+        try:
+            rec = self.cluster.store.fetch(stream.stream_id, timestamp, stream.seq)
+        except ServiceError:
+            self._drop_if_empty(stream)  # a stream created for this job only
+            raise
         if rec is None:
             stream.state, stream.seq = None, None
             self._drop_if_empty(stream)
