@@ -125,8 +125,16 @@ class LocalCluster:
             stderr=subprocess.DEVNULL,
         )
         self._router = subprocess.Popen(
-            [sys.executable, "-m", "uniad.cli", "router", "--listen", self.router, "--log-level",
-             "warning"],  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "uniad.cli",
+                "router",
+                "--listen",
+                self.router,
+                "--log-level",
+                "warning",
+            ],
             stdout=subprocess.DEVNULL,
             stderr=open(self.workdir / "router.log", "wb"),  # noqa: SIM115
         )
