@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from uniad.runtime.providers import add_provider_arguments
@@ -113,6 +114,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="append",
         help="another router to link to (repeatable; routers on several machines)",
     )
+    r.add_argument(
+        "--auth-file",
+        metavar="FILE",
+        help="zenoh user/password dictionary ('user:password' lines): links need a login",
+    )
+    r.add_argument("--acl-file", metavar="FILE", help="JSON5 zenoh access_control object")
+    r.add_argument(
+        "--user",
+        metavar="USER",
+        help="this router's login on the links it opens (password: $UNIAD_ZENOH_PASSWORD)",
+    )
+    r.add_argument("--tls-root-ca", metavar="PEM", help="CA for tls/ endpoints (mTLS)")
+    r.add_argument("--tls-cert", metavar="PEM", help="router certificate (tls/)")
+    r.add_argument("--tls-key", metavar="PEM", help="its private key")
     r.add_argument("--log-level", default="info", help="critical|error|warning|info|debug")
     r.set_defaults(func=run_router)
 
@@ -185,7 +200,20 @@ def run_router(args: argparse.Namespace) -> int:
     try:
         listen = [check_endpoint(e) for e in (args.listen or ["tcp/127.0.0.1:7447"])]
         connect = [check_endpoint(e) for e in (args.connect or [])]
-        serve_router(listen, connect)
+        for path in (args.auth_file, args.acl_file, args.tls_root_ca, args.tls_cert, args.tls_key):
+            if path is not None and not os.access(path, os.R_OK):
+                raise ValueError(f"{path} cannot be read")
+        serve_router(
+            listen,
+            connect,
+            auth_file=args.auth_file,
+            acl_file=args.acl_file,
+            user=args.user,
+            password=os.environ.get("UNIAD_ZENOH_PASSWORD"),
+            tls_root_ca=args.tls_root_ca,
+            tls_cert=args.tls_cert,
+            tls_key=args.tls_key,
+        )
     except Exception as e:  # an endpoint in use or malformed
         print(f"uniad router: {e}", file=sys.stderr)
         return 1

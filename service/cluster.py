@@ -38,6 +38,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 log = logging.getLogger("uniad.cluster")
@@ -422,9 +423,27 @@ def open_cluster(settings: Any) -> Cluster:
 
 
 # --- uniad router ------------------------------------------------------------------------------
-def run_router(listen: list[str], connect: list[str], stop: threading.Event | None = None) -> None:
+def run_router(
+    listen: list[str],
+    connect: list[str],
+    stop: threading.Event | None = None,
+    *,
+    auth_file: str | None = None,
+    acl_file: str | None = None,
+    user: str | None = None,
+    password: str | None = None,
+    tls_root_ca: str | None = None,
+    tls_cert: str | None = None,
+    tls_key: str | None = None,
+) -> None:
     """A zenoh router session on ``listen`` (and linked to the routers at ``connect``) until
-    SIGINT / SIGTERM or ``stop``: the meeting point of workers and clients."""
+    SIGINT / SIGTERM or ``stop``: the meeting point of workers and clients.
+
+    ``auth_file``: a zenoh user/password dictionary (``user:password`` lines): links without
+    one of its logins are refused (workers: ``UNIAD_ZENOH_USER`` / ``_PASSWORD``; clients:
+    ``user=`` / ``password=``). ``acl_file``: zenoh's ``access_control`` object (JSON5), as
+    ``UNIAD_ZENOH_ACL_FILE``. ``user`` / ``password``: this router's login on the links it
+    opens (``connect``). ``tls_*``: PEM files for ``tls/`` endpoints (all three: mTLS)."""
     import signal
 
     import zenoh
@@ -432,7 +451,20 @@ def run_router(listen: list[str], connect: list[str], stop: threading.Event | No
     from uniad.wire import zenoh_config
 
     stop = stop or threading.Event()
-    session = zenoh.open(zenoh_config(listen=listen, connect=connect, mode="router"))
+    acl = Path(acl_file).read_text(encoding="utf-8") if acl_file else None
+    conf = zenoh_config(
+        listen=listen,
+        connect=connect,
+        mode="router",
+        user=user,
+        password=password,
+        auth_file=auth_file,
+        tls_root_ca=tls_root_ca,
+        tls_cert=tls_cert,
+        tls_key=tls_key,
+        access_control=acl,
+    )
+    session = zenoh.open(conf)
     log.info("zenoh router on %s%s", listen, f", linked to {connect}" if connect else "")
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -152,6 +152,54 @@ def test_a_store_that_does_not_answer_is_a_503_not_a_bug() -> None:
     assert (e.value.status, e.value.code) == (503, "store_unavailable")
 
 
+def test_router_with_logins_refuses_peers_without_one(tmp_path: Path) -> None:
+    """`uniad router --auth-file`: a worker and a client with logins reach each other through
+    it; a session without a login gets nothing."""
+    import zenoh
+
+    from uniad.service.cluster import run_router
+    from uniad.wire import zenoh_config
+
+    auth = tmp_path / "logins.txt"
+    auth.write_text("worker:wpass\ncar:cpass\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    stop = threading.Event()
+    t = threading.Thread(target=run_router, args=([ep], []), kwargs={"stop": stop,
+                         "auth_file": str(auth)}, daemon=True)  # fmt: skip
+    t.start()
+
+    def session(user: str | None, password: str | None) -> Any:
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                return zenoh.open(
+                    zenoh_config(connect=[ep], mode="client", user=user, password=password)
+                )
+            except Exception:
+                if user is None or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)
+
+    try:
+        w = session("worker", "wpass")
+        w.declare_queryable("uniad/s/status", lambda q: (q.reply(q.key_expr, b"ok"), q.drop()))
+        c = session("car", "cpass")
+        time.sleep(0.3)
+        assert [r.ok.payload.to_bytes() for r in c.get("uniad/s/status", timeout=5)] == [b"ok"]
+        try:
+            anon = session(None, None)
+        except Exception:
+            anon = None  # refused at once: no session at all
+        if anon is not None:
+            assert list(anon.get("uniad/s/status", timeout=1)) == []
+            anon.close()
+        c.close()
+        w.close()
+    finally:
+        stop.set()
+        t.join(timeout=10)
+
+
 def test_cluster_settings_are_validated() -> None:
     from pydantic import ValidationError
 
