@@ -19,10 +19,12 @@ Differences from the official ``BEVFormerEncoder`` (same tensors, same math othe
 With ``temporal="official"`` (config ``conventions = "official"``, a converted official
 checkpoint) the first two differences go: the previous BEV is rotated about the grid centre
 by the ``can_bus`` yaw change (nearest neighbour, as torchvision's ``rotate``) and the TSA
-reference points of both queues are shifted by ``bev_shift`` (``uniad.official.bev_shift``);
+reference points of both queues are shifted (``bev_shift``: ``uniad.official.bev_alignment``);
 the official encoder shifts its 2-D reference points in place, so the current queue and a
-frame without history sample at the shifted points as well. ``ego2img`` is then the official
-``lidar2img`` (LiDAR frame).
+frame without history sample at the shifted points as well. The spatial cross-attention
+computes its offsets and weights from the query alone (the official encoder gives it no
+``query_pos``; the temporal self-attention does add ``bev_pos``). ``ego2img`` is then the
+official ``lidar2img`` (LiDAR frame).
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ class SpatialCrossAttention(nn.Module):
         self,
         query: Tensor,
         value: list[Tensor],
-        query_pos: Tensor,
+        query_pos: Tensor | None,
         reference_points_cam: Tensor,
         bev_mask: Tensor,
         spatial_shapes: SpatialShapes,
@@ -80,7 +82,8 @@ class SpatialCrossAttention(nn.Module):
         """Args:
             query: (B, Q, D) BEV queries (Q = H * W).
             value: per level (B * 6, D, h * w) camera features (camera-minor), channels first.
-            query_pos: (B, Q, D).
+            query_pos: (B, Q, D) added to the query for the offsets and weights, or None (the
+                official encoder passes none to its spatial cross-attention).
             reference_points_cam: (B, 6, Q, Z, 2) pillar anchors in [0, 1] image coordinates.
             bev_mask: (B, 6, Q, Z) float, 1 where the anchor projects inside the camera.
 
@@ -98,12 +101,13 @@ class SpatialCrossAttention(nn.Module):
         visible = (bev_mask.sum(-1) > 0).to(query.dtype)  # (B, 6, Q)
         count = visible.sum(1).clamp(min=1.0)[..., None]  # (B, Q, 1)
         k = self.max_queries
+        qp = query if query_pos is None else query + query_pos
         if 0 < k < nq:
             return query + self.output_proj(
-                self._rebatched(query + query_pos, value, reference_points_cam, visible,
+                self._rebatched(qp, value, reference_points_cam, visible,
                                 spatial_shapes, k) / count
             )  # fmt: skip
-        q = (query + query_pos)[:, None].expand(b, ncam, nq, d).reshape(b * ncam, nq, d)
+        q = qp[:, None].expand(b, ncam, nq, d).reshape(b * ncam, nq, d)
         ref = reference_points_cam.reshape(b * ncam, nq, *reference_points_cam.shape[3:])
         out = self.deformable_attention(q, value, ref, spatial_shapes, channels_first=True).view(
             b, ncam, nq, d
@@ -181,8 +185,10 @@ class BEVFormerLayer(nn.Module):
         sca_points: int,
         ffn_dim: int,
         sca_max_queries: int = 0,
+        sca_without_pos: bool = False,
     ) -> None:
         super().__init__()
+        self.sca_without_pos = sca_without_pos
         self.attentions = nn.ModuleList(
             [
                 MultiScaleDeformableAttention(
@@ -219,7 +225,8 @@ class BEVFormerLayer(nn.Module):
         """query (B, HW, D), tsa_value (B * 2, HW, D) -> (B, HW, D)."""
         x = self.attentions[0](query, tsa_value, ref_2d, [bev_hw], query_pos=bev_pos)
         x = self.norms[0](x)
-        x = self.attentions[1](x, feats, bev_pos, reference_points_cam, bev_mask, spatial_shapes)
+        sca_pos = None if self.sca_without_pos else bev_pos
+        x = self.attentions[1](x, feats, sca_pos, reference_points_cam, bev_mask, spatial_shapes)
         x = self.norms[1](x)
         return self.norms[2](self.ffns[0](x))
 
@@ -299,6 +306,7 @@ class BEVEncoder(nn.Module):
                 sca_points=sca_points,
                 ffn_dim=ffn_dim,
                 sca_max_queries=sca_max_queries,
+                sca_without_pos=temporal == "official",
             )
             for _ in range(num_layers)
         )
@@ -387,19 +395,19 @@ class BEVEncoder(nn.Module):
         out = F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return out.flatten(2).transpose(1, 2)
 
-    def rotate_prev_bev(self, prev_bev: Tensor, angle_deg: Tensor) -> Tensor:
-        """The official alignment of the previous BEV: rotate it by ``angle_deg`` (B,) degrees
-        (counter-clockwise in grid coordinates) about the grid centre, nearest neighbour, zeros
-        outside, as ``torchvision.transforms.functional.rotate(img, angle, center=(W/2, H/2))``.
+    def rotate_prev_bev(self, prev_bev: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+        """The official alignment of the previous BEV: rotate it about the grid centre by the
+        angle a with ``cos`` = cos(-a), ``sin`` = sin(-a) (B,) (a counter-clockwise in grid
+        coordinates), nearest neighbour, zeros outside, as
+        ``torchvision.transforms.functional.rotate(img, a, center=(W/2, H/2))``: the same
+        float32 sampling grid when cos and sin are the float64 values rounded to float32
+        (``uniad.official.bev_alignment``).
 
         (B, HW, D) -> (B, HW, D).
         """
         b, hw, d = prev_bev.shape
         h, w = self.bev_h, self.bev_w
-        # the angle's cosine and sine in float64 and the grid in float32, as torchvision
-        # (its affine matrix in Python floats, the grid as a float32 matmul): equal cells
-        rot = -angle_deg.to(torch.float64) * (torch.pi / 180.0)
-        cos, sin = torch.cos(rot).to(prev_bev.dtype), torch.sin(rot).to(prev_bev.dtype)
+        cos, sin = cos.to(prev_bev.dtype), sin.to(prev_bev.dtype)
         # output pixel centres relative to the image centre, as torchvision's affine grid
         xs = torch.arange(w, dtype=prev_bev.dtype, device=prev_bev.device) - (w * 0.5 - 0.5)
         ys = torch.arange(h, dtype=prev_bev.dtype, device=prev_bev.device) - (h * 0.5 - 0.5)
@@ -448,7 +456,8 @@ class BEVEncoder(nn.Module):
             prev2curr: (B, 4, 4) previous ego frame -> current ego frame.
             can_bus: (B, 18) ``uniad.ego_motion.can_bus_vector`` (official: the model
                 ``can_bus`` of ``uniad.official``; its last value is the yaw change in degrees).
-            bev_shift: (B, 2) official only: the TSA reference-point shift (x, y).
+            bev_shift: (B, 4) official only: ``uniad.official.bev_alignment`` (the TSA
+                reference-point shift x, y, then cos and sin of the previous BEV's rotation).
 
         Returns:
             bev: (B, HW, D), row-major over (H, W).
@@ -468,9 +477,9 @@ class BEVEncoder(nn.Module):
         v = prev_bev_valid.to(q0.dtype).view(b, 1, 1)
         if self.temporal == "official":
             if bev_shift is None:
-                raise ValueError("the official BEV encoder needs bev_shift (B, 2)")
-            warped = self.rotate_prev_bev(prev_bev, can_bus[:, -1])
-            ref_2d = ref_2d + bev_shift.to(ref_2d.dtype)[:, None, None, :]
+                raise ValueError("the official BEV encoder needs bev_shift (B, 4)")
+            warped = self.rotate_prev_bev(prev_bev, bev_shift[:, 2], bev_shift[:, 3])
+            ref_2d = ref_2d + bev_shift[:, :2].to(ref_2d.dtype)[:, None, None, :]
         else:
             if prev2curr is None:
                 raise ValueError("the BEV encoder needs prev2curr (B, 4, 4)")

@@ -95,7 +95,7 @@ def _module_flops(model: UniAD, cfg: UniADConfig, dev: torch.device) -> dict[str
     flops = {
         "backbone": _count(backbone, flat),
         "neck": _count(lambda x: neck(list(x)), c_feats),
-        "bev_encoder": _count(lambda *a: model.bev_encoder(feats, *a), *bev_rest),
+        "bev_encoder": _count(lambda *a: _bev_encoder(model, feats, *a), *bev_rest),
         "track": _count(graphs["track"], *inputs("track"))
         + _count(graphs["track_update"], *inputs("track_update")),
     }
@@ -107,6 +107,15 @@ def _module_flops(model: UniAD, cfg: UniADConfig, dev: torch.device) -> dict[str
     ):
         flops[name] = _count(graphs[graph], *inputs(graph))
     return {k: v / 1e9 for k, v in flops.items()}
+
+
+def _bev_encoder(model: Any, feats: list[Tensor], *rest: Tensor) -> Tensor:
+    """The BEV encoder on the ``bev_encoder`` graph's inputs after the images (the official
+    graph's are lidar2img, prev_bev, prev_bev_valid, can_bus, bev_shift: no prev2curr)."""
+    if model.bev_encoder.temporal == "official":
+        l2i, prev, valid, can, shift = rest
+        return model.bev_encoder(feats, l2i, prev, valid, None, can, bev_shift=shift)
+    return model.bev_encoder(feats, *rest)
 
 
 def model_info(cfg: UniADConfig | str, device: str | torch.device = "meta") -> dict[str, Any]:

@@ -288,7 +288,8 @@ def _example(
         e2i = rig_ego2img(tuple(cfg["image_size_hw"])).astype(np.float64)
         return torch.from_numpy((e2i @ lidar2ego_matrix()).astype(np.float32))[None]
     if name == "bev_shift":
-        return torch.tensor([[0.004, -0.01]])
+        a = -1.5 * np.pi / 180  # a 1.5 degree turn, as the example can_bus
+        return torch.tensor([[0.004, -0.01, np.cos(a), np.sin(a)]], dtype=torch.float32)
     if name == "prev_bev_valid":
         return torch.ones(shape)
     if name == "prev2curr":

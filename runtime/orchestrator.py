@@ -57,7 +57,7 @@ from uniad.graph_spec import graph_specs, official, symbols, velocity_update
 from uniad.official import (
     LIDAR2EGO_ROTATION,
     LIDAR2EGO_TRANSLATION,
-    bev_shift,
+    bev_alignment,
     can_bus_delta,
     can_bus_raw,
     lidar2ego_matrix,
@@ -142,7 +142,7 @@ class Prepared:
     ego2img: np.ndarray
     reset_reason: str | None
     scene: str | None
-    bev_shift: np.ndarray | None = None  # official conventions: (2,) the TSA shift
+    bev_shift: np.ndarray | None = None  # official: (4,) uniad.official.bev_alignment
 
 
 class Runtime:
@@ -400,7 +400,7 @@ class Runtime:
         quat: np.ndarray,
         dt: float,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The model ``can_bus`` of an official model and its TSA shift; updates
+        """The model ``can_bus`` of an official model and its BEV alignment; updates
         ``new.official_prev`` (``uniad.official``: signals from the poses by backward
         differences, then ``forward_test``'s deltas)."""
         op = new.official_prev
@@ -412,8 +412,8 @@ class Runtime:
         op[0:3], op[3] = prev_pos, prev_angle
         op[4:7], op[7] = sig["velocity"], 1.0 if prev_pose is not None else 0.0
         g = self.grid
-        shift = bev_shift(can, (g.x_max - g.x_min) / g.nx, (self.sym["H"], self.sym["W"]))
-        return can, shift
+        align = bev_alignment(can, (g.x_max - g.x_min) / g.nx, (self.sym["H"], self.sym["W"]))
+        return can, align
 
     def settings_lidar2ego(self) -> tuple[list[float], list[float]]:
         """The model's LiDAR extrinsic (translation, w x y z rotation): the manifest's

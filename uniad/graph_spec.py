@@ -76,7 +76,7 @@ def official_bev_encoder(cfg: Mapping[str, Any], s: Mapping[str, int]) -> dict[s
             ("prev_bev", (1, HW, D), f),
             ("prev_bev_valid", (1,), f),
             ("can_bus", (1, s["CAN"]), f),  # uniad.official: model can_bus (after deltas)
-            ("bev_shift", (1, 2), f),  # uniad.official.bev_shift
+            ("bev_shift", (1, 4), f),  # uniad.official.bev_alignment: shift x, y, cos, sin
         ],
         "outputs": [("bev", (1, HW, D), f), *feats],
     }

@@ -200,6 +200,15 @@ def bev_shift(can_bus: np.ndarray, grid_length_m: float, bev_hw: Sequence[int]) 
     return np.array([shift_x, shift_y])
 
 
+def bev_alignment(can_bus: np.ndarray, grid_length_m: float, bev_hw: Sequence[int]) -> np.ndarray:
+    """(4,) float64 what the official BEV encoder aligns the previous frame with: the TSA
+    shift (x, y; :func:`bev_shift`), and the cosine and sine of the previous BEV's rotation
+    (the ``can_bus`` yaw change in degrees, counter-clockwise; computed in float64 as
+    torchvision computes its rotation matrix, so the graph's float32 grid is the same)."""
+    rot = math.radians(-float(can_bus[17]))  # as torchvision: radians of the negated angle
+    return np.array([*bev_shift(can_bus, grid_length_m, bev_hw), math.cos(rot), math.sin(rot)])
+
+
 def planning_command(lidar2global: np.ndarray, future_lidar2global: Sequence[np.ndarray]) -> int:
     """The command of ``get_sdc_planning_label``: where the LiDAR origin is at the last of the
     next (up to ``PLANNING_STEPS``) keyframes, in the current LiDAR frame: x >= 2 m -> 0
