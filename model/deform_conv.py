@@ -28,7 +28,9 @@ rule above (at p <= -1 or p >= size every corner is outside or has weight zero).
 from __future__ import annotations
 
 import math
+from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -42,8 +44,8 @@ def _pair(v: int | tuple[int, int]) -> tuple[int, int]:
 
 
 def _check(x: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, groups: int, dg: int) -> None:
-    c = x.shape[1]
-    cout, cin_g, kh, kw = weight.shape
+    c = int(x.shape[1])
+    cout, cin_g, kh, kw = (int(v) for v in weight.shape)
     k = kh * kw
     if cin_g * groups != c or c % dg or cout % groups:
         raise ValueError(
@@ -51,7 +53,7 @@ def _check(x: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, groups: int,
             f"with groups={groups} expects {cin_g * groups}, and the channels must divide by "
             f"deform_groups={dg}"
         )
-    if offset.shape[1] != 2 * dg * k or mask.shape[1] != dg * k:
+    if int(offset.shape[1]) != 2 * dg * k or int(mask.shape[1]) != dg * k:
         raise ValueError(
             f"offset {tuple(offset.shape)} / mask {tuple(mask.shape)} must have "
             f"{2 * dg * k} / {dg * k} channels for a {kh}x{kw} kernel and deform_groups={dg}"
@@ -69,18 +71,24 @@ def _regular_grid(
     like: Tensor,
 ) -> tuple[Tensor, Tensor]:
     """Pixel rows (K, Ho, 1) and columns (K, 1, Wo) of the regular convolution's taps."""
-    ys = torch.arange(ho, dtype=like.dtype, device=like.device) * stride[0] - padding[0]
-    xs = torch.arange(wo, dtype=like.dtype, device=like.device) * stride[1] - padding[1]
-    ti = torch.arange(kh, dtype=like.dtype, device=like.device) * dilation[0]
-    tj = torch.arange(kw, dtype=like.dtype, device=like.device) * dilation[1]
-    ti, tj = ti.repeat_interleave(kw), tj.repeat(kh)
-    return ti[:, None, None] + ys[None, :, None], tj[:, None, None] + xs[None, None, :]
+    # numpy, so that a trace records them as constants
+    ho, wo, kh, kw = int(ho), int(wo), int(kh), int(kw)
+    tap = np.arange(kh * kw)
+    ti, tj = (tap // kw) * dilation[0], (tap % kw) * dilation[1]  # row-major taps
+    ys = np.arange(ho) * stride[0] - padding[0]
+    xs = np.arange(wo) * stride[1] - padding[1]
+    by = (ti[:, None, None] + ys[None, :, None]).astype(np.float64)
+    bx = (tj[:, None, None] + xs[None, None, :]).astype(np.float64)
+    return (
+        torch.from_numpy(by).to(device=like.device, dtype=like.dtype),
+        torch.from_numpy(bx).to(device=like.device, dtype=like.dtype),
+    )
 
 
 def _sample_grid_sample(x: Tensor, py: Tensor, px: Tensor, mask: Tensor, dg: int) -> Tensor:
     """(N dg, K, Ho, Wo) pixel coordinates -> masked samples (N, C, K, Ho Wo) via grid_sample."""
-    n, c, h, w = x.shape
-    ndg, k, ho, wo = py.shape
+    n, c, h, w = (int(v) for v in x.shape)
+    ndg, k, ho, wo = (int(v) for v in py.shape)
     grid = torch.stack(((2 * px + 1) / w - 1, (2 * py + 1) / h - 1), dim=-1)
     cols = F.grid_sample(
         x.reshape(ndg, c // dg, h, w),
@@ -99,8 +107,8 @@ def _sample_gather(x: Tensor, py: Tensor, px: Tensor, mask: Tensor, dg: int) -> 
     The four corners of every sample are gathered as rows of the channels-last input and
     summed with their bilinear weights x mask x inside (one batched 1 x 4 matmul per sample).
     """
-    n, c, h, w = x.shape
-    ndg, k, ho, wo = py.shape
+    n, c, h, w = (int(v) for v in x.shape)
+    ndg, k, ho, wo = (int(v) for v in py.shape)
     cg = c // dg
 
     # order (N, Ho, Wo, K, dg); coordinates beyond one pixel outside are moved to exactly
@@ -131,6 +139,102 @@ def _sample_gather(x: Tensor, py: Tensor, px: Tensor, mask: Tensor, dg: int) -> 
     return cols.reshape(n, ho * wo, k, c)
 
 
+def _onnx_gather_graph(
+    g: Any,
+    x: Any,
+    offset: Any,
+    mask: Any,
+    weight: Any,
+    shapes: tuple[int, ...],
+    conv: tuple[int, ...],
+) -> Any:
+    """The ONNX nodes of ``_sample_gather`` + the weight ``MatMul`` (groups 1), standard ops.
+
+    ``shapes`` = (N, C, H, W, Ho, Wo, Cout, kh, kw); ``conv`` = (sh, sw, ph, pw, dh, dw, dg).
+    """
+    n, c, h, w, ho, wo, cout, kh, kw = shapes
+    sh, sw, ph, pw, dh, dw, dg = conv
+    k, cg = kh * kw, c // dg
+
+    def const(v: Any, dtype: torch.dtype = torch.float32) -> Any:
+        return g.op("Constant", value_t=torch.as_tensor(v, dtype=dtype))
+
+    def shape(*dims: int) -> Any:
+        return const(list(dims), torch.int64)
+
+    by, bx = _regular_grid(ho, wo, kh, kw, (sh, sw), (ph, pw), (dh, dw), torch.empty(0))
+    off = g.op("Reshape", offset, shape(n * dg, k, 2, ho, wo))
+    py = g.op("Add", g.op("Gather", off, const(0, torch.int64), axis_i=2), const(by))
+    px = g.op("Add", g.op("Gather", off, const(1, torch.int64), axis_i=2), const(bx))
+
+    def order(t: Any) -> Any:  # (N dg, K, Ho, Wo) -> (N, Ho, Wo, K, dg, 1)
+        t = g.op("Transpose", g.op("Reshape", t, shape(n, dg, k, ho, wo)), perm_i=[0, 3, 4, 2, 1])
+        return g.op("Unsqueeze", t, const([5], torch.int64))
+
+    py = g.op("Clip", order(py), const(-2.0), const(float(h + 1)))
+    px = g.op("Clip", order(px), const(-2.0), const(float(w + 1)))
+    m = order(mask)
+    y0, x0 = g.op("Floor", py), g.op("Floor", px)
+    ly, lx = g.op("Sub", py, y0), g.op("Sub", px, x0)
+    # corners (y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1) on a last axis of 4
+    cy = g.op("Add", y0, const([0.0, 0.0, 1.0, 1.0]))
+    cx = g.op("Add", x0, const([0.0, 1.0, 0.0, 1.0]))
+    wy = g.op("Add", const([1.0, 1.0, 0.0, 0.0]), g.op("Mul", ly, const([-1.0, -1.0, 1.0, 1.0])))
+    wx = g.op("Add", const([1.0, 0.0, 1.0, 0.0]), g.op("Mul", lx, const([-1.0, 1.0, -1.0, 1.0])))
+    inside = g.op(
+        "And",
+        g.op(
+            "And", g.op("GreaterOrEqual", cy, const(0.0)), g.op("LessOrEqual", cy, const(h - 1.0))
+        ),
+        g.op(
+            "And", g.op("GreaterOrEqual", cx, const(0.0)), g.op("LessOrEqual", cx, const(w - 1.0))
+        ),
+    )
+    a = g.op("Mul", g.op("Mul", wy, wx), g.op("Mul", m, g.op("Cast", inside, to_i=1)))
+    cyi = g.op("Cast", g.op("Clip", cy, const(0.0), const(h - 1.0)), to_i=7)
+    cxi = g.op("Cast", g.op("Clip", cx, const(0.0), const(w - 1.0)), to_i=7)
+    nb = (torch.arange(n) * (h * w)).reshape(n, 1, 1, 1, 1, 1)
+    gi = torch.arange(dg).reshape(1, 1, 1, 1, dg, 1)
+    pix = g.op("Add", g.op("Mul", cyi, const(w, torch.int64)), cxi)
+    rows = g.op("Add", g.op("Mul", g.op("Add", pix, const(nb, torch.int64)), const(dg, torch.int64)),
+                const(gi, torch.int64))  # fmt: skip
+    table = g.op("Reshape", g.op("Transpose", x, perm_i=[0, 2, 3, 1]), shape(n * h * w * dg, cg))
+    samples = n * ho * wo * k * dg
+    corners = g.op("Gather", table, g.op("Reshape", rows, shape(samples * 4)), axis_i=0)
+    corners = g.op("Reshape", corners, shape(samples, 4, cg))
+    cols = g.op("MatMul", g.op("Reshape", a, shape(samples, 1, 4)), corners)
+    cols = g.op("Reshape", cols, shape(n, ho * wo, k * c))
+    wt = g.op("Transpose", g.op("Reshape", weight, shape(cout, c, k)), perm_i=[2, 1, 0])
+    out = g.op("MatMul", cols, g.op("Reshape", wt, shape(k * c, cout)))  # (N, Ho Wo, Cout)
+    return g.op("Reshape", g.op("Transpose", out, perm_i=[0, 2, 1]), shape(n, cout, ho, wo))
+
+
+class _ExportDCN(torch.autograd.Function):
+    """DCNv2 as one node while exporting: the forward computes with ``GridSample`` (no large
+    intermediates for the tracer to hold), ``symbolic`` writes the row-gather graph."""
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, x: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, *conv: int
+    ) -> Tensor:
+        sh, sw, ph, pw, dh, dw, dg = conv
+        return modulated_deform_conv2d(
+            x, offset, mask, weight, stride=(sh, sw), padding=(ph, pw), dilation=(dh, dw),
+            deform_groups=dg, impl="grid_sample",
+        )  # fmt: skip
+
+    @staticmethod
+    def symbolic(g: Any, x: Any, offset: Any, mask: Any, weight: Any, *conv: int) -> Any:
+        def dims(v: Any) -> list[int]:
+            return list(v.type().sizes())
+
+        n, c, h, w = dims(x)
+        cout, _, kh, kw = dims(weight)
+        ho, wo = dims(offset)[-2:]
+        shapes = (n, c, h, w, ho, wo, cout, kh, kw)
+        return _onnx_gather_graph(g, x, offset, mask, weight, shapes, tuple(conv))
+
+
 def modulated_deform_conv2d(
     x: Tensor,
     offset: Tensor,
@@ -154,22 +258,32 @@ def modulated_deform_conv2d(
         weight: (Cout, C / groups, kh, kw); bias: (Cout,) or None.
         impl: "grid_sample" (``GridSample``, the faster one in PyTorch), "gather" (row
             ``Gather`` of the channels-last input + a batched 1 x 4 ``MatMul`` per sample, the
-            faster one in onnxruntime), or "auto": "gather" while exporting to ONNX or tracing,
+            faster one in onnxruntime), or "auto": "gather" while exporting to ONNX,
             "grid_sample" otherwise. Both compute the same formula (float rounding apart).
+            While the legacy ONNX exporter runs, "gather" (groups 1) is one
+            ``torch.autograd.Function`` whose forward computes with ``GridSample`` and whose
+            ``symbolic`` writes the gather nodes, so the tracer does not hold the gathered
+            corners (4 x C x K x Ho x Wo values per convolution).
 
     Returns:
         (N, Cout, Ho, Wo) with Ho = (H + 2 ph - dh (kh - 1) - 1) // sh + 1 (Wo likewise).
     """
-    if impl == "auto":
-        tracing = torch.onnx.is_in_onnx_export() or torch.jit.is_tracing()
-        impl = "gather" if tracing else "grid_sample"
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
     _check(x, offset, mask, weight, groups, deform_groups)
-    n, c = x.shape[:2]
-    cout, cin_g, kh, kw = weight.shape
+    # the legacy (TorchScript) ONNX exporter; the dynamo one traces the GridSample path
+    exporting = torch.onnx.is_in_onnx_export() and torch.jit.is_tracing()
+    if impl == "auto":
+        impl = "gather" if exporting else "grid_sample"
+    if exporting and impl == "gather" and groups == 1:
+        conv = (*_pair(stride), *_pair(padding), *_pair(dilation), deform_groups)
+        out = _ExportDCN.apply(x, offset, mask, weight, *conv)
+        return out if bias is None else out + bias.view(1, -1, 1, 1)
+    # Python ints (a trace records shape arithmetic otherwise)
+    n, c = (int(v) for v in x.shape[:2])
+    cout, cin_g, kh, kw = (int(v) for v in weight.shape)
     k, dg = kh * kw, deform_groups
-    ho, wo = offset.shape[-2:]
+    ho, wo = (int(v) for v in offset.shape[-2:])
     base_y, base_x = _regular_grid(
         ho, wo, kh, kw, _pair(stride), _pair(padding), _pair(dilation), x
     )
