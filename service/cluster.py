@@ -107,13 +107,21 @@ class Fetched:
     result: bytes | None
 
 
+def redacted(url: str) -> str:
+    """``url`` without its password (``redis://user:secret@host`` -> ``redis://user:***@host``),
+    for messages and logs."""
+    import re
+
+    return re.sub(r"(//[^:/@]*:)[^@]*@", r"\1***@", url)
+
+
 def _store_unavailable(url: str, e: Exception) -> Exception:
     from uniad.service.errors import ServiceError
 
     return ServiceError(
         503,
         "store_unavailable",
-        f"the cluster store {url} did not answer ({type(e).__name__}: {e}); nothing was "
+        f"the cluster store {redacted(url)} did not answer ({type(e).__name__}); nothing was "
         "changed, retry shortly",
         headers={"Retry-After": "1"},
     )
@@ -153,7 +161,8 @@ class StateStore:
             self._r.ping()
         except Exception as e:
             raise RuntimeError(
-                f"cannot reach the cluster store {self.url} ({type(e).__name__}: {e}); start "
+                f"cannot reach the cluster store {redacted(self.url)} ({type(e).__name__}: "
+                f"{redacted(str(e))}); start "
                 "it (redis-server --port PORT) or fix UNIAD_CLUSTER_STORE"
             ) from None
 
@@ -302,7 +311,9 @@ class Cluster:
         self._token = lv.declare_token(f"{self.workers_key}/{self.worker_id}")
         with self._lock:
             self._live.add(self.worker_id)
-        log.info("worker %s joined the cluster (store %s)", self.worker_id, self.store.url)
+        log.info(
+            "worker %s joined the cluster (store %s)", self.worker_id, redacted(self.store.url)
+        )
 
     def leave(self) -> None:
         """Undeclare the token (the others take this worker's streams over) and stop watching."""

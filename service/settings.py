@@ -234,7 +234,8 @@ class Settings(BaseSettings):
         v = v.strip()
         if not re.fullmatch(r"rediss?://[^\s/]+(/\d+)?", v):
             raise ValueError(
-                f"invalid cluster store {v!r}: use a Redis URL, redis://127.0.0.1:6379/0"
+                f"invalid cluster store {re.sub(r'//[^@]*@', '//***@', v)!r}: use a Redis URL, "
+                "redis://[USER:PASSWORD@]HOST:PORT/DB"
             )
         return v
 

@@ -144,12 +144,13 @@ def test_store_compare_and_set_and_results_by_timestamp(redis_url: str) -> None:
 def test_a_store_that_does_not_answer_is_a_503_not_a_bug() -> None:
     from uniad.service.errors import ServiceError
 
-    st = StateStore(f"redis://127.0.0.1:{free_port()}/0", timeout_s=1.0)
-    with pytest.raises(RuntimeError, match="cannot reach the cluster store"):
+    st = StateStore(f"redis://user:hunter2@127.0.0.1:{free_port()}/0", timeout_s=1.0)
+    with pytest.raises(RuntimeError, match="cannot reach the cluster store") as down:
         st.ping()
     with pytest.raises(ServiceError) as e:
         st.fetch("s", 1, None)
     assert (e.value.status, e.value.code) == (503, "store_unavailable")
+    assert "hunter2" not in str(down.value) + e.value.message  # the password is never shown
 
 
 def test_router_with_logins_refuses_peers_without_one(tmp_path: Path) -> None:
