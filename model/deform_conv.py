@@ -209,6 +209,10 @@ def _onnx_gather_graph(
     return g.op("Reshape", g.op("Transpose", out, perm_i=[0, 2, 1]), shape(n, cout, ho, wo))
 
 
+#: Gathered corners (bytes) above which the exported graph samples one image at a time.
+_CHUNK_BYTES = 1 << 27
+
+
 class _ExportDCN(torch.autograd.Function):
     """DCNv2 as one node while exporting: the forward computes with ``GridSample`` (no large
     intermediates for the tracer to hold), ``symbolic`` writes the row-gather graph."""
@@ -231,8 +235,22 @@ class _ExportDCN(torch.autograd.Function):
         n, c, h, w = dims(x)
         cout, _, kh, kw = dims(weight)
         ho, wo = dims(offset)[-2:]
-        shapes = (n, c, h, w, ho, wo, cout, kh, kw)
-        return _onnx_gather_graph(g, x, offset, mask, weight, shapes, tuple(conv))
+        corner_bytes = n * ho * wo * kh * kw * 4 * c * 4
+        if n == 1 or corner_bytes <= _CHUNK_BYTES:
+            shapes = (n, c, h, w, ho, wo, cout, kh, kw)
+            return _onnx_gather_graph(g, x, offset, mask, weight, shapes, tuple(conv))
+        # one image at a time: onnxruntime frees each image's gathered corners before the
+        # next one (peak memory / N, same arithmetic)
+        one = (1, c, h, w, ho, wo, cout, kh, kw)
+        split = g.op("Constant", value_t=torch.ones(n, dtype=torch.int64))
+        parts = [
+            g.op("Split", t, split, axis_i=0, outputs=n) for t in (x, offset, mask)
+        ]  # fmt: skip
+        outs = [
+            _onnx_gather_graph(g, parts[0][i], parts[1][i], parts[2][i], weight, one, tuple(conv))
+            for i in range(n)
+        ]
+        return g.op("Concat", *outs, axis_i=0)
 
 
 def modulated_deform_conv2d(

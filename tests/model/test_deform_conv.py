@@ -198,3 +198,25 @@ def test_onnx_export_runs_in_onnxruntime_with_standard_ops(impl):
         want = m(x).numpy()
     assert np.abs(want).max() > 0.1
     np.testing.assert_allclose(got, want, atol=1e-4 * np.abs(want).max(), rtol=0)
+
+
+def test_onnx_export_one_image_at_a_time_above_the_chunk_size(monkeypatch):
+    import uniad.model.deform_conv as dc
+
+    monkeypatch.setattr(dc, "_CHUNK_BYTES", 0)  # every batch of more than one image is split
+    torch.manual_seed(1)
+    m = ModulatedDeformConv2d(8, 6, 3, padding=1).eval()
+    with torch.no_grad():
+        m.conv_offset.weight.normal_(0, 0.3)
+        m.weight.normal_(0, 0.5)
+    x = torch.randn(3, 8, 9, 11)
+    buf = io.BytesIO()
+    torch.onnx.export(m, (x,), buf, opset_version=17, dynamo=False, input_names=["x"])
+    model = onnx.load_from_string(buf.getvalue())
+    ops = [n.op_type for n in model.graph.node]
+    assert "Split" in ops and ops.count("MatMul") == 2 * 3  # corners + weight, per image
+    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+    (got,) = sess.run(None, {"x": x.numpy()})
+    with torch.no_grad():
+        want = m(x).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-4 * np.abs(want).max(), rtol=0)
