@@ -155,9 +155,16 @@ def _onnx_gather_graph(
     n, c, h, w, ho, wo, cout, kh, kw = shapes
     sh, sw, ph, pw, dh, dw, dg = conv
     k, cg = kh * kw, c // dg
+    # float constants in the input's type (ONNX TensorProto numbers for the Cast)
+    ftype, onnx_ftype = {
+        "Float": (torch.float32, 1),
+        "Double": (torch.float64, 11),
+        "Half": (torch.float16, 10),
+        "BFloat16": (torch.bfloat16, 16),
+    }[x.type().scalarType()]
 
-    def const(v: Any, dtype: torch.dtype = torch.float32) -> Any:
-        return g.op("Constant", value_t=torch.as_tensor(v, dtype=dtype))
+    def const(v: Any, dtype: torch.dtype | None = None) -> Any:
+        return g.op("Constant", value_t=torch.as_tensor(v, dtype=dtype or ftype))
 
     def shape(*dims: int) -> Any:
         return const(list(dims), torch.int64)
@@ -190,7 +197,7 @@ def _onnx_gather_graph(
             "And", g.op("GreaterOrEqual", cx, const(0.0)), g.op("LessOrEqual", cx, const(w - 1.0))
         ),
     )
-    a = g.op("Mul", g.op("Mul", wy, wx), g.op("Mul", m, g.op("Cast", inside, to_i=1)))
+    a = g.op("Mul", g.op("Mul", wy, wx), g.op("Mul", m, g.op("Cast", inside, to_i=onnx_ftype)))
     cyi = g.op("Cast", g.op("Clip", cy, const(0.0), const(h - 1.0)), to_i=7)
     cxi = g.op("Cast", g.op("Clip", cx, const(0.0), const(w - 1.0)), to_i=7)
     nb = (torch.arange(n) * (h * w)).reshape(n, 1, 1, 1, 1, 1)
