@@ -10,6 +10,17 @@ import torch
 
 from uniad.model.train import run_training
 
+#: One frame cache for every run of this module (``uniad train --cache-dir``; keyed by dataroot
+#: and grids, so the runs share it): each run would otherwise recompute the same frames.
+_CACHE: dict[str, str] = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _shared_frame_cache(tmp_path_factory):
+    _CACHE["dir"] = str(tmp_path_factory.mktemp("train_frame_cache"))
+    yield
+    _CACHE.clear()
+
 
 def _args(data, out, **kw) -> argparse.Namespace:
     base = dict(
@@ -25,7 +36,7 @@ def _args(data, out, **kw) -> argparse.Namespace:
         ckpt_minutes=60.0,
         resume=False,
         stop_after=0,
-        cache_dir=None,
+        cache_dir=_CACHE.get("dir"),
     )
     base.update(kw)
     return argparse.Namespace(**base)
@@ -35,10 +46,18 @@ def _weights(path):
     return torch.load(path, map_location="cpu", weights_only=False)["model"]
 
 
-def _stage2_after_stage1(data, tmp_path, **flags):
-    """A stage-1 run, then a stage-2 run warm-started from it with ``flags``: both out dirs."""
-    first, second = tmp_path / "s1", tmp_path / "s2"
-    assert run_training(_args(data, first, stage="1")) == 0
+@pytest.fixture(scope="module")
+def stage1_run(small_world, tmp_path_factory):
+    """Out dir of one 2-step stage-1 run (seed 3), shared by the tests that start from one
+    (read only: they warm-start from its ``final.pt`` into their own out dirs)."""
+    first = tmp_path_factory.mktemp("stage1") / "s1"
+    assert run_training(_args(small_world, first, stage="1")) == 0
+    return first
+
+
+def _stage2_after_stage1(data, first, tmp_path, **flags):
+    """A stage-2 run warm-started from the stage-1 run ``first`` with ``flags``: both out dirs."""
+    second = tmp_path / "s2"
     assert run_training(_args(data, second, stage="2", init=str(first / "final.pt"), **flags)) == 0
     return first, second
 
@@ -117,8 +136,8 @@ def test_warm_start_loads_same_shape_tensors_grows_query_sets_and_names_the_rest
         _warm_start(new, tmp_path / "missing.pt")
 
 
-def test_plan_only_stage2_trains_the_planner_alone(small_world, tmp_path):
-    first, ab = _stage2_after_stage1(small_world, tmp_path, plan_only=True)
+def test_plan_only_stage2_trains_the_planner_alone(small_world, stage1_run, tmp_path):
+    first, ab = _stage2_after_stage1(small_world, stage1_run, tmp_path, plan_only=True)
     blob = torch.load(ab / "final.pt", map_location="cpu", weights_only=False)
     assert blob["config"]["planner"]["plan_only"] is True
     rows = [json.loads(x) for x in (ab / "log.jsonl").read_text().splitlines()]
@@ -131,10 +150,9 @@ def test_plan_only_stage2_trains_the_planner_alone(small_world, tmp_path):
 
 
 def test_warm_start_keeps_the_motion_anchors_its_motion_head_was_trained_with(
-    small_world, tmp_path
+    small_world, stage1_run, tmp_path
 ):
-    first = tmp_path / "s1"
-    assert run_training(_args(small_world, first, stage="1", steps1=1)) == 0
+    first = stage1_run  # seed 3
     anchors = _weights(first / "final.pt")["motion_head.kmeans_anchors"]
     assert anchors.abs().sum() > 0
     # a fresh run with another seed clusters otherwise (so the check below can fail)
@@ -149,8 +167,10 @@ def test_warm_start_keeps_the_motion_anchors_its_motion_head_was_trained_with(
     assert torch.equal(_weights(warm / "final.pt")["motion_head.kmeans_anchors"], anchors)
 
 
-def test_freeze_track_stage2_leaves_tracking_and_map_as_stage1_made_them(small_world, tmp_path):
-    first, second = _stage2_after_stage1(small_world, tmp_path, freeze_track=True)
+def test_freeze_track_stage2_leaves_tracking_and_map_as_stage1_made_them(
+    small_world, stage1_run, tmp_path
+):
+    first, second = _stage2_after_stage1(small_world, stage1_run, tmp_path, freeze_track=True)
     changed = _changed_modules(first / "final.pt", second / "final.pt")
     assert changed == {"motion_head", "occ_head", "planning_head"}, changed
     # a stage-2-only log plots one panel, not an empty stage-1 one beside it (two: 1170 px)
