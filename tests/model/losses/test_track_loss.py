@@ -53,18 +53,26 @@ def test_focal_loss_is_lower_for_the_right_heatmap_and_normalised_by_peaks():
 
 def _optimal_score(alpha: float, positive_rate: float) -> float:
     """The score that minimises TrackLoss's classification term for a query that is a true
-    positive in ``positive_rate`` of the samples (found by gradient descent on one logit)."""
+    positive in ``positive_rate`` of the samples (found by L-BFGS on one logit: the loss is
+    smooth and convex in it; a few evaluations reach what 400 plain gradient steps reach)."""
     from uniad.model.losses.track_loss import TrackLoss
 
     crit = TrackLoss(num_classes=1, alpha=alpha)
     logit = torch.zeros(1, requires_grad=True)
-    opt = torch.optim.SGD([logit], lr=0.5)
+    opt = torch.optim.LBFGS(
+        [logit], max_iter=100, tolerance_grad=1e-9, tolerance_change=1e-12,
+        line_search_fn="strong_wolfe",
+    )  # fmt: skip
     labels = torch.tensor([0, -1])
     weights = torch.tensor([positive_rate, 1.0 - positive_rate])
-    for _ in range(400):
+
+    def closure() -> torch.Tensor:
         opt.zero_grad()
-        crit._cls(logit.expand(2)[:, None], labels, weights, 1.0).backward()
-        opt.step()
+        loss = crit._cls(logit.expand(2)[:, None], labels, weights, 1.0)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
     return float(torch.sigmoid(logit.detach()))
 
 
