@@ -49,6 +49,11 @@ def read_official_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
             f"--official {path} is not a PyTorch checkpoint that loads without running code "
             f"({type(e).__name__}: {str(e).splitlines()[0][:200]})"
         ) from None
+    if isinstance(obj, dict) and "config" in obj and "model" in obj:
+        raise ConvertError(
+            f"--official {path} is a checkpoint of this project (config and model inside), not "
+            "an official one; export it with uniad export --checkpoint"
+        )
     sd = obj.get("state_dict", obj) if isinstance(obj, dict) else None
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
         kind = type(obj).__name__
@@ -59,10 +64,7 @@ def read_official_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
         )
     missing = [k for k in SIGNATURE if k not in sd]
     if missing:
-        if "config" in obj and "model" in obj:
-            hint = "it is a checkpoint of this project (uniad export serves those)"
-        else:
-            hint = f"its first keys are {', '.join(list(sd)[:4])}"
+        hint = f"its first keys are {', '.join(list(sd)[:4])}"
         raise ConvertError(
             f"--official {path} is not an official UniAD base_e2e checkpoint: it lacks "
             f"{', '.join(missing[:3])}; {hint}"

@@ -13,7 +13,13 @@ against it key by key:
   int64, ``in/timestamp`` () float64 s, ``in/sample_token``;
 - ``img_feat_l{k}`` (6, D, h, w) float16 and ``img_feat_l{k}_mean`` / ``_std`` (6, D) float32
   (per camera and channel over the map; the standard deviation unbiased);
-- ``bev_embed`` (H * W, D) float16 and ``bev_embed_mean`` / ``_std`` (D,) float32.
+- ``bev_embed`` (H * W, D) float16 and ``bev_embed_mean`` / ``_std`` (D,) float32;
+- ``track/scores_all`` (Nd + 1 + active,) float32: the max-sigmoid score of every query the
+  decoder saw (detections, the ego query, the active tracks fed in); ``track/kept_boxes_3d``
+  (N, 9) (x, y, z, w, l, h, yaw, vx, vy) LiDAR frame, ``kept_scores_3d``, ``kept_labels_3d``,
+  ``kept_track_scores``, ``kept_track_ids`` (the ids the service reports) of the tracks the
+  official tracker reports, highest score first; ``track/sdc_boxes_3d`` (1, 9),
+  ``sdc_scores_3d`` (1,).
 
 Keys of later stages follow as the runtime computes them in the official way; a key that is
 not written is one this trace does not hold yet (docs/OFFICIAL.md lists them).
@@ -32,9 +38,6 @@ from uniad.dataset import NuScenesDataset
 from uniad.frame import Frame, pose_json
 from uniad.geometry import invert, matrix_to_quat, transform
 from uniad.official import planning_command
-
-F16 = np.float16
-
 
 def lidar_reference(ds: NuScenesDataset, token: str) -> np.ndarray | None:
     """(4, 4) LiDAR -> ego of a keyframe's LIDAR_TOP record, or None without one."""
@@ -145,14 +148,17 @@ def trace(
         lvl = 0
         while f"img_feat_l{lvl}" in bev_out:
             f = bev_out[f"img_feat_l{lvl}"][0]
-            arrays[p + f"img_feat_l{lvl}"] = f.astype(F16)
+            arrays[p + f"img_feat_l{lvl}"] = f.astype(np.float32)
             m, s = _feature_stats(f)
             arrays[p + f"img_feat_l{lvl}_mean"], arrays[p + f"img_feat_l{lvl}_std"] = m, s
             lvl += 1
         bev = bev_out["bev"][0]
-        arrays[p + "bev_embed"] = bev.astype(F16)
+        arrays[p + "bev_embed"] = bev.astype(np.float32)
         arrays[p + "bev_embed_mean"] = bev.astype(np.float64).mean(0).astype(np.float32)
         arrays[p + "bev_embed_std"] = bev.astype(np.float64).std(0, ddof=1).astype(np.float32)
+        for key, v in tr["tracker"]["outputs"].items():
+            if key != "kept_slots":
+                arrays[p + "track/" + key] = np.asarray(v)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, **arrays)
