@@ -39,6 +39,7 @@ from uniad.frame import Frame, pose_json
 from uniad.geometry import invert, matrix_to_quat, transform
 from uniad.official import planning_command
 
+
 def lidar_reference(ds: NuScenesDataset, token: str) -> np.ndarray | None:
     """(4, 4) LiDAR -> ego of a keyframe's LIDAR_TOP record, or None without one."""
     data = ds._sd.get(token, {})  # noqa: SLF001 - the reader's keyframe index
