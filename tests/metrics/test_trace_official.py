@@ -1,0 +1,167 @@
+"""The official-conventions path of the runtime, end to end on a small model: an export with
+``conventions = "official"`` (nano-sized, random weights), ``uniad trace`` on a generated
+dataroot, and every traced input against its formula, the served BEV against torch eager."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from uniad.geometry import invert, transform
+from uniad.official import (
+    IMAGE_MEAN_BGR,
+    bev_alignment,
+    can_bus_delta,
+    can_bus_raw,
+    lidar2ego_matrix,
+    lidar2img,
+    motion_signals_step,
+    resize_scale,
+)
+
+RESIZE_HW = (120, 224)  # padded to the network input 128 x 224
+
+
+@pytest.fixture(scope="module")
+def official_small(tmp_path_factory):
+    from uniad.export.exporter import export_model
+    from uniad.export.manifest import write_manifest
+    from uniad.model.config import nano
+    from uniad.model.uniad import build_uniad
+
+    cfg = nano()
+    cfg.name = "nano-official"
+    cfg.conventions = "official"
+    cfg.image_resize_hw = RESIZE_HW
+    cfg.image_size_hw = (128, 224)
+    torch.manual_seed(0)
+    model = build_uniad(cfg).eval()
+    out = tmp_path_factory.mktemp("official_small")
+    manifest = export_model(model, cfg, out, progress=False, bf16_graphs=())
+    manifest["runtime"]["lidar2ego"] = {
+        "translation": [0.9, 0.0, 1.8],
+        "rotation": [0.7071067811865476, 0.0, 0.0, -0.7071067811865476],
+    }
+    write_manifest(out, manifest)
+    return out, model
+
+
+@pytest.fixture(scope="module")
+def traced(official_small, small_world, tmp_path_factory):
+    from uniad.metrics.trace import trace
+
+    out = tmp_path_factory.mktemp("trace") / "trace.npz"
+    trace(official_small[0], small_world, "scene-0000", 3, out, start=1, progress=False)
+    return np.load(out)
+
+
+def test_trace_writes_the_official_keys(traced):
+    for k in range(3):
+        p = f"f{k}/"
+        assert traced[p + "in/lidar2img"].shape == (6, 4, 4)
+        assert traced[p + "in/can_bus_model"].shape == (18,)
+        for lvl, hw in enumerate([(16, 28)]):
+            assert traced[p + f"img_feat_l{lvl}"].shape == (6, 64, *hw)
+            assert traced[p + f"img_feat_l{lvl}_std"].shape == (6, 64)
+        assert traced[p + "bev_embed"].shape == (2500, 64)
+    assert tuple(traced["meta/image_hw"]) == RESIZE_HW
+
+
+def test_traced_inputs_follow_the_official_formulas(traced, small_world):
+    from uniad.dataset import NuScenesDataset
+
+    ds = NuScenesDataset(small_world)
+    tokens = ds.scene_samples("scene-0000")[1:4]
+    l2e = transform([0.9, 0.0, 1.8], [0.7071067811865476, 0.0, 0.0, -0.7071067811865476])
+    prev_pose = prev_vel = None
+    prev_ts = 0
+    prev_pos, prev_ang = np.zeros(3), 0.0
+    for k, tok in enumerate(tokens):
+        s = ds.load(tok, with_images=False, with_rasters=False)
+        want = [
+            resize_scale((128, 224), RESIZE_HW) @ lidar2img(s.intrinsics[c], s.sensor2ego[c], l2e)
+            for c in range(6)
+        ]
+        got = traced[f"f{k}/in/lidar2img"]
+        assert np.allclose(got, np.stack(want), rtol=1e-6, atol=1e-6 * np.abs(got).max())
+        e2g = np.asarray(s.ego2global)
+        dt = (s.timestamp_us - prev_ts) / 1e6
+        sig = motion_signals_step(e2g, prev_pose, dt, prev_vel)
+        from uniad.geometry import matrix_to_quat
+
+        raw = can_bus_raw(
+            e2g[:3, 3], matrix_to_quat(e2g[:3, :3]), sig["velocity"], sig["acceleration"],
+            sig["rotation_rate"],
+        )  # fmt: skip
+        can, prev_pos, prev_ang = can_bus_delta(raw, prev_pos, prev_ang)
+        assert np.allclose(traced[f"f{k}/in/can_bus_model"], can, atol=1e-9)
+        if k == 0:  # the stream's first frame keeps the absolute position (official quirk)
+            assert np.allclose(traced["f0/in/can_bus_model"][0:3], e2g[:3, 3])
+        prev_vel = sig["velocity"] if prev_pose is not None else None
+        prev_pose, prev_ts = e2g, s.timestamp_us
+
+
+def test_served_bev_equals_torch_eager(official_small, traced, small_world):
+    """The exported official bev_encoder on the runtime's inputs equals the PyTorch model; the
+    images are BGR minus the caffe means, padded with zeros at the bottom."""
+    from uniad.dataset import NuScenesDataset
+    from uniad.metrics.trace import official_frames
+    from uniad.runtime.orchestrator import Runtime
+
+    models, model = official_small
+    rt = Runtime(models, provider="cpu", precision="fp32")
+    ds = NuScenesDataset(small_world)
+    tok, frame, calib, l2e = official_frames(ds, "scene-0000", 1, 1, rt.lidar2ego)[0]
+    tr: dict = {}
+    rt.step(rt.new_state(calib), frame, trace=tr)
+    ins = tr["bev_encoder"]["inputs"]
+    img = ins["images"][0]
+    assert np.all(img[:, :, RESIZE_HW[0] :, :] == 0)  # padding rows
+    bgr = frame.images["CAM_FRONT"][..., ::-1].astype(np.float32)
+    import cv2
+
+    want = cv2.resize(bgr, (RESIZE_HW[1], RESIZE_HW[0]), interpolation=cv2.INTER_LINEAR)
+    want = (want - np.asarray(IMAGE_MEAN_BGR, np.float32)).transpose(2, 0, 1)
+    assert np.allclose(img[0, :, : RESIZE_HW[0]], want, atol=1e-4)
+    with torch.no_grad():
+        feats = model.image_encoder(torch.from_numpy(ins["images"]))
+        bev = model.bev_encoder(
+            feats, torch.from_numpy(ins["lidar2img"]), torch.from_numpy(ins["prev_bev"]),
+            torch.from_numpy(ins["prev_bev_valid"]), None, torch.from_numpy(ins["can_bus"]),
+            bev_shift=torch.from_numpy(ins["bev_shift"]),
+        )  # fmt: skip
+    got = tr["bev_encoder"]["outputs"]["bev"]
+    assert np.abs(got - bev.numpy()).max() <= 1e-4 * np.abs(bev.numpy()).max()
+    want_align = bev_alignment(tr["prepare"]["outputs"]["can_bus"], 102.4 / 50, (50, 50))
+    assert np.allclose(ins["bev_shift"][0], want_align.astype(np.float32))
+
+
+def test_official_state_survives_a_snapshot(official_small, small_world):
+    from uniad.dataset import NuScenesDataset
+    from uniad.metrics.trace import official_frames
+    from uniad.runtime.orchestrator import Runtime
+
+    rt = Runtime(official_small[0], provider="cpu", precision="fp32")
+    ds = NuScenesDataset(small_world)
+    frames = official_frames(ds, "scene-0000", 0, 3, rt.lidar2ego)
+    state = rt.new_state(frames[0][2])
+    state, _ = rt.step(state, frames[0][1])
+    state, _ = rt.step(state, frames[1][1])
+    restored = rt.load_state(state.to_bytes())
+    assert restored == state and restored.official_prev[7] == 1.0
+    a, r1 = rt.step(state, frames[2][1])
+    b, r2 = rt.step(restored, frames[2][1])
+    assert a == b
+
+
+def test_lidar_extrinsic_comes_from_the_manifest(official_small):
+    from uniad.runtime.orchestrator import Runtime
+
+    rt = Runtime(official_small[0], provider="cpu")
+    assert rt.official
+    assert np.allclose(
+        rt.lidar2ego, transform([0.9, 0, 1.8], [0.7071067811865476, 0, 0, -0.7071067811865476])
+    )
+    assert not np.allclose(rt.lidar2ego, lidar2ego_matrix())
+    assert np.allclose(invert(rt.lidar2ego) @ rt.lidar2ego, np.eye(4))
