@@ -157,7 +157,7 @@ def trace(
         arrays[p + "bev_embed"] = bev.astype(np.float32)
         arrays[p + "bev_embed_mean"] = bev.astype(np.float64).mean(0).astype(np.float32)
         arrays[p + "bev_embed_std"] = bev.astype(np.float64).std(0, ddof=1).astype(np.float32)
-        for key, v in tr["tracker"]["outputs"].items():
+        for key, v in tr.get("tracker", {}).get("outputs", {}).items():  # official lifecycle
             if key != "kept_slots":
                 arrays[p + "track/" + key] = np.asarray(v)
     out = Path(out)
