@@ -11,9 +11,10 @@ against it key by key:
 
 - ``in/lidar2img`` (6, 4, 4) float64, ``in/can_bus_model`` (18,) float64, ``in/command`` ()
   int64, ``in/timestamp`` () float64 s, ``in/sample_token``;
-- ``img_feat_l{k}`` (6, D, h, w) float16 and ``img_feat_l{k}_mean`` / ``_std`` (6, D) float32
-  (per camera and channel over the map; the standard deviation unbiased);
-- ``bev_embed`` (H * W, D) float16 and ``bev_embed_mean`` / ``_std`` (D,) float32;
+- ``img_feat_l{k}`` (6, D, h, w) and ``img_feat_l{k}_mean`` / ``_std`` (6, D), float32 (per
+  camera and channel over the map; the standard deviation unbiased; full tensors stay float32,
+  so a reference that stores float16 differs from the trace by its own rounding only);
+- ``bev_embed`` (H * W, D) and ``bev_embed_mean`` / ``_std`` (D,), float32;
 - ``track/scores_all`` (Nd + 1 + active,) float32: the max-sigmoid score of every query the
   decoder saw (detections, the ego query, the active tracks fed in); ``track/kept_boxes_3d``
   (N, 9) (x, y, z, w, l, h, yaw, vx, vy) LiDAR frame, ``kept_scores_3d``, ``kept_labels_3d``,
