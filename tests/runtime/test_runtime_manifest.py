@@ -13,6 +13,12 @@ import pytest
 from uniad.runtime.manifest import MODELS_ENV, ManifestError, bundled_models_dir, sha256_file
 from uniad.runtime.orchestrator import Runtime
 
+#: The provider of the tests of manifest runtime settings (thresholds, offsets, threads): they
+#: act on what the graphs output or on how sessions are set up, whichever provider runs them,
+#: and the CPU provider opens a model's sessions in about a quarter of OpenVINO's time (each of
+#: these tests opens several runtimes). Loading on the default provider: the first test.
+SETTINGS_PROVIDER = "cpu"
+
 
 @pytest.fixture()
 def model_copy(nano_export, tmp_path: Path) -> Path:
@@ -102,7 +108,7 @@ def test_map_mask_thresholds_come_from_the_manifest(model_copy: Path, small_worl
             model_copy,
             lambda m: m["runtime"].update(map_mask_threshold=thing, map_stuff_threshold=stuff),
         )
-        rt = Runtime(model_copy, threads=1)
+        rt = Runtime(model_copy, threads=1, provider=SETTINGS_PROVIDER)
         _, res = rt.step(rt.new_state(calib), frames[0], include_map=True)
         return decode_map(res["map"])[0]
 
@@ -124,7 +130,7 @@ def test_map_thresholds_can_be_given_per_thing_class(model_copy: Path, small_wor
     def cells(**runtime: object) -> np.ndarray:  # loose defaults, then the given values
         loose = {"map_query_score": 0.0, "map_mask_threshold": 0.01}
         _edit_manifest(model_copy, lambda m: m["runtime"].update({**loose, **runtime}))
-        rt = Runtime(model_copy, threads=1)
+        rt = Runtime(model_copy, threads=1, provider=SETTINGS_PROVIDER)
         _, res = rt.step(rt.new_state(calib), frames[0], include_map=True)
         return decode_map(res["map"])[0]
 
@@ -152,10 +158,23 @@ def test_map_thresholds_can_be_given_per_thing_class(model_copy: Path, small_wor
 
 def test_split_threads_only_when_the_manifest_asks(model_copy: Path) -> None:
     _edit_manifest(model_copy, lambda m: m["runtime"].update(overlap_split_threads=False))
-    assert set(Runtime(model_copy, threads=2, overlap=True).backend.graph_threads.values()) == {2}
+    assert set(
+        Runtime(
+            model_copy, threads=2, overlap=True, provider=SETTINGS_PROVIDER
+        ).backend.graph_threads.values()
+    ) == {2}
     _edit_manifest(model_copy, lambda m: m["runtime"].update(overlap_split_threads=True))
-    assert Runtime(model_copy, threads=2, overlap=True).backend.graph_threads["planner"] == 1
-    assert set(Runtime(model_copy, threads=2, overlap=False).backend.graph_threads.values()) == {2}
+    assert (
+        Runtime(
+            model_copy, threads=2, overlap=True, provider=SETTINGS_PROVIDER
+        ).backend.graph_threads["planner"]
+        == 1
+    )
+    assert set(
+        Runtime(
+            model_copy, threads=2, overlap=False, provider=SETTINGS_PROVIDER
+        ).backend.graph_threads.values()
+    ) == {2}
 
 
 def test_graph_threads_override_the_thread_count_per_graph() -> None:
@@ -178,7 +197,7 @@ def test_the_map_output_score_does_not_change_what_motion_attends(
 
     def run(**runtime: float) -> tuple[dict, dict]:
         _edit_manifest(model_copy, lambda m: m["runtime"].update(runtime))
-        rt = Runtime(model_copy, threads=1)
+        rt = Runtime(model_copy, threads=1, provider=SETTINGS_PROVIDER)
         trace: dict = {}
         _, res = rt.step(rt.new_state(calib), frames[0], include_map=True, trace=trace)
         return res, trace["motion"]["inputs"]
@@ -225,7 +244,7 @@ def test_occupancy_thresholds_can_be_given_per_step(model_copy: Path, small_worl
 
     def cells(threshold: object) -> np.ndarray:  # (T_o, H, W) bool
         _edit_manifest(model_copy, lambda m: m["runtime"].update(occ_threshold=threshold))
-        rt = Runtime(model_copy, threads=1)
+        rt = Runtime(model_copy, threads=1, provider=SETTINGS_PROVIDER)
         _, res = rt.step(rt.new_state(calib), frames[0])
         return decode_occupancy(res["occupancy"])[0] > 0
 
@@ -272,7 +291,7 @@ def test_track_logit_offsets_move_the_scores_the_lifecycle_reads(
                 m["runtime"]["track_logit_offset"] = offset
 
         _edit_manifest(model_copy, edit)
-        rt = Runtime(model_copy, threads=1)
+        rt = Runtime(model_copy, threads=1, provider=SETTINGS_PROVIDER)
         state, out = rt.new_state(calib), []
         for f in frames:
             state, res = rt.step(state, f)
