@@ -220,6 +220,11 @@ def base() -> UniADConfig:
     return UniADConfig(name="base", bev=BEVConfig(sca_max_queries=12000))
 
 
+#: track slots of ``official()`` (random official-layout weights reach ~150 live tracks by the
+#: third frame; trained weights on nuScenes far fewer)
+OFFICIAL_TRACK_CAPACITY = 256
+
+
 def official(resize_hw: tuple[int, int] = NUSCENES_IMAGE_HW) -> UniADConfig:
     """The official ``uniad_base_e2e`` model with the official conventions (``uniad convert``).
 
@@ -233,6 +238,10 @@ def official(resize_hw: tuple[int, int] = NUSCENES_IMAGE_HW) -> UniADConfig:
     cfg.image_resize_hw = (int(resize_hw[0]), int(resize_hw[1]))
     cfg.image_size_hw = padded_hw(resize_hw)
     cfg.backbone = BackboneConfig(style="caffe", dcn_stages=(3, 4))
+    # the official tracker keeps every track until 5 misses and births without limit: the
+    # slots hold OFFICIAL_TRACK_CAPACITY live tracks; beyond that the runtime drops the
+    # lowest-scoring births (docs/OFFICIAL.md, "Tracking")
+    cfg.track.track_capacity = OFFICIAL_TRACK_CAPACITY
     return cfg
 
 

@@ -111,6 +111,47 @@ class TrackUpdateGraph(nn.Module):
         return agent_queries, nxt, entry
 
 
+class OfficialTrackGraph(TrackGraph):
+    """``track`` of an official-conventions model: also each candidate's input content query
+    (``query_content``, the official QIM's residual base) and the ego query's class logits
+    (``sdc_cls_logits``: the official tracker scores it with the other queries)."""
+
+    def forward(
+        self, bev: Tensor, track_query: Tensor, track_ref: Tensor, track_mask: Tensor
+    ) -> tuple[Tensor, ...]:
+        o = self.track_head(bev, track_query, track_ref, track_mask)
+        return (
+            o["cls_logits"],
+            o["box_code"],
+            o["ref_points"],
+            o["query_feat"],
+            o["query_pos"],
+            o["query_content"],
+            o["sdc_box_code"],
+            o["sdc_query"],
+            o["sdc_cls_logits"],
+        )
+
+
+class OfficialTrackUpdateGraph(TrackUpdateGraph):
+    """``track_update`` of an official-conventions model: the memory bank refines the decoder
+    output embeddings, and QIM adds its content update to the slots' input content queries
+    (``query_content``; the official ``QueryInteractionModule``)."""
+
+    def forward(  # type: ignore[override]
+        self,
+        query_feat: Tensor,
+        query_pos: Tensor,
+        query_content: Tensor,
+        track_mask: Tensor,
+        memory: Tensor,
+        memory_mask: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        agent_queries, entry = self.memory_bank(query_feat, track_mask, memory, memory_mask)
+        nxt = self.query_interact(agent_queries, query_content, query_pos, track_mask)
+        return agent_queries, nxt, entry
+
+
 class MapGraph(nn.Module):
     """``map``: MapFormer -> Q_M, classes, boxes, thing and stuff mask logits."""
 
@@ -227,6 +268,12 @@ def build_graph(model: UniAD, graph: str) -> nn.Module:
     wrappers = _WRAPPERS
     if graph == "bev_encoder" and model.bev_encoder.temporal == "official":
         wrappers = {**_WRAPPERS, "bev_encoder": OfficialBEVEncoderGraph}
+    if model.config.conventions == "official":
+        wrappers = {
+            **wrappers,
+            "track": OfficialTrackGraph,
+            "track_update": OfficialTrackUpdateGraph,
+        }
     wrapper = wrappers[graph](model)
     wrapper.training = model.training  # this module only; see build_graphs
     return wrapper

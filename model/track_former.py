@@ -101,6 +101,10 @@ class TrackFormer(nn.Module):
             (``past_traj_reg_branches``) predicts (past_steps + fut_steps) (x, y) offsets of the
             agent from its current centre (training-only supervision).
         query_init: ``"learned"`` (official) or ``"bev_heatmap"`` (see the module docstring).
+        slot_z_from_query: the official ``_forward_single_frame_inference``: a track slot's
+            reference z (logit) is ``reference_points(query_pos)[2]`` of the slot's positional
+            query each frame; x, y come from ``track_ref`` (velocity- and ego-motion-updated).
+            False: all three come from ``track_ref``.
     """
 
     def __init__(
@@ -118,6 +122,7 @@ class TrackFormer(nn.Module):
         past_steps: int = 4,
         fut_steps: int = 4,
         query_init: str = "learned",
+        slot_z_from_query: bool = False,
     ) -> None:
         super().__init__()
         d = embed_dims
@@ -145,6 +150,7 @@ class TrackFormer(nn.Module):
                 f"query_init must be one of {', '.join(QUERY_INITS)}, got {query_init!r}"
             )
         self.query_init = query_init
+        self.slot_z_from_query = bool(slot_z_from_query)
         h, w = self.bev_hw
         if query_init == "bev_heatmap":
             if h * w > 65536:
@@ -244,7 +250,8 @@ class TrackFormer(nn.Module):
             cls_logits (B, Nq, C); box_code (B, Nq, 10) BOX_CODE_FIELDS, metres;
             ref_points (B, Nq, 3) refined reference points in [0, 1];
             query_feat (B, Nq, D) decoder output embeddings; query_pos (B, Nq, D) input
-            positional queries; sdc_box_code (B, 1, 10); sdc_query (B, 1, D) the ego query's
+            positional queries; query_content (B, Nq, D) input content queries (the official
+            QIM's residual base); sdc_box_code (B, 1, 10); sdc_cls_logits (B, 1, C); sdc_query (B, 1, D) the ego query's
             output embedding; past_traj (B, Nq + 1, past + fut, 2) the auxiliary trajectory
             offsets (ego last). With ``return_aux``: ``aux`` = per layer
             ``{"cls_logits", "box_code", "past_traj"}`` over all Nq + 1 queries (ego last).
@@ -280,10 +287,14 @@ class TrackFormer(nn.Module):
             ],
             dim=1,
         )
+        slot_ref = inverse_sigmoid(track_ref)  # (B, Nt, 3) logits
+        if self.slot_z_from_query:
+            slot_z = self.reference_points(track_query[..., :d])[..., 2:3]
+            slot_ref = torch.cat([slot_ref[..., :2], slot_z], dim=-1)
         ref_logit = torch.cat(
             [
                 det_ref,
-                inverse_sigmoid(track_ref),
+                slot_ref,
                 learned_ref[nd:].expand(b, 1, 3),
             ],
             dim=1,
@@ -304,6 +315,7 @@ class TrackFormer(nn.Module):
             cell = (iy * w + ix).long()  # (B, Nt)
             slot_prior = torch.gather(hm, 1, cell[..., None].expand(-1, -1, hm.shape[-1]))
             cls_prior = torch.cat([det_prior, slot_prior, hm.new_zeros(b, 1, hm.shape[-1])], 1)
+        query_content = query[:, : nd + nt]  # (B, Nq, D) the candidates' input content queries
         ref = ref_logit.sigmoid()
         aux: list[dict[str, Tensor]] = []
         cls = box = new_ref = past = query
@@ -333,7 +345,9 @@ class TrackFormer(nn.Module):
             "ref_points": new_ref[:, :nq],
             "query_feat": query[:, :nq],
             "query_pos": query_pos[:, :nq],
+            "query_content": query_content,
             "sdc_box_code": box[:, nq:],
+            "sdc_cls_logits": cls[:, nq:],
             "sdc_query": query[:, nq:],
             "past_traj": past,
         }

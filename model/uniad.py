@@ -170,6 +170,7 @@ def build_track_head(cfg: UniADConfig) -> TrackFormer:
         bev_hw=(cfg.bev.bev_h, cfg.bev.bev_w),
         pc_range=(g.x_min, g.y_min, float(z0), g.x_max, g.y_max, float(z1)),
         query_init=t.query_init,
+        slot_z_from_query=cfg.conventions == "official",
     )
 
 

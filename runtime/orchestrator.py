@@ -87,7 +87,16 @@ from uniad.runtime.preprocess import CellsSeenCheck, preprocess_cameras, preproc
 from uniad.runtime.providers import default_provider, resolve_provider
 from uniad.runtime.result import forecasts_json, map_json, occupancy_json, tracks_json
 from uniad.runtime.stream_state import StateError, StreamState, reset_reason
-from uniad.runtime.tracker import compensate_refs, push_memory, sigmoid, update_tracks
+from uniad.runtime.tracker import (
+    compensate_refs,
+    decode_boxes_official,
+    output_order_official,
+    push_memory,
+    push_memory_where,
+    sigmoid,
+    update_tracks,
+    update_tracks_official,
+)
 from uniad.runtime.validation import (
     CameraCalibration,
     FrameError,
@@ -456,6 +465,8 @@ class Runtime:
             timing,
             trace,
         )
+        if self.official:
+            return self._track_official(p, tr, timing, trace)
         t0 = time.perf_counter()
         probs = sigmoid(tr["cls_logits"][0] + self.settings.track_logit_offset)  # (Nq, C)
         scores = probs.max(axis=1).astype(F32)
@@ -485,6 +496,70 @@ class Runtime:
         new.track_query = np.where(live[:, None], tu["next_track_query"][0], 0.0).astype(F32)
         sdc_box = decode_boxes(tr["sdc_box_code"][0])  # (1, 9)
         return Tracked(tr["sdc_query"], sdc_box, tu["agent_queries"][0])
+
+    def _track_official(
+        self, p: Prepared, tr: dict[str, np.ndarray], timing: Timing, trace: Trace | None
+    ) -> Tracked:
+        """The official tracker on the ``track`` outputs (``tracker.update_tracks_official``),
+        then ``track_update`` (memory bank, QIM on the slots' input content queries); the
+        memory is appended on the official save schedule. Motion and occupancy take the
+        decoder output embeddings, selected before the memory bank (official
+        ``select_active_track_query``)."""
+        new = p.state
+        t0 = time.perf_counter()
+        nd = self.sym["Nd"]
+        was_live = new.track_mask.copy()
+        probs = sigmoid(tr["cls_logits"][0])  # (Nq, C)
+        scores = probs.max(axis=1).astype(F32)
+        labels = probs.argmax(axis=1).astype(np.int64)
+        boxes = decode_boxes_official(tr["box_code"][0])  # (Nq, 9) LiDAR frame
+        src, save = update_tracks_official(new, scores, labels, boxes, nd)
+        live = new.track_mask
+        safe = np.where(live, src, 0)
+
+        def pick(name: str) -> np.ndarray:
+            return np.where(live[:, None], tr[name][0][safe], 0.0).astype(F32)
+
+        qf, qp, qc = pick("query_feat"), pick("query_pos"), pick("query_content")
+        new.track_ref = pick("ref_points")
+        timing["lifecycle"] = _ms(t0)
+        if trace is not None:
+            sdc_score = sigmoid(tr["sdc_cls_logits"][0, 0]).max()
+            kept = output_order_official(new)
+            trace["tracker"] = {
+                "inputs": {},
+                "outputs": {
+                    # every query the official decoder sees: detections, ego, active tracks
+                    "scores_all": np.concatenate(
+                        [scores[:nd], [sdc_score], scores[nd:][was_live]]
+                    ).astype(F32),
+                    "kept_slots": kept,
+                    "kept_boxes_3d": new.track_boxes[kept],
+                    "kept_scores_3d": new.track_scores[kept],
+                    "kept_labels_3d": new.track_labels[kept],
+                    "kept_track_scores": new.track_scores[kept],
+                    "kept_track_ids": new.track_ids[kept],
+                    "sdc_boxes_3d": decode_boxes_official(tr["sdc_box_code"][0]),
+                    "sdc_scores_3d": np.array([sdc_score], F32),
+                },
+            }
+        tu = self._run(
+            "track_update",
+            {
+                "query_feat": qf[None],
+                "query_pos": qp[None],
+                "query_content": qc[None],
+                "track_mask": live[None].astype(F32),
+                "memory": new.memory[None],
+                "memory_mask": new.memory_mask[None],
+            },
+            timing,
+            trace,
+        )
+        push_memory_where(new, tu["memory_entry"][0], save)
+        new.track_query = np.where(live[:, None], tu["next_track_query"][0], 0.0).astype(F32)
+        sdc_box = decode_boxes_official(tr["sdc_box_code"][0])  # (1, 9)
+        return Tracked(tr["sdc_query"], sdc_box, qf)
 
     def _forecast(
         self,

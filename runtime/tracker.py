@@ -172,3 +172,140 @@ def compensate_refs(
     p = np.concatenate([xy, z[:, None]], axis=1) @ prev2curr[:3, :3].T + prev2curr[:3, 3]
     out = np.concatenate([grid.normalize(p[:, :2]), ((p[:, 2] - z0) / (z1 - z0))[:, None]], 1)
     return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+# --- the official UniAD tracker (``conventions: official``) ------------------------------------
+#: RuntimeTrackerBase of the official ``base_e2e`` config: a track's miss counter is reset where
+#: its score is >= OFFICIAL_SCORE_THRESH (also the birth score), grows by one where the score is
+#: < OFFICIAL_FILTER_SCORE_THRESH, and the track dies when it reaches OFFICIAL_MISS_TOLERANCE
+OFFICIAL_SCORE_THRESH = 0.4
+OFFICIAL_FILTER_SCORE_THRESH = 0.35
+OFFICIAL_MISS_TOLERANCE = 5
+#: the official MemoryBank saves a track's embedding when its save period is 0, then waits this
+#: many frames (``save_period = 3``: every 4th frame, starting on the frame of birth)
+OFFICIAL_SAVE_PERIOD = 3
+#: the official track coder's output limits: at most OFFICIAL_MAX_OUTPUT tracks (highest scores)
+#: whose centre lies in OFFICIAL_POST_CENTER_RANGE (x, y, z min, then max; LiDAR frame, metres)
+OFFICIAL_MAX_OUTPUT = 300
+OFFICIAL_POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
+#: ``track_missed_s`` of an official model packs two counters per slot:
+#: misses * _PACK + save period (both small integers, exact in float64)
+_PACK = OFFICIAL_SAVE_PERIOD + 1
+
+
+def decode_boxes_official(code: np.ndarray) -> np.ndarray:
+    """(N, 10) official box code (x, y, log w, log l, z, log h, sin, cos, vx, vy; metres, LiDAR
+    frame) -> (N, 9) (x, y, z, w, l, h, yaw, vx, vy) float32, the official ``denormalize_bbox``
+    (no clipping of the log sizes)."""
+    c = np.asarray(code, dtype=np.float32).reshape(-1, 10)
+    with np.errstate(over="ignore"):
+        size = np.exp(c[:, [2, 3, 5]])
+    yaw = np.arctan2(c[:, 6], c[:, 7])
+    out = np.concatenate([c[:, 0:2], c[:, 4:5], size, yaw[:, None], c[:, 8:10]], axis=1)
+    return out.astype(np.float32)
+
+
+def official_counters(state: StreamState) -> tuple[np.ndarray, np.ndarray]:
+    """(misses, save_period), each (Nt,) int64, of an official model's slots (packed in
+    ``state.track_missed_s``)."""
+    v = np.rint(state.track_missed_s).astype(np.int64)
+    return v // _PACK, v % _PACK
+
+
+def update_tracks_official(
+    state: StreamState,
+    scores: np.ndarray,
+    labels: np.ndarray,
+    boxes: np.ndarray,
+    num_det: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The official RuntimeTrackerBase and the MemoryBank's save schedule for one frame, on
+    ``state`` (in place).
+
+    Args:
+        state: the stream state; its live slots are the official active tracks (obj_idx >= 0,
+            including those missed fewer than OFFICIAL_MISS_TOLERANCE frames).
+        scores: (Nq,) max-sigmoid scores of the ``track`` graph's candidates (detection
+            queries first, then the Nt slots); labels (Nq,) int; boxes (Nq, 9)
+            ``decode_boxes_official`` (LiDAR frame).
+        num_det: Nd.
+
+    Rules (each as the official code orders them): a live slot's miss counter is reset where
+    its score is >= OFFICIAL_SCORE_THRESH and grows by one where it is <
+    OFFICIAL_FILTER_SCORE_THRESH; at OFFICIAL_MISS_TOLERANCE misses the track dies. Every
+    detection query with score >= OFFICIAL_SCORE_THRESH is born with the next id, in query
+    order. When the births exceed the free slots (the official tracker has no limit), the
+    lowest-scoring births (ties: the later query) are dropped. A track saves its memory entry
+    on the frame its save period is 0 (its birth frame, then every OFFICIAL_SAVE_PERIOD + 1
+    frames).
+
+    Returns:
+        src (Nt,) int64: the candidate each slot takes (-1: free);
+        save (Nt,) bool: the slots whose memory entry of this frame is appended.
+    """
+    nt = state.track_mask.shape[0]
+    slot_idx = np.arange(nt)
+    live = state.track_mask.copy()
+    misses, period = official_counters(state)
+    slot_scores = scores[num_det : num_det + nt]
+    misses = np.where(live & (slot_scores >= OFFICIAL_SCORE_THRESH), 0, misses)
+    low = live & (slot_scores < OFFICIAL_FILTER_SCORE_THRESH)
+    misses = np.where(low, misses + 1, misses)
+    keep = live & (misses < OFFICIAL_MISS_TOLERANCE)
+
+    src = np.where(keep, num_det + slot_idx, -1).astype(np.int64)
+    det_scores = scores[:num_det]
+    cand = np.flatnonzero(det_scores >= OFFICIAL_SCORE_THRESH)  # query order
+    free = slot_idx[~keep]
+    if len(cand) > len(free):  # over capacity: the best births, still in query order
+        best = np.argsort(-det_scores[cand], kind="stable")[: len(free)]
+        cand = np.sort(cand[best])
+    n_new = len(cand)
+    born = free[:n_new]
+    src[born] = cand
+
+    state.memory[born] = 0.0
+    state.memory_mask[born] = 0.0
+    state.memory[live & ~keep] = 0.0
+    state.memory_mask[live & ~keep] = 0.0
+    misses = np.where(keep, misses, 0)
+    period = np.where(keep, period, 0)  # a new track saves on its birth frame
+    mask = src >= 0
+    safe = np.where(mask, src, 0)
+    save = mask & (period == 0) & (scores[safe] > 0.0)
+    period = np.where(period > 0, period - 1, period)
+    period = np.where(save, OFFICIAL_SAVE_PERIOD, period)
+
+    state.track_ids = np.where(keep, state.track_ids, 0).astype(np.int64)
+    state.track_ids[born] = state.next_track_id + np.arange(n_new, dtype=np.int64)
+    state.next_track_id += n_new
+    state.track_missed_s = np.where(mask, misses * _PACK + period, 0).astype(np.float64)
+    state.track_scores = np.where(mask, scores[safe], 0.0).astype(np.float32)
+    state.track_labels = np.where(mask, labels[safe], 0).astype(np.int64)
+    state.track_boxes = np.where(mask[:, None], boxes[safe], 0.0).astype(np.float32)
+    state.track_mask = mask
+    return src, save
+
+
+def output_order_official(state: StreamState) -> np.ndarray:
+    """Slot indices of the tracks an official model reports, in the official order: live
+    slots with score >= OFFICIAL_FILTER_SCORE_THRESH, highest score first (ties: lower slot),
+    at most OFFICIAL_MAX_OUTPUT, whose box centre lies in OFFICIAL_POST_CENTER_RANGE."""
+    sel = np.flatnonzero(state.track_mask & (state.track_scores >= OFFICIAL_FILTER_SCORE_THRESH))
+    sel = sel[np.argsort(-state.track_scores[sel], kind="stable")][:OFFICIAL_MAX_OUTPUT]
+    lo = np.asarray(OFFICIAL_POST_CENTER_RANGE[:3], np.float32)
+    hi = np.asarray(OFFICIAL_POST_CENTER_RANGE[3:], np.float32)
+    c = state.track_boxes[sel, :3]
+    return sel[((c >= lo) & (c <= hi)).all(axis=1)]
+
+
+def push_memory_where(state: StreamState, entry: np.ndarray, save: np.ndarray) -> None:
+    """Append ``entry`` (Nt, D) as the newest memory of the slots where ``save`` (Nt,) bool
+    (the official MemoryBank's schedule); other slots keep theirs, free slots are cleared."""
+    s = save & state.track_mask
+    state.memory[s, :-1] = state.memory[s, 1:]
+    state.memory[s, -1] = entry[s]
+    state.memory_mask[s, :-1] = state.memory_mask[s, 1:]
+    state.memory_mask[s, -1] = 1.0
+    state.memory[~state.track_mask] = 0.0
+    state.memory_mask[~state.track_mask] = 0.0

@@ -132,7 +132,7 @@ def graph_specs(
     }
     if official(cfg):
         bev_encoder = official_bev_encoder(cfg, s)
-    return {
+    specs = {
         "bev_encoder": bev_encoder,
         "track": {
             "inputs": [
@@ -215,3 +215,18 @@ def graph_specs(
             "outputs": [("plan", (1, s["Tp"], 2), f)],  # waypoints, ego frame, metres
         },
     }
+    if official(cfg):
+        official_track_graphs(specs, s)
+    return specs
+
+
+def official_track_graphs(specs: dict[str, Any], s: Mapping[str, int]) -> None:
+    """The official model's ``track`` and ``track_update`` graphs (in place on ``specs``):
+    ``track`` also returns each candidate's input content query ``query_content``, which
+    ``track_update`` takes as the official QIM's residual base (the official QIM adds the
+    content update to the slot's previous query, not to its decoder output); ``track`` also
+    returns the ego query's class logits ``sdc_cls_logits`` (the official scores cover it)."""
+    D, f = s["D"], "float32"
+    specs["track"]["outputs"].insert(5, ("query_content", (1, s["Nq"], D), f))
+    specs["track"]["outputs"].append(("sdc_cls_logits", (1, 1, s["C"]), f))
+    specs["track_update"]["inputs"].insert(2, ("query_content", (1, s["Nt"], D), f))
