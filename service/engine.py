@@ -414,7 +414,10 @@ class Engine:
                 raise unknown_stream(stream_id)
             queue_ms = (time.perf_counter() - t_enq) * 1000.0
             t0 = time.perf_counter()
-            min_hw = (rt.sym["Hi"], rt.sym["Wi"]) if self.settings.fast_decode else None
+            # an official model's images are decoded in full and resized as the official
+            # pipeline does (a DCT-scaled decode is another image)
+            fast = self.settings.fast_decode and not getattr(rt, "official", False)
+            min_hw = (rt.sym["Hi"], rt.sym["Wi"]) if fast else None
             try:
                 pairs = self._decode_all(images, min_hw)
             except FrameError as err:

@@ -103,7 +103,9 @@ class Settings(BaseSettings):
     fast_decode: bool = Field(
         default=True,
         description="decode large JPEGs at 1/2, 1/4 or 1/8 scale (libjpeg DCT scaling) when "
-        "that still covers the model input size; false: full decode, then resize",
+        "that still covers the model input size; false: full decode, then resize (always "
+        "for a model converted from the official checkpoint, whose pipeline resizes the full "
+        "image)",
     )
     decode_threads: int = Field(
         default=0,
