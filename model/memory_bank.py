@@ -4,7 +4,9 @@ Each track slot keeps its last ``L`` memory entries (newest last) with a validit
 whose newest entry is valid refines its decoder output embedding by attending to its own memory
 (one query, ``L`` keys), then a residual FFN; the result is the agent query Q_A of the slot.
 ``memory_entry = save_proj(Q_A)`` is what the runtime (and training) appends to the slot's
-memory for the next frame. Official names: ``save_proj``, ``temporal_attn``,
+memory for the next frame: every frame for the project's models; for models with the official
+conventions on the official schedule (a track's birth frame, then every 4th frame:
+``uniad.runtime.tracker.update_tracks_official``). Official names: ``save_proj``, ``temporal_attn``,
 ``temporal_fc1/fc2``, ``temporal_norm1/norm2``.
 """
 

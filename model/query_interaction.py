@@ -9,7 +9,10 @@ and of the content query. Official names: ``self_attn``, ``linear1/2``, ``norm1/
 One deliberate difference from the official code (docs/MODEL.md, "TrackFormer"): the content
 update's residual base is the slot's decoder output embedding (the ``query_feat`` input of the
 ``track_update`` graph) where the official code adds to the slot's previous content query;
-the exported graph contract carries the output embedding, not the previous query.
+the exported graph contract carries the output embedding, not the previous query. Models with
+the official conventions (``uniad convert``) add it to the previous query as the official code
+does: their ``track_update`` graph takes the slots' input content queries (``query_content``,
+``model.graphs.OfficialTrackUpdateGraph``) as the residual base.
 """
 
 from __future__ import annotations

@@ -20,6 +20,10 @@ Rules (values from ``uniad.conventions``):
 - A live slot is reported (and forecast) when its score is >= ``TRACK_OUTPUT_SCORE``.
 
 Symbols: Nd detection queries, Nt slots, Nq = Nd + Nt candidates (detections first).
+
+Models with the official conventions use the official tracker instead
+(``update_tracks_official``: UniAD's RuntimeTrackerBase and the MemoryBank's save schedule;
+``output_order_official``; ``push_memory_where``).
 """
 
 from __future__ import annotations
