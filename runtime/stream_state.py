@@ -169,7 +169,9 @@ class StreamState:
       ``track_scores`` (Nt,) float32, ``track_labels`` (Nt,) int64 (index into CLASSES),
       ``track_boxes`` (Nt, 9) float32 (BOX_FIELDS, ego frame of the last frame),
       ``track_missed_s`` (Nt,) float64 seconds since the slot's score was last >= the output
-      threshold
+      threshold (official-conventions models: the official miss count and memory save period,
+      packed as ``misses * 4 + period``, ``uniad.runtime.tracker.official_counters``; their
+      ``track_boxes`` are in the LiDAR frame)
     - ``memory`` (Nt, L, D) float32 and ``memory_mask`` (Nt, L) float32: memory bank, newest last
 
     BEV and ego motion: ``prev_bev`` (HW, D) float32 with ``prev_bev_valid``; ``official_prev``
