@@ -220,9 +220,10 @@ def base() -> UniADConfig:
     return UniADConfig(name="base", bev=BEVConfig(sca_max_queries=12000))
 
 
-#: track slots of ``official()`` (random official-layout weights reach ~150 live tracks by the
-#: third frame; trained weights on nuScenes far fewer)
-OFFICIAL_TRACK_CAPACITY = 256
+#: track slots of ``official()``: the official tracker keeps every track until 5 misses and
+#: births without limit (random official-layout weights on a 6-keyframe scene: 289 live tracks at
+#: the sixth keyframe; trained weights on nuScenes far fewer); motion / occupancy get as many rows
+OFFICIAL_TRACK_CAPACITY = 512
 
 
 def official(resize_hw: tuple[int, int] = NUSCENES_IMAGE_HW) -> UniADConfig:
