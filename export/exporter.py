@@ -179,61 +179,6 @@ def _simplify(model: onnx.ModelProto) -> onnx.ModelProto:
     return onnxscript.optimizer.optimize(model)
 
 
-def export_graph(
-    module: torch.nn.Module,
-    cfg: Any,
-    name: str,
-    out_dir: str | Path,
-    *,
-    opset: int = 17,
-    simplify: bool = False,
-    specs: dict[str, Any] | None = None,
-) -> str:
-    """Export one task graph to ``out_dir/<name>.onnx`` with every check of :func:`export_model`
-    (the contract's I/O, standard operators only, ``onnx.checker`` full check, metadata); returns
-    which exporter ran. ``module`` is ``uniad.model.graphs.build_graphs(model)[name]``, traced on
-    ``example_inputs(cfg, name)``; ``specs``: ``graph_specs(cfg.to_dict())`` when already made.
-    One graph alone has no manifest (``export_model`` writes it for the full set).
-    """
-    from uniad.model.graphs import example_inputs
-
-    cfg_dict = cfg.to_dict()
-    spec = (specs or graph_specs(cfg_dict))[name]
-    path = Path(out_dir) / f"{name}.onnx"
-    module = module.eval()
-    args = tuple(example_inputs(cfg, name))
-    with torch.inference_mode(False), torch.no_grad():
-        exporter = _export_one(
-            module,
-            args,
-            path,
-            [n for n, _, _ in spec["inputs"]],
-            [n for n, _, _ in spec["outputs"]],
-            opset,
-        )
-    proto = onnx.load(str(path))
-    if simplify:
-        proto = _simplify(proto)
-    proto.graph.name = name
-    conform_io(proto, spec)
-    bad = non_standard_ops(proto)
-    if bad:
-        raise ExportError(
-            f"graph {name!r} uses non-standard operators {bad}; only ai.onnx is allowed"
-        )
-    set_metadata(
-        proto,
-        {
-            "uniad_model": f"uniad-{cfg_dict['name']}",
-            "uniad_config": cfg_dict["name"],
-            "uniad_graph": name,
-            "uniad_exporter": exporter,
-        },
-    )
-    _save_checked(proto, path)
-    return exporter
-
-
 def export_model(
     model: torch.nn.Module,
     cfg: Any,
@@ -255,7 +200,7 @@ def export_model(
     ``opset`` must be >= 17 (LayerNormalization, GridSample). ``simplify`` runs onnxscript's
     optimizer on each graph after export. Raises :class:`ExportError` naming the failing graph.
     """
-    from uniad.model.graphs import build_graphs
+    from uniad.model.graphs import build_graphs, example_inputs
 
     if opset < 17:
         raise ExportError(f"opset {opset} is too old; GridSample and LayerNormalization need >= 17")
@@ -274,10 +219,40 @@ def export_model(
     bar = tqdm(GRAPHS, desc="export", unit="graph", disable=not progress)
     for name in bar:
         bar.set_postfix_str(name)
-        exporters[name] = export_graph(
-            modules[name], cfg, name, out, opset=opset, simplify=simplify, specs=specs
+        module = modules[name].eval()
+        args = tuple(example_inputs(cfg, name))
+        spec = specs[name]
+        path = out / f"{name}.onnx"
+        with torch.inference_mode(False), torch.no_grad():
+            exporters[name] = _export_one(
+                module,
+                args,
+                path,
+                [n for n, _, _ in spec["inputs"]],
+                [n for n, _, _ in spec["outputs"]],
+                opset,
+            )
+        proto = onnx.load(str(path))
+        if simplify:
+            proto = _simplify(proto)
+        proto.graph.name = name
+        conform_io(proto, spec)
+        bad = non_standard_ops(proto)
+        if bad:
+            raise ExportError(
+                f"graph {name!r} uses non-standard operators {bad}; only ai.onnx is allowed"
+            )
+        set_metadata(
+            proto,
+            {
+                "uniad_model": f"uniad-{cfg_dict['name']}",
+                "uniad_config": cfg_dict["name"],
+                "uniad_graph": name,
+                "uniad_exporter": exporters[name],
+            },
         )
-        files[name] = f"{name}.onnx"
+        _save_checked(proto, path)
+        files[name] = path.name
     kinds = sorted(set(exporters.values()))
     manifest = build_manifest(
         out,
