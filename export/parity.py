@@ -21,6 +21,7 @@ import numpy as np
 
 from uniad.conventions import CAMERAS, default_rig
 from uniad.geometry import yaw_to_quat
+from uniad.graph_spec import GRAPHS
 from uniad.runtime.backend import Backend
 from uniad.runtime.orchestrator import Frame, Runtime
 from uniad.wire import rle_decode
@@ -47,6 +48,8 @@ def graph_parity(
     worst: dict[str, dict[str, dict[str, float]]] = {}
     for trace in traces:
         for graph, io in trace.items():
+            if graph not in GRAPHS:  # the runtime's own stages (prepare, tracker)
+                continue
             a = reference.run(graph, io["inputs"])
             b = other.run(graph, io["inputs"])
             w = worst.setdefault(graph, {})

@@ -35,6 +35,7 @@ def record(models: Path, data: Path, out: Path, frames: int, scene: str | None) 
     ``out/GRAPH.npz`` with each graph's inputs of the last frame. Returns the graph names."""
     from uniad.dataset import NuScenesDataset
     from uniad.frame import scene_frames
+    from uniad.graph_spec import GRAPHS
     from uniad.runtime.orchestrator import Runtime
 
     ds = NuScenesDataset(str(data))
@@ -50,9 +51,10 @@ def record(models: Path, data: Path, out: Path, frames: int, scene: str | None) 
         state, _ = rt.step(state, fr, trace=trace)
     rt.close()
     out.mkdir(parents=True, exist_ok=True)
-    for graph, io in trace.items():
-        np.savez(out / f"{graph}.npz", **io["inputs"])
-    return list(trace)
+    graphs = [g for g in trace if g in GRAPHS]  # not the runtime's own stages (prepare, ...)
+    for graph in graphs:
+        np.savez(out / f"{graph}.npz", **trace[graph]["inputs"])
+    return graphs
 
 
 def profile(
