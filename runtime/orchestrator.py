@@ -100,6 +100,7 @@ from uniad.runtime.tracker import (
 from uniad.runtime.validation import (
     CameraCalibration,
     FrameError,
+    check_can_signals,
     check_command,
     check_image_sizes,
     check_images,
@@ -358,6 +359,7 @@ class Runtime:
         pos, quat = check_pose(frame.ego_translation, frame.ego_rotation)
         if frame.scene is not None and not isinstance(frame.scene, str):
             raise FrameError("bad_scene", f"scene must be a string or null, got {frame.scene!r}")
+        signals = check_can_signals(frame.can_signals)
         calib = parse_calibration(frame.calibration) if frame.calibration is not None else None
         calib = calib or state.calibration
         if calib is None:
@@ -386,7 +388,7 @@ class Runtime:
         p2c = np.eye(4) if prev_pose is None else prev2curr(prev_pose, ego2global)
         shift = None
         if self.official:
-            can, shift = self._official_can_bus(new, ego2global, pos, quat, dt)
+            can, shift = self._official_can_bus(new, ego2global, pos, quat, dt, signals)
             # the official model's track references live in the LiDAR frame
             p2c = np.linalg.inv(self.lidar2ego) @ p2c @ self.lidar2ego
         else:
@@ -408,14 +410,16 @@ class Runtime:
         pos: np.ndarray,
         quat: np.ndarray,
         dt: float,
+        signals: Mapping[str, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The model ``can_bus`` of an official model and its BEV alignment; updates
-        ``new.official_prev`` (``uniad.official``: signals from the poses by backward
-        differences, then ``forward_test``'s deltas)."""
+        ``new.official_prev`` (``uniad.official``: the frame's CAN ``signals`` where it sent
+        them, else signals from the poses by backward differences; then ``forward_test``'s
+        deltas)."""
         op = new.official_prev
         prev_pose = new.prev_ego2global
         prev_vel = op[4:7].copy() if op[7] else None
-        sig = motion_signals_step(ego2global, prev_pose, dt, prev_vel)
+        sig = signals or motion_signals_step(ego2global, prev_pose, dt, prev_vel)
         raw = can_bus_raw(pos, quat, sig["velocity"], sig["acceleration"], sig["rotation_rate"])
         can, prev_pos, prev_angle = can_bus_delta(raw, op[0:3], float(op[3]))
         op[0:3], op[3] = prev_pos, prev_angle

@@ -294,6 +294,32 @@ def check_pose(translation: Any, rotation: Any) -> tuple[np.ndarray, np.ndarray]
     return t, q
 
 
+#: The frame's CAN signals (``Frame.can_signals``): names, and the largest magnitude accepted.
+CAN_SIGNALS: tuple[str, ...] = ("velocity", "acceleration", "rotation_rate")
+MAX_CAN_SIGNAL = 1e3
+
+
+def check_can_signals(signals: Any) -> dict[str, np.ndarray] | None:
+    """``None``, or exactly ``{"velocity", "acceleration", "rotation_rate"}`` with 3 finite
+    floats each (|value| <= 1e3; m/s, m/s^2, rad/s) -> float64 arrays; raises ``bad_can_bus``."""
+    if signals is None:
+        return None
+    if not isinstance(signals, Mapping) or set(signals) != set(CAN_SIGNALS):
+        got = sorted(signals) if isinstance(signals, Mapping) else type(signals).__name__
+        raise FrameError(
+            "bad_can_bus",
+            f"can_bus must have exactly {', '.join(CAN_SIGNALS)} (3 floats each, ego frame), "
+            f"got {got}",
+        )
+    out = {k: _finite_array(signals[k], (3,), f"can_bus {k}", "bad_can_bus") for k in CAN_SIGNALS}
+    for k, v in out.items():
+        if float(np.abs(v).max()) > MAX_CAN_SIGNAL:
+            raise FrameError(
+                "bad_can_bus", f"can_bus {k} {v.tolist()} exceeds {MAX_CAN_SIGNAL:g} in magnitude"
+            )
+    return out
+
+
 def check_command(command: Any) -> int:
     """Official command index of ``"right" | "left" | "straight"``; raises ``bad_command``."""
     if command not in COMMANDS:

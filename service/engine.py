@@ -435,6 +435,7 @@ class Engine:
                 reset=meta.reset,
                 calibration=calibration,
                 image_sizes={c: p[1] for c, p in pairs.items()},
+                can_signals=meta.can_bus.model_dump() if meta.can_bus else None,
             )
             try:
                 new_state, result = rt.step(

@@ -155,6 +155,16 @@ class EgoPose(BaseModel):
         return _unit_quaternion(v)
 
 
+class CanSignals(BaseModel):
+    """The ego's CAN bus signals at a frame, ego frame (nuScenes ``can_bus`` pose message)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    velocity: Vec3 = Field(description="m/s")
+    acceleration: Vec3 = Field(description="m/s^2")
+    rotation_rate: Vec3 = Field(description="rad/s")
+
+
 #: Longest ``FrameMeta.request_id`` (issue 29 part D).
 MAX_REQUEST_ID = 128
 
@@ -176,6 +186,11 @@ class FrameMeta(BaseModel):
     )
     include_map: bool = Field(default=False, description="add the online map to the result")
     include_occupancy: bool = Field(default=True, description="run OccFormer and add occupancy")
+    can_bus: CanSignals | None = Field(
+        default=None,
+        description="the ego's CAN signals at this frame; an official-conventions model puts "
+        "them in its can_bus input (without them: estimated from the poses); others ignore them",
+    )
     # issue 29 part D: a client-chosen id echoed in the result (and zenoh error objects)
     request_id: str | None = Field(
         default=None,

@@ -28,7 +28,10 @@ class Frame:
     ``scene``: optional scene name (a change resets the stream); ``reset``: start over;
     ``calibration``: optional inline rig (replaces the stream's from this frame on);
     ``image_sizes``: optional camera -> (h, w) the images were sent at, when they were decoded
-    smaller than that (``decode_image(data, min_hw)``); the intrinsics are for those sizes.
+    smaller than that (``decode_image(data, min_hw)``); the intrinsics are for those sizes;
+    ``can_signals``: optional ``{"velocity", "acceleration", "rotation_rate"}``, each 3 floats in
+    the ego frame (m/s, m/s^2, rad/s): the CAN bus signals an official-conventions model puts in
+    its ``can_bus`` (without them they are estimated from the poses; other models ignore them).
     """
 
     images: Mapping[str, np.ndarray]
@@ -40,6 +43,7 @@ class Frame:
     reset: bool = False
     calibration: Mapping[str, Any] | None = None
     image_sizes: Mapping[str, tuple[int, int]] | None = None
+    can_signals: Mapping[str, Any] | None = None
 
 
 def pose_json(m: np.ndarray) -> dict[str, list[float]]:

@@ -20,31 +20,7 @@ from uniad.official import (
     resize_scale,
 )
 
-RESIZE_HW = (120, 224)  # padded to the network input 128 x 224
-
-
-@pytest.fixture(scope="module")
-def official_small(tmp_path_factory):
-    from uniad.export.exporter import export_model
-    from uniad.export.manifest import write_manifest
-    from uniad.model.config import nano
-    from uniad.model.uniad import build_uniad
-
-    cfg = nano()
-    cfg.name = "nano-official"
-    cfg.conventions = "official"
-    cfg.image_resize_hw = RESIZE_HW
-    cfg.image_size_hw = (128, 224)
-    torch.manual_seed(0)
-    model = build_uniad(cfg).eval()
-    out = tmp_path_factory.mktemp("official_small")
-    manifest = export_model(model, cfg, out, progress=False, bf16_graphs=())
-    manifest["runtime"]["lidar2ego"] = {
-        "translation": [0.9, 0.0, 1.8],
-        "rotation": [0.7071067811865476, 0.0, 0.0, -0.7071067811865476],
-    }
-    write_manifest(out, manifest)
-    return out, model
+RESIZE_HW = (120, 224)  # official_small (tests/fixtures/official.py): padded to 128 x 224
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +32,8 @@ def traced(official_small, small_world, tmp_path_factory):
     return np.load(out)
 
 
-def test_trace_writes_the_official_keys(traced):
+def test_trace_writes_the_official_keys(traced, official_small):
+    assert tuple(official_small[1].config.image_resize_hw) == RESIZE_HW
     for k in range(3):
         p = f"f{k}/"
         assert traced[p + "in/lidar2img"].shape == (6, 4, 4)
