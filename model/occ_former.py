@@ -9,18 +9,25 @@ the skip. Instance occupancy O_t = (per-agent occupancy features) x (decoded den
 BEV resolution), the paper's matrix product. Parameter names follow the official ``OccHead``
 (``occ_head.*``); the shapes equal the official ones in ``base``.
 
-Differences from the official code, on purpose: the official ``BevFeatureSlicer`` (resampling
-the 0.512 m BEV onto a 0.5 m grid) is not needed because the occupancy targets live on the model's
-own BEV grid; the agent position embedding is the head's own ``boxes_query_embedding_layer``
-(official: the motion head's layer, detached; convert by copying that tensor); invalid agent
-slots are masked out of the cross-attention and get logits ``INVALID_LOGIT``; up-sampling uses
-explicit output sizes so that odd grids (nano: 25 -> 13 -> 25) work with fixed shapes.
+The official ``BevFeatureSlicer`` resamples the 0.512 m BEV bilinearly onto the occupancy grid
+(official: 200 x 200 cells of 0.5 m over +-50 m) before the projection; ``occ_grid`` gives that
+grid (``build_occ_head``: the official one for official conventions) and ``BEVSlicer`` does the
+resampling; without it (project conventions) the occupancy lives on the model's own BEV grid.
+
+Differences from the official code, on purpose: the agent position embedding is the head's own
+``boxes_query_embedding_layer`` of the box centres (official: the motion head's layer, detached,
+on the same centres; convert by copying that tensor); the agents are fixed slots with a mask
+(the official code takes only the vehicle tracks: a slot the mask excludes is left out of the
+cross-attention exactly as if it were absent) and invalid slots get logits ``INVALID_LOGIT``;
+up-sampling uses explicit output sizes so that odd grids (nano: 25 -> 13 -> 25) work with
+fixed shapes.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -35,6 +42,7 @@ from uniad.model.layers import (
     embedding_mlp,
     pos2posemb2d,
 )
+from uniad.official_planning import OCC_GRID
 
 #: Occupancy logit of invalid agent slots (sigmoid ~ 2e-9).
 INVALID_LOGIT = -20.0
@@ -43,6 +51,55 @@ INVALID_LOGIT = -20.0
 def _half(n: int) -> int:
     """Size after one stride-2 3x3 conv with padding 1 (= the padded 2x2 max-pool skip)."""
     return (n + 1) // 2
+
+
+def _axis_taps(src_min: float, src_res: float, n_src: int, centres: np.ndarray) -> tuple:
+    """Linear-interpolation taps along one axis: for every destination cell centre (metres) the
+    two source cells around it and their weights; a tap outside the source grid gets weight 0
+    (zero padding) and a clamped index. Source cell i has its centre at src_min + (i + 0.5) res.
+
+    Returns (i0, i1) int64 (n,), (w0, w1) float32 (n,).
+    """
+    p = (np.asarray(centres, dtype=np.float64) - src_min) / src_res - 0.5  # continuous index
+    i0 = np.floor(p).astype(np.int64)
+    w1 = p - i0
+    w0 = 1.0 - w1
+    i1 = i0 + 1
+    w0 = np.where((i0 >= 0) & (i0 < n_src), w0, 0.0)
+    w1 = np.where((i1 >= 0) & (i1 < n_src), w1, 0.0)
+    i0, i1 = np.clip(i0, 0, n_src - 1), np.clip(i1, 0, n_src - 1)
+    return i0, i1, w0.astype(np.float32), w1.astype(np.float32)
+
+
+class BEVSlicer(nn.Module):
+    """Bilinear resampling of a BEV feature map from grid ``src`` onto the cell centres of grid
+    ``dst`` with zero padding outside ``src`` (the official ``BevFeatureSlicer``:
+    ``grid_sample(align_corners=True)`` at the centres, which for centred grids is this
+    formula). Separable: two gathers and weighted sums (plain ONNX Gather / Mul / Add).
+    """
+
+    def __init__(self, src: BEVGrid, dst: BEVGrid) -> None:
+        super().__init__()
+        self.src, self.dst = src, dst
+        xs = dst.x_min + (np.arange(dst.nx) + 0.5) * dst.res_x
+        ys = dst.y_min + (np.arange(dst.ny) + 0.5) * dst.res_y
+        for axis, (lo, res, n, c) in {
+            "x": (src.x_min, src.res_x, src.nx, xs),
+            "y": (src.y_min, src.res_y, src.ny, ys),
+        }.items():
+            i0, i1, w0, w1 = _axis_taps(lo, res, n, c)
+            self.register_buffer(f"{axis}_i0", torch.from_numpy(i0), persistent=False)
+            self.register_buffer(f"{axis}_i1", torch.from_numpy(i1), persistent=False)
+            self.register_buffer(f"{axis}_w0", torch.from_numpy(w0), persistent=False)
+            self.register_buffer(f"{axis}_w1", torch.from_numpy(w1), persistent=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, C, src.ny, src.nx) -> (B, C, dst.ny, dst.nx)."""
+        x = (
+            x.index_select(2, self.y_i0) * self.y_w0[:, None]
+            + x.index_select(2, self.y_i1) * self.y_w1[:, None]
+        )
+        return x.index_select(3, self.x_i0) * self.x_w0 + x.index_select(3, self.x_i1) * self.x_w1
 
 
 class SimpleConv2d(nn.Module):
@@ -207,13 +264,15 @@ class OccHead(nn.Module):
         embed_dims: D of the queries and the BEV.
         hidden_dim: C, the occupancy feature width (official ``bev_proj_dim``).
         steps: T_o blocks (now and T_o - 1 future steps).
-        grid: the BEV grid (H x W of ``bev`` and of the output).
+        grid: the BEV grid (H x W of ``bev``; also of the output without ``occ_grid``).
         feat_downsample: dense features at 1/this (power of two).
         attn_downsample: pixel-agent attention at 1/this (= 2 * feat_downsample).
         num_heads, ffn_dim: of the pixel-agent transformer layers.
         mask_threshold: sigmoid threshold of the attention mask.
         bev_proj_layers: convolutions of ``bev_light_proj`` (4 in the official base).
         dropout: of the transformer layers.
+        occ_grid: the occupancy grid of the output (the official 0.5 m grid over +-50 m);
+            ``bev`` is resampled onto it first (``BEVSlicer``). None: ``grid``.
     """
 
     def __init__(
@@ -230,6 +289,7 @@ class OccHead(nn.Module):
         mask_threshold: float = 0.5,
         bev_proj_layers: int = 4,
         dropout: float = 0.1,
+        occ_grid: BEVGrid | None = None,
     ) -> None:
         super().__init__()
         if feat_downsample < 1 or feat_downsample & (feat_downsample - 1):
@@ -242,7 +302,10 @@ class OccHead(nn.Module):
         d, c = embed_dims, hidden_dim
         self.embed_dims, self.hidden_dim, self.steps = d, c, steps
         self.grid = grid
-        self.bev_hw = (grid.ny, grid.nx)
+        self.bev_in_hw = (grid.ny, grid.nx)  # of the input BEV
+        self.occ_grid = occ_grid or grid
+        self.bev_hw = self.occ_grid.shape  # of the occupancy (output)
+        self.slicer = BEVSlicer(grid, occ_grid) if occ_grid not in (None, grid) else None
         self.mask_threshold = mask_threshold
         n_down = int(math.log2(feat_downsample))
         sizes = [self.bev_hw]
@@ -294,9 +357,9 @@ class OccHead(nn.Module):
             agent_mask: (B, Na) 1.0 = valid slot.
 
         Returns:
-            ``occ_logits`` (B, Na, T_o, H, W) instance occupancy logits at t, t+0.5 .. (invalid
-            slots: ``INVALID_LOGIT``); ``mask_logits`` (B, Na, T_o, H, W) the attention-mask
-            predictions (bilinearly up-sampled), for the auxiliary loss.
+            ``occ_logits`` (B, Na, T_o, Ho, Wo) instance occupancy logits at t, t+0.5 .. on
+            ``occ_grid`` (invalid slots: ``INVALID_LOGIT``); ``mask_logits`` (B, Na, T_o, Ho,
+            Wo) the attention-mask predictions (bilinearly up-sampled), for the auxiliary loss.
         """
         b, na, d = agent_queries.shape
         h, w = self.bev_hw
@@ -307,7 +370,9 @@ class OccHead(nn.Module):
         ins = self.mode_fuser(motion_queries).max(dim=2)[0]  # (B, Na, C)
         ins = self.multi_query_fuser(torch.cat([ins, agent_queries, pos], dim=-1))  # (B, Na, C)
 
-        state = bev.transpose(1, 2).reshape(b, d, h, w)  # (B, D, H, W)
+        state = bev.transpose(1, 2).reshape(b, d, *self.bev_in_hw)  # (B, D, H, W)
+        if self.slicer is not None:
+            state = self.slicer(state)  # (B, D, Ho, Wo)
         state = self.base_downscale(self.bev_light_proj(state))  # (B, C, h4, w4)
         last = state
         states, mask_embeds, mask_logits = [], [], []
@@ -346,8 +411,10 @@ class OccHead(nn.Module):
 
 
 def build_occ_head(cfg: UniADConfig) -> OccHead:
-    """The OccFormer head of a config."""
+    """The OccFormer head of a config; official conventions put its output on the official
+    occupancy grid (``uniad.official_planning.OCC_GRID``)."""
     o = cfg.occ
+    occ_grid = OCC_GRID if cfg.conventions == "official" else None
     return OccHead(
         embed_dims=cfg.embed_dims,
         hidden_dim=o.hidden_dim,
@@ -358,4 +425,5 @@ def build_occ_head(cfg: UniADConfig) -> OccHead:
         num_heads=o.num_heads,
         ffn_dim=o.ffn_dim,
         mask_threshold=o.mask_threshold,
+        occ_grid=occ_grid,
     )
