@@ -44,6 +44,11 @@ from uniad.model.layers import (
     reg_branch,
 )
 
+#: The official ``anchor_coordinate_transform`` / ``trajectory_coordinate_transform`` turn the
+#: agent-frame anchors into the scene by ``yaw - 3.1415953`` of each official box (a constant
+#: kept from mmdet3d's older box yaw convention; not exactly pi).
+OFFICIAL_ANCHOR_YAW_OFFSET = 3.1415953
+
 
 def rotate(xy: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
     """Rotate points (..., 2) counter-clockwise by the angle with ``cos``/``sin`` (...)."""
@@ -342,7 +347,7 @@ class MotionHead(nn.Module):
         map_boxes: Tensor,
         map_mask: Tensor,
     ) -> dict[str, Tensor]:
-        """Forecast K trajectories for every agent slot and the ego.
+        """Forecast K trajectories for every agent slot and the ego (project conventions).
 
         Args:
             bev: B, (B, H*W, D) row-major over (H, W).
@@ -361,22 +366,136 @@ class MotionHead(nn.Module):
             Q_ctx of the last layer; ``all_traj`` (L, B, Na+1, K, T, 5) and ``all_traj_logits``
             (L, B, Na+1, K) per layer, for the auxiliary losses. Row Na is the ego.
         """
-        b = agent_queries.shape[0]
+        ego_label = torch.zeros_like(agent_labels[:, :1])  # the ego is a car
+        map_pos = pos2posemb2d(map_boxes[..., :2], self.embed_dims // 2)  # (B, M, D)
+        layers, centre, _ = self._decode(
+            bev,
+            torch.cat([agent_queries, sdc_query], dim=1),
+            torch.cat([agent_boxes, sdc_box], dim=1),
+            torch.cat([agent_labels, ego_label], dim=1),
+            torch.cat([agent_mask, torch.ones_like(agent_mask[:, :1])], dim=1),
+            map_queries,
+            map_pos,
+            map_mask,
+            yaw_offset=0.0,
+        )
+        all_traj, all_logits = [], []
+        for raw, xy, logits, _ in layers:
+            all_traj.append(
+                torch.cat(
+                    [xy + centre[:, :, None, None, :], raw[..., 2:4], torch.tanh(raw[..., 4:5])],
+                    dim=-1,
+                )
+            )
+            all_logits.append(logits)
+        return {
+            "traj": all_traj[-1],
+            "traj_logits": all_logits[-1],
+            "motion_queries": layers[-1][3],
+            "all_traj": torch.stack(all_traj),
+            "all_traj_logits": torch.stack(all_logits),
+        }
+
+    def forward_official(
+        self,
+        bev: Tensor,
+        agent_queries: Tensor,
+        agent_boxes: Tensor,
+        agent_labels: Tensor,
+        agent_mask: Tensor,
+        sdc_query: Tensor,
+        sdc_box: Tensor,
+        sdc_label: Tensor,
+        map_queries: Tensor,
+        map_query_pos: Tensor,
+    ) -> dict[str, Tensor]:
+        """The official ``MotionHead.forward`` (official conventions, LiDAR frame).
+
+        Differences from ``forward``: the anchors are turned into the scene by the official
+        angle ``yaw - OFFICIAL_ANCHOR_YAW_OFFSET`` of each box (the official
+        ``anchor_coordinate_transform``, which keeps ``yaw - 3.1415953`` of mmdet3d's older box
+        convention), and the predicted goals back by its negative; the ego's anchor group is its
+        predicted class ``sdc_label`` (official ``sdc_track_bbox_results`` labels); the map keys
+        are all M thing queries with the seg head's learned ``query_pos`` as key position and no
+        mask; the outputs are the official ones.
+
+        Args:
+            bev: (B, H*W, D) row-major over (H, W) of the LiDAR-frame BEV grid.
+            agent_queries: (B, Na, D) the kept tracks' decoder output embeddings.
+            agent_boxes: (B, Na, 9) official decoded boxes (x, y, z, w, l, h, yaw, vx, vy),
+                LiDAR frame.
+            agent_labels: (B, Na) int64 predicted classes; agent_mask: (B, Na) 1.0 = a kept
+                track (the others are never attended and their rows are don't-care).
+            sdc_query: (B, 1, D); sdc_box: (B, 1, 9); sdc_label: (B, 1) int64.
+            map_queries: (B, M, D) the seg head's last location-decoder layer (all queries);
+            map_query_pos: (B, M, D) its learned query positions.
+
+        Returns:
+            ``traj`` (B, Na+1, K, T, 5): the official ``traj`` of the last layer: x, y offsets
+            from the agent's centre (LiDAR axes, metres, cumulative), sigma x, sigma y (exp),
+            rho (tanh); ``traj_scores`` (B, Na+1, K) log-softmax over the modes;
+            ``motion_queries`` (B, Na+1, K, D) the last layer's ``traj_query``;
+            ``track_query_pos`` (B, Na+1, D); ``all_traj`` (L, ...) and ``all_traj_scores``
+            (L, ...) per layer. Row Na is the ego.
+        """
+        mask = torch.cat([agent_mask, torch.ones_like(agent_mask[:, :1])], dim=1)
+        layers, _, track_query_pos = self._decode(
+            bev,
+            torch.cat([agent_queries, sdc_query], dim=1),
+            torch.cat([agent_boxes, sdc_box], dim=1),
+            torch.cat([agent_labels, sdc_label], dim=1),
+            mask,
+            map_queries,
+            map_query_pos,
+            None,
+            yaw_offset=OFFICIAL_ANCHOR_YAW_OFFSET,
+        )
+        all_traj, all_scores = [], []
+        for raw, xy, logits, _ in layers:
+            all_traj.append(
+                torch.cat([xy, torch.exp(raw[..., 2:4]), torch.tanh(raw[..., 4:5])], dim=-1)
+            )
+            all_scores.append(torch.log_softmax(logits, dim=-1))
+        return {
+            "traj": all_traj[-1],
+            "traj_scores": all_scores[-1],
+            "motion_queries": layers[-1][3],
+            "track_query_pos": track_query_pos,
+            "all_traj": torch.stack(all_traj),
+            "all_traj_scores": torch.stack(all_scores),
+        }
+
+    def _decode(
+        self,
+        bev: Tensor,
+        track_query: Tensor,
+        boxes: Tensor,
+        labels: Tensor,
+        mask: Tensor,
+        map_queries: Tensor,
+        map_pos: Tensor,
+        map_mask: Tensor | None,
+        yaw_offset: float,
+    ) -> tuple[list[tuple[Tensor, Tensor, Tensor, Tensor]], Tensor, Tensor]:
+        """The MotionFormer layers over A agents (the ego included).
+
+        track_query (B, A, D), boxes (B, A, 9) (x, y, ..., yaw at 6), labels (B, A) int64,
+        mask (B, A) 1 = attended; map_queries, map_pos (B, M, D), map_mask (B, M) or None (all
+        attended). The anchors are rotated into the scene by ``yaw - yaw_offset``.
+
+        Returns per layer (raw (B, A, K, T, 5) regression, xy (B, A, K, T, 2) cumulative
+        offsets from the agent centre, logits (B, A, K), query (B, A, K, D)), the centres
+        (B, A, 2) and track_query_pos (B, A, D).
+        """
+        b, a = track_query.shape[:2]
         k, steps, d = self.num_modes, self.steps, self.embed_dims
         dec = self.motionformer
-        track_query = torch.cat([agent_queries, sdc_query], dim=1)  # (B, A, D), A = Na + 1
-        boxes = torch.cat([agent_boxes, sdc_box], dim=1)  # (B, A, 9)
-        ego_label = torch.zeros_like(agent_labels[:, :1])  # the ego is a car (official)
-        labels = torch.cat([agent_labels, ego_label], dim=1).clamp(
-            0, self.label_to_group.numel() - 1
-        )
-        mask = torch.cat([agent_mask, torch.ones_like(agent_mask[:, :1])], dim=1)  # (B, A)
-        a = track_query.shape[1]
+        labels = labels.clamp(0, self.label_to_group.numel() - 1)
 
         centre = boxes[..., :2]  # (B, A, 2)
-        cos, sin = torch.cos(boxes[..., 6]), torch.sin(boxes[..., 6])  # (B, A)
+        angle = boxes[..., 6] - yaw_offset if yaw_offset else boxes[..., 6]
+        cos, sin = torch.cos(angle), torch.sin(angle)  # (B, A)
         track_query_pos = self._embed(self.boxes_query_embedding_layer, centre)  # (B, A, D)
-        map_pos = pos2posemb2d(map_boxes[..., :2], d // 2)  # (B, M, D), param-free
 
         # anchors of each agent's class group: (B, A, K, T, 2), agent frame
         group = self.label_to_group[labels]  # (B, A)
@@ -384,7 +503,7 @@ class MotionHead(nn.Module):
         learnable = self.learnable_motion_query_embedding.weight.view(self.num_groups, k, d)
         learnable_embed = learnable[group]  # (B, A, K, D)
         cos5, sin5 = cos[:, :, None, None], sin[:, :, None, None]
-        offset_anchors = rotate(agent_anchors, cos5, sin5)  # agent-centred, ego-oriented
+        offset_anchors = rotate(agent_anchors, cos5, sin5)  # agent-centred, scene-oriented
         centre4 = centre[:, :, None, :]  # (B, A, 1, 2)
         agent_level_embedding = self._embed(
             self.agent_level_embedding_layer, agent_anchors[..., -1, :]
@@ -404,7 +523,7 @@ class MotionHead(nn.Module):
         agent_level_embedding = dec.intention_interaction_layers(agent_level_embedding)
         static_intention = agent_level_embedding + scene_level_offset_embedding + learnable_embed
         query_embed = torch.zeros_like(static_intention)
-        all_traj, all_logits, states = [], [], []
+        out = []
         bev_cf = bev.transpose(1, 2).contiguous()  # (B, D, HW): one transpose for every layer
         for lid in range(self.num_layers):
             dynamic = dec.dynamic_embed_fuser(
@@ -435,14 +554,9 @@ class MotionHead(nn.Module):
                 )
             )  # (B, A, K, D)
             raw = self.traj_reg_branches[lid](query_embed).view(b, a, k, steps, 5)
-            xy = torch.cumsum(raw[..., :2], dim=3)  # offsets, agent-centred, ego-oriented
+            xy = torch.cumsum(raw[..., :2], dim=3)  # offsets, agent-centred, scene-oriented
             logits = self.traj_cls_branches[lid](query_embed).squeeze(-1)  # (B, A, K)
-            traj = torch.cat(
-                [xy + centre[:, :, None, None, :], raw[..., 2:4], torch.tanh(raw[..., 4:5])], dim=-1
-            )
-            all_traj.append(traj)
-            all_logits.append(logits)
-            states.append(query_embed)
+            out.append((raw, xy, logits, query_embed))
 
             # next layer's anchors: the predicted goal, in the three frames
             reference = xy.detach()
@@ -455,14 +569,7 @@ class MotionHead(nn.Module):
             scene_level_offset_embedding = self._embed(
                 self.scene_level_offset_embedding_layer, ep_offset
             )
-
-        return {
-            "traj": all_traj[-1],
-            "traj_logits": all_logits[-1],
-            "motion_queries": states[-1],
-            "all_traj": torch.stack(all_traj),
-            "all_traj_logits": torch.stack(all_logits),
-        }
+        return out, centre, track_query_pos
 
 
 def build_motion_head(cfg: UniADConfig) -> MotionHead:
