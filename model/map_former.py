@@ -14,24 +14,127 @@ Sub-module names follow the official tensors (``transformer.encoder.layers.N``,
 ``transformer.decoder.layers.N``, ``transformer.level_embeds``, ``transformer.reference_points``,
 ``query_embedding``, ``stuff_query``, ``cls_branches``, ``reg_branches``, ``reg_branches2``,
 ``cls_thing_branches``, ``cls_stuff_branches``, ``things_mask_head``, ``stuff_mask_head``).
-Documented differences (docs/MODEL.md): the final mask activation (the official applies ReLU and
-thresholds the raw value at 0.5; we output logits, threshold sigmoid at 0.5); the official
-attention has 4 levels on one BEV level, read by the CUDA kernel with 1-level strides, here all
-4 levels sample the BEV (``attn_levels``); the unused official ``seg_head.bev_embedding`` is absent.
+The unused official ``seg_head.bev_embedding`` is absent.
+
+Two behaviours (``official``):
+
+* project (``official=False``): mask logits (thresholded after a sigmoid), masks of all M thing
+  queries; with ``attn_levels`` > 1 every level samples the one BEV level (L * P points).
+* official (``official=True``, ``uniad convert``): what the official ``PansegformerHead``
+  computes. Its mask heads end in a ReLU (thresholded raw at 0.5 by the decode). Its
+  deformable attention has ``attn_levels`` = 4 on the one BEV level, which mmcv's CUDA kernel
+  reads with one-level strides (``one_level_read``): query q samples with the locations and
+  weights that query q // 4 computed (heads and levels of that row re-read as heads of q).
+  The checkpoint variant with one level (``uniad_base_e2e_seg_numlevel_1.pth``) is plain
+  deformable attention. The thing mask head runs on the ``OFFICIAL_MAP_THINGS`` best
+  (query, class) pairs of the location decoder (the official ``get_bboxes`` top-k), in that
+  order; the torch-free decode of the outputs is ``uniad.runtime.official_map``.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from uniad.graph_spec import OFFICIAL_MAP_THINGS
 from uniad.model.attention_fold import folded_scores, folded_values
 from uniad.model.config import UniADConfig
-from uniad.model.deformable_attention import MultiScaleDeformableAttention, project_channels_first
+from uniad.model.deformable_attention import (
+    MultiScaleDeformableAttention,
+    SpatialShapes,
+    linear_from_channels_first,
+    ms_deform_attn,
+    project_channels_first,
+)
 from uniad.model.layers import FFN, inverse_sigmoid, reg_branch, sine_positional_encoding
+
+
+def one_level_read(t: Tensor, batch: int, queries: int, per_query: int) -> Tensor:
+    """The first ``batch * queries * per_query`` numbers of ``t`` (contiguous, read in its
+    memory order), as ``(batch, queries, per_query)``.
+
+    This is how mmcv's CUDA kernel reads the sampling locations (``per_query`` = nH * 1 * P * 2)
+    and attention weights (nH * 1 * P) of an attention built with L levels but given one
+    spatial level: its strides come from the spatial shapes (one level), not from the (B, Q,
+    nH, L, P[, 2]) tensor. ``t`` holds the rows of ceil(B * Q / L) queries or more.
+    """
+    n = batch * queries * per_query
+    flat = t.reshape(-1)
+    if flat.shape[0] < n:
+        raise ValueError(f"one_level_read needs {n} numbers, the tensor holds {flat.shape[0]}")
+    return flat[:n].view(batch, queries, per_query)
+
+
+class OfficialSegAttention(MultiScaleDeformableAttention):
+    """The official seg head's mmcv ``MultiScaleDeformableAttention`` (same parameters).
+
+    With ``num_levels`` > 1 and one spatial level (the official ``uniad_base_e2e.pth``: 4
+    levels on the BEV) the sampling locations and weights are read with one-level strides
+    (``one_level_read``): with k = (q % L) * nH + h, query q, head h, point p uses the
+    location and weight that query q // L computed for head k // L, level k % L, point p
+    (q over the B * Q queries of the batch flattened); the weights are the softmax over the
+    L * P of that query and head, so q's P weights of a head do not sum to one. Only the first ceil(B * Q / L) queries' offsets and weights are computed. Otherwise
+    (levels equal to the spatial levels) it is plain deformable attention.
+
+    Forward as ``MultiScaleDeformableAttention`` with one queue: query (B, Q, D), value
+    (B, S, D) or channels first (B, D, S), reference_points (B, Q, 1, 2 | 4) -> (B, Q, D).
+    """
+
+    def sampling_official(
+        self, query: Tensor, reference_points: Tensor, spatial_shapes: SpatialShapes
+    ) -> tuple[Tensor, Tensor]:
+        """Locations (B, Q, nH, 1, P, 2) and normalised weights (B, Q, nH, 1, P) as the kernel
+        reads them, for a query with position added and one spatial level."""
+        b, nq, d = query.shape
+        nh, nl, npnt = self.num_heads, self.num_levels, self.num_points
+        rows = -(-(b * nq) // nl)  # queries whose rows the kernel reads
+        q_rows = query.reshape(1, b * nq, d)[:, :rows]
+        ref = reference_points.reshape(1, b * nq, *reference_points.shape[2:])[:, :rows]
+        loc = self.locations(q_rows, ref, list(spatial_shapes) * nl)  # (1, rows, nH, L, P, 2)
+        wts = self.attention_weights(q_rows).view(1, rows, nh, nl * npnt).softmax(-1)
+        loc = one_level_read(loc, b, nq, nh * npnt * 2).view(b, nq, nh, 1, npnt, 2)
+        wts = one_level_read(wts, b, nq, nh * npnt).view(b, nq, nh, 1, npnt)
+        return loc, wts
+
+    def forward(
+        self,
+        query: Tensor,
+        value: Tensor,
+        reference_points: Tensor,
+        spatial_shapes: SpatialShapes,
+        query_pos: Tensor | None = None,
+        identity: Tensor | None = None,
+        channels_first: bool = False,
+    ) -> Tensor:
+        if len(spatial_shapes) == self.num_levels:
+            return super().forward(
+                query,
+                value,
+                reference_points,
+                spatial_shapes,
+                query_pos=query_pos,
+                identity=identity,
+                channels_first=channels_first,
+            )
+        if len(spatial_shapes) != 1:
+            raise ValueError(
+                f"the official seg attention has {self.num_levels} levels; give it one "
+                f"spatial level or {self.num_levels}, not {len(spatial_shapes)}"
+            )
+        identity = query if identity is None else identity
+        if query_pos is not None:
+            query = query + query_pos
+        loc, wts = self.sampling_official(query, reference_points, spatial_shapes)
+        v = project_channels_first(self.value_proj, value, tokens=not channels_first)
+        v = v.view(v.shape[0], self.num_heads, -1, v.shape[2])  # (B, nH, Dh, S)
+        out = ms_deform_attn(
+            v, spatial_shapes, loc, wts, channels_first=True, out_channels_first=True
+        )  # (B, D, Q)
+        return identity + linear_from_channels_first(self.output_proj, out)
 
 
 class DecoderSelfAttention(nn.Module):
@@ -52,15 +155,24 @@ class DecoderSelfAttention(nn.Module):
 
 
 class DeformableEncoderLayer(nn.Module):
-    """Deformable self-attention over the BEV, norm, FFN, norm (``attentions.0``, ``norms``)."""
+    """Deformable self-attention over the BEV, norm, FFN, norm (``attentions.0``, ``norms``);
+    ``official``: the attention is ``OfficialSegAttention``."""
 
     def __init__(
-        self, *, embed_dims: int, num_heads: int, num_levels: int, num_points: int, ffn_dim: int
+        self,
+        *,
+        embed_dims: int,
+        num_heads: int,
+        num_levels: int,
+        num_points: int,
+        ffn_dim: int,
+        official: bool = False,
     ) -> None:
         super().__init__()
+        attn = OfficialSegAttention if official else MultiScaleDeformableAttention
         self.attentions = nn.ModuleList(
             [
-                MultiScaleDeformableAttention(
+                attn(
                     embed_dims=embed_dims,
                     num_heads=num_heads,
                     num_levels=num_levels,
@@ -78,16 +190,25 @@ class DeformableEncoderLayer(nn.Module):
 
 
 class DeformableDecoderLayer(nn.Module):
-    """Self-attention, norm, deformable cross-attention on the BEV, norm, FFN, norm."""
+    """Self-attention, norm, deformable cross-attention on the BEV, norm, FFN, norm;
+    ``official``: the cross-attention is ``OfficialSegAttention``."""
 
     def __init__(
-        self, *, embed_dims: int, num_heads: int, num_levels: int, num_points: int, ffn_dim: int
+        self,
+        *,
+        embed_dims: int,
+        num_heads: int,
+        num_levels: int,
+        num_points: int,
+        ffn_dim: int,
+        official: bool = False,
     ) -> None:
         super().__init__()
+        attn = OfficialSegAttention if official else MultiScaleDeformableAttention
         self.attentions = nn.ModuleList(
             [
                 DecoderSelfAttention(embed_dims=embed_dims, num_heads=num_heads),
-                MultiScaleDeformableAttention(
+                attn(
                     embed_dims=embed_dims,
                     num_heads=num_heads,
                     num_levels=num_levels,
@@ -111,7 +232,8 @@ class DeformableDecoderLayer(nn.Module):
 
 
 class SegTransformer(nn.Module):
-    """The official ``SegDeformableTransformer``: encoder + location decoder with box refinement."""
+    """The official ``SegDeformableTransformer``: encoder + location decoder with box refinement
+    (``official``: the official attention, ``OfficialSegAttention``)."""
 
     def __init__(
         self,
@@ -123,14 +245,16 @@ class SegTransformer(nn.Module):
         ffn_dim: int,
         encoder_layers: int,
         decoder_layers: int,
+        official: bool = False,
     ) -> None:
         super().__init__()
-        kw = dict(
+        kw: dict[str, Any] = dict(
             embed_dims=embed_dims,
             num_heads=num_heads,
             num_levels=num_levels,
             num_points=num_points,
             ffn_dim=ffn_dim,
+            official=official,
         )
         self.encoder = nn.Module()
         self.encoder.layers = nn.ModuleList(
@@ -184,12 +308,15 @@ class MaskAttention(nn.Module):
 
     ``linear_l1`` (nH -> nH, ReLU) and ``linear`` (nH -> 1) mix the heads' scaled dot products
     q.k over the BEV positions into one mask logit per (query, position). ``with_value=False`` is
-    the official ``AttentionTail`` (mask only: no ``v`` / ``proj``).
+    the official ``AttentionTail`` (mask only: no ``v`` / ``proj``). ``relu``: the official
+    ``linear`` ends in a ReLU (the mask is then a non-negative score, not a logit).
     """
 
-    def __init__(self, dim: int, num_heads: int, with_value: bool = True) -> None:
+    def __init__(
+        self, dim: int, num_heads: int, with_value: bool = True, relu: bool = False
+    ) -> None:
         super().__init__()
-        self.num_heads, self.scale = num_heads, (dim // num_heads) ** -0.5
+        self.num_heads, self.scale, self.relu = num_heads, (dim // num_heads) ** -0.5, relu
         self.q = nn.Linear(dim, dim)
         self.k = nn.Linear(dim, dim)
         if with_value:
@@ -239,6 +366,8 @@ class MaskAttention(nn.Module):
             flat = attn.reshape(b, nh, -1)  # (B, nH, N * L)
             mix = torch.relu(project_channels_first(self.linear_l1[0], flat))
             mask = project_channels_first(self.linear[0], mix).view(b, n, -1)  # (B, N, L)
+            if self.relu:
+                mask = torch.relu(mask)
         if not with_value or not hasattr(self, "v"):
             return None, mask
         p = attn.softmax(-1)
@@ -256,11 +385,11 @@ class MaskAttention(nn.Module):
 class MaskBlock(nn.Module):
     """Official ``Block``: [self-attn, norm3], mask attention, head_norm1, MLP, head_norm2."""
 
-    def __init__(self, dim: int, num_heads: int, self_attn: bool) -> None:
+    def __init__(self, dim: int, num_heads: int, self_attn: bool, relu: bool = False) -> None:
         super().__init__()
         self.has_self_attn = self_attn
         self.head_norm1 = nn.LayerNorm(dim, eps=1e-6)
-        self.attn = MaskAttention(dim, num_heads)
+        self.attn = MaskAttention(dim, num_heads, relu=relu)
         self.head_norm2 = nn.LayerNorm(dim, eps=1e-6)
         self.mlp = Mlp(dim, 4 * dim)
         if self_attn:
@@ -286,12 +415,17 @@ class MaskHead(nn.Module):
     Forward: query (B, N, D), query_pos (B, N, D) or None, memory (B, L, D), memory_cf the
     same (B, D, L) -> (final mask logits (B, N, L), per-block masks [(B, N, L)] (training
     only: empty in eval mode, where nothing reads them), per-block queries [(B, N, D)]).
+    ``relu``: the official masks (ReLU at the end of each mask, see ``MaskAttention``).
     """
 
-    def __init__(self, *, dim: int, num_heads: int, num_layers: int, self_attn: bool) -> None:
+    def __init__(
+        self, *, dim: int, num_heads: int, num_layers: int, self_attn: bool, relu: bool = False
+    ) -> None:
         super().__init__()
-        self.blocks = nn.ModuleList(MaskBlock(dim, num_heads, self_attn) for _ in range(num_layers))
-        self.attnen = MaskAttention(dim, num_heads, with_value=False)
+        self.blocks = nn.ModuleList(
+            MaskBlock(dim, num_heads, self_attn, relu) for _ in range(num_layers)
+        )
+        self.attnen = MaskAttention(dim, num_heads, with_value=False, relu=relu)
 
     def forward(
         self, query: Tensor, query_pos: Tensor | None, memory: Tensor, memory_cf: Tensor
@@ -315,6 +449,23 @@ class MaskHead(nn.Module):
         return final, masks, queries
 
 
+class Located(NamedTuple):
+    """What the encoder and the location decoder give (``MapFormer.locate``).
+
+    ``memory`` (B, HW, D) the encoded BEV, ``memory_cf`` the same (B, D, HW), ``query``
+    (B, M, D) the last decoder layer's queries, ``query_pos`` (B, M, D) the learned query
+    positions, ``cls`` and ``boxes`` per decoder layer: (B, M, MC) class logits and (B, M, 4)
+    normalised (cx, cy, w, h) boxes (x along columns, y along rows).
+    """
+
+    memory: Tensor
+    memory_cf: Tensor
+    query: Tensor
+    query_pos: Tensor
+    cls: list[Tensor]
+    boxes: list[Tensor]
+
+
 class MapFormer(nn.Module):
     """Panoptic SegFormer map head on the BEV.
 
@@ -324,8 +475,11 @@ class MapFormer(nn.Module):
         num_thing_queries: M; num_stuff_queries: S; num_thing_classes: MC.
         encoder_layers, location_layers, mask_layers, stuff_mask_layers: layer counts.
         num_heads, num_points, ffn_dim: attention sizes.
-        attn_levels: deformable-attention level count (all sample the one BEV level).
+        attn_levels: deformable-attention level count on the one BEV level (project: all
+            sample it; official: read with one-level strides, ``OfficialSegAttention``).
         mask_downsample: masks are average-pooled by this factor (Hm = H / factor).
+        official: the official head (module docstring): ``forward`` returns the official
+            outputs (``forward_official``); needs ``mask_downsample`` 1.
     """
 
     def __init__(
@@ -346,15 +500,22 @@ class MapFormer(nn.Module):
         ffn_dim: int,
         attn_levels: int = 1,
         mask_downsample: int = 1,
+        official: bool = False,
     ) -> None:
         super().__init__()
         if bev_h % mask_downsample or bev_w % mask_downsample:
             raise ValueError(
                 f"BEV {bev_h}x{bev_w} is not divisible by mask_downsample {mask_downsample}"
             )
+        if official and mask_downsample != 1:
+            raise ValueError(
+                f"the official map head predicts masks at the BEV resolution: mask_downsample "
+                f"must be 1, not {mask_downsample}"
+            )
         d = embed_dims
         self.embed_dims, self.bev_h, self.bev_w = d, bev_h, bev_w
         self.num_stuff, self.mask_downsample = num_stuff_queries, mask_downsample
+        self.num_thing_classes, self.official = num_thing_classes, official
         self.transformer = SegTransformer(
             embed_dims=d,
             num_heads=num_heads,
@@ -363,6 +524,7 @@ class MapFormer(nn.Module):
             ffn_dim=ffn_dim,
             encoder_layers=encoder_layers,
             decoder_layers=location_layers,
+            official=official,
         )
         self.query_embedding = nn.Embedding(num_thing_queries, 2 * d)  # [query_pos | query]
         self.stuff_query = nn.Embedding(num_stuff_queries, 2 * d)  # [query | query_pos]
@@ -376,10 +538,10 @@ class MapFormer(nn.Module):
         )
         self.cls_stuff_branches = nn.ModuleList(nn.Linear(d, 1) for _ in range(stuff_mask_layers))
         self.things_mask_head = MaskHead(
-            dim=d, num_heads=num_heads, num_layers=mask_layers, self_attn=False
+            dim=d, num_heads=num_heads, num_layers=mask_layers, self_attn=False, relu=official
         )
         self.stuff_mask_head = MaskHead(
-            dim=d, num_heads=num_heads, num_layers=stuff_mask_layers, self_attn=True
+            dim=d, num_heads=num_heads, num_layers=stuff_mask_layers, self_attn=True, relu=official
         )
         self.register_buffer(
             "pos", sine_positional_encoding(bev_h, bev_w, d // 2), persistent=False
@@ -409,21 +571,9 @@ class MapFormer(nn.Module):
             m = F.avg_pool2d(m, self.mask_downsample)
         return m
 
-    def forward(self, bev: Tensor) -> dict[str, Tensor | list[dict[str, Tensor]]]:
-        """Map thing/stuff predictions from the BEV.
-
-        Args:
-            bev: (B, HW, D) the BEV feature B.
-
-        Returns:
-            ``map_queries`` (B, M, D) Q_M (last location-decoder layer),
-            ``map_cls_logits`` (B, M, MC), ``map_boxes`` (B, M, 4) normalised (cx, cy, w, h) on the
-            BEV grid (x along columns, y along rows), ``map_thing_masks`` (B, M, Hm, Wm) logits,
-            ``map_stuff_masks`` (B, S, Hm, Wm) logits; in training also ``aux``: a list with one
-            dict per earlier location layer (``cls_logits``, ``boxes``) and ``aux_masks``: per
-            mask block ``thing_masks``, ``thing_cls_logits``, ``thing_boxes`` and per stuff block
-            ``stuff_masks``, ``stuff_cls_logits``.
-        """
+    def locate(self, bev: Tensor) -> Located:
+        """The encoder and the location decoder (the official ``PansegformerHead.forward``) of
+        the BEV feature B (B, HW, D)."""
         b = bev.shape[0]
         hw = (self.bev_h, self.bev_w)
         tr = self.transformer
@@ -450,7 +600,72 @@ class MapFormer(nn.Module):
             cls_all.append(self.cls_branches[lid](q))
             box_all.append(boxes)
             reference = boxes.detach()
+        return Located(memory, memory_cf, q, query_pos, cls_all, box_all)
 
+    def forward_official(self, bev: Tensor) -> dict[str, Tensor]:
+        """The official head (``forward_test`` up to the masks of ``get_bboxes``), batch 1.
+
+        Args:
+            bev: (1, HW, D) the BEV feature (the official ``bev_embed`` (HW, 1, D) transposed).
+
+        Returns (K = ``OFFICIAL_MAP_THINGS``, at most M * MC):
+            ``map_queries`` (1, M, D) and ``map_query_pos`` (1, M, D): the last decoder layer's
+            queries of all M thing queries and their learned positions (the official
+            ``args_tuple`` ``query`` and ``query_pos``, which the motion head takes);
+            ``map_cls_logits`` (1, M, MC), ``map_boxes`` (1, M, 4) normalised (cx, cy, w, h)
+            (x along columns, y along rows) of the last decoder layer;
+            ``map_thing_index`` (1, K) int64: the K best (query, class) pairs by sigmoid score,
+            best first, as flat indices query * MC + class (the official top-k);
+            ``map_thing_scores`` (1, K) their sigmoid scores;
+            ``map_thing_masks`` (1, K, H, W): the thing mask head on those queries (without
+            position), ReLU scores; ``map_stuff_masks`` (1, S, H, W) likewise for the stuff
+            queries (S = 1: drivable area).
+        """
+        if bev.shape[0] != 1:
+            raise ValueError(f"the official map head runs batch 1, got a batch of {bev.shape[0]}")
+        o = self.locate(bev)
+        memory, memory_cf, q = o.memory, o.memory_cf, o.query
+        cls, boxes = o.cls[-1], o.boxes[-1]
+        mc = self.num_thing_classes
+        k = min(OFFICIAL_MAP_THINGS, cls.shape[1] * mc)
+        scores, index = cls.sigmoid().reshape(1, -1).topk(k, dim=1)
+        thing_q = q.gather(1, (index // mc)[..., None].expand(-1, -1, q.shape[-1]))
+        thing_final, _, _ = self.things_mask_head(thing_q, None, memory, memory_cf)
+        d = self.embed_dims
+        sq = self.stuff_query.weight[None, :, :d]
+        spos = self.stuff_query.weight[None, :, d:]
+        stuff_final, _, _ = self.stuff_mask_head(sq, spos, memory, memory_cf)
+        return {
+            "map_queries": q,
+            "map_query_pos": o.query_pos,
+            "map_cls_logits": cls,
+            "map_boxes": boxes,
+            "map_thing_index": index,
+            "map_thing_scores": scores,
+            "map_thing_masks": self._masks(thing_final),
+            "map_stuff_masks": self._masks(stuff_final),
+        }
+
+    def forward(self, bev: Tensor) -> dict[str, Tensor | list[dict[str, Tensor]]]:
+        """Map thing/stuff predictions from the BEV (``official``: ``forward_official``).
+
+        Args:
+            bev: (B, HW, D) the BEV feature B.
+
+        Returns:
+            ``map_queries`` (B, M, D) Q_M (last location-decoder layer),
+            ``map_cls_logits`` (B, M, MC), ``map_boxes`` (B, M, 4) normalised (cx, cy, w, h) on the
+            BEV grid (x along columns, y along rows), ``map_thing_masks`` (B, M, Hm, Wm) logits,
+            ``map_stuff_masks`` (B, S, Hm, Wm) logits; in training also ``aux``: a list with one
+            dict per earlier location layer (``cls_logits``, ``boxes``) and ``aux_masks``: per
+            mask block ``thing_masks``, ``thing_cls_logits``, ``thing_boxes`` and per stuff block
+            ``stuff_masks``, ``stuff_cls_logits``.
+        """
+        if self.official:
+            return dict(self.forward_official(bev))
+        b = bev.shape[0]
+        d = self.embed_dims
+        memory, memory_cf, q, _, cls_all, box_all = self.locate(bev)
         thing_final, thing_masks, thing_queries = self.things_mask_head(q, None, memory, memory_cf)
         sq = self.stuff_query.weight[None, :, :d].expand(b, -1, -1)
         spos = self.stuff_query.weight[None, :, d:].expand(b, -1, -1)
@@ -507,4 +722,5 @@ def build_map_former(cfg: UniADConfig) -> MapFormer:
         ffn_dim=m.ffn_dim,
         attn_levels=m.attn_levels,
         mask_downsample=m.mask_downsample,
+        official=cfg.conventions == "official",
     )
