@@ -8,6 +8,12 @@ buffer, so they travel with every checkpoint. Plain numpy, no torch.
 
 Class groups follow the official ``group_id_list`` ([[0, 1, 2, 3, 4], [6, 7], [8], [5, 9]]):
 vehicles, two-wheelers, pedestrians, static objects.
+
+A converted official checkpoint keeps the anchors of the official anchors file as stored
+(``anchors_all``: groups in ``group_id_list`` order, modes in file order); its agent frame is
+the one the official model turns into the LiDAR frame by ``yaw - 3.1415953`` of each official
+box (``uniad.model.motion_former.OFFICIAL_ANCHOR_YAW_OFFSET``), and the ego takes the group of
+its predicted class.
 """
 
 from __future__ import annotations

@@ -11,10 +11,18 @@ Parameter names are the official ones (``motion_head.*`` of ``uniad_base_e2e.pth
 The attention, transformer layers, FFN, MLPs and the sine embedding ``pos2posemb2d`` are the
 shared ones of ``uniad.model.layers``.
 
-Frames: the ego frame of the current keyframe (x forward, y left). The agent frame has x along
-the agent's heading. Trajectories are predicted as per-step offsets, cumulative-summed, in the
-agent-centred ego-oriented frame ("scene-level offset"), and returned in absolute ego-frame
-metres.
+Frames (``forward``, project conventions): the ego frame of the current keyframe (x forward,
+y left). The agent frame has x along the agent's heading. Trajectories are predicted as per-step
+offsets, cumulative-summed, in the agent-centred ego-oriented frame ("scene-level offset"), and
+returned in absolute ego-frame metres.
+
+``forward_official`` (official conventions, a converted ``uniad_base_e2e.pth``) computes what the
+official ``MotionHead.forward`` computes, in the LiDAR frame: the anchors of the official
+anchors file (groups in ``group_id_list`` order, modes in file order) are turned into the scene
+by ``yaw - OFFICIAL_ANCHOR_YAW_OFFSET`` of each official box and the predicted goals back by its
+negative; the ego's anchor group is its predicted class; the map keys are all thing queries plus
+their learned positions, unmasked; the outputs are the official ones (offsets from the box
+centre, sigmas, rho; log-softmax mode scores).
 """
 
 from __future__ import annotations
