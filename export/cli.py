@@ -3,7 +3,7 @@
 ::
 
     uniad export --config NAME (--checkpoint CKPT | --random-init [--seed S]) --out DIR
-                 [--opset 17] [--simplify] [--parity-frames N]
+                 [--image-size HxW] [--opset 17] [--simplify] [--parity-frames N]
     uniad quantize [--models DIR] --out DIR [--data ROOT] [--frames N]
     uniad release --checkpoint CKPT --out DIR [--sca-max-queries N] [--bf16-graphs G1,G2|none]
     uniad convert --official PTH --anchors PKL [--image-size HxW] --out DIR
@@ -34,6 +34,14 @@ def register(subparsers: Any) -> None:
     src.add_argument("--random-init", action="store_true", help="export seeded random weights")
     p.add_argument("--seed", type=int, default=0, help="seed of --random-init (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument(
+        "--image-size",
+        default=None,
+        metavar="HxW",
+        help="network input size, each side a multiple of 32 (default: the config's, e.g. "
+        "928x1600 for base); the weights do not depend on it, a smaller size is faster and "
+        "sees less",
+    )
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17, default 17)")
     p.add_argument("--simplify", action="store_true", help="run onnxscript's optimizer per graph")
     p.add_argument(
@@ -145,6 +153,11 @@ def run_export(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     try:
+        hw = parse_hw(args.image_size, multiple=32) if args.image_size else None
+    except ValueError as e:
+        print(f"uniad export: --image-size: {e}", file=sys.stderr)
+        return 2
+    try:
         bf16 = parse_bf16_graphs(args.bf16_graphs)
         model, cfg, info = load_model(
             args.checkpoint, args.config, args.seed if args.random_init else 0
@@ -152,6 +165,8 @@ def run_export(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError, ExportError) as e:
         print(f"uniad export: {e}", file=sys.stderr)
         return 2
+    if hw is not None and tuple(cfg.image_size_hw) != hw:
+        model, cfg = with_image_size(model, cfg, hw)
     source = {
         "checkpoint": str(args.checkpoint) if args.checkpoint else None,
         "random_init_seed": args.seed if args.random_init else None,
@@ -234,15 +249,33 @@ def run_quantize(args: argparse.Namespace) -> int:
     return 0
 
 
-def parse_hw(text: str) -> tuple[int, int]:
-    """``"HxW"`` -> (H, W) with both in [32, 4096]; ValueError naming the expected form."""
+def parse_hw(text: str, multiple: int = 1) -> tuple[int, int]:
+    """``"HxW"`` -> (H, W) with both in [32, 4096] and multiples of ``multiple``; ValueError
+    naming the expected form."""
     try:
         h, w = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise ValueError(f"expected HxW such as 448x800, got {text!r}") from None
     if not (32 <= h <= 4096 and 32 <= w <= 4096):
         raise ValueError(f"image size {h}x{w} out of range: each side in [32, 4096]")
+    if h % multiple or w % multiple:
+        up = (-(-h // multiple) * multiple, -(-w // multiple) * multiple)
+        raise ValueError(
+            f"image size {h}x{w}: each side must be a multiple of {multiple} (the backbone's "
+            f"stride), e.g. {up[0]}x{up[1]}"
+        )
     return h, w
+
+
+def with_image_size(model: Any, cfg: Any, hw: tuple[int, int]) -> tuple[Any, Any]:
+    """The same weights in a model built for network input ``hw`` (H, W): ``(model, cfg)``."""
+    from uniad.model.uniad import build_uniad
+
+    cfg.image_size_hw = (int(hw[0]), int(hw[1]))
+    resized = build_uniad(cfg)
+    resized.load_state_dict(model.state_dict())
+    resized.eval()
+    return resized, cfg
 
 
 def run_convert(args: argparse.Namespace) -> int:

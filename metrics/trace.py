@@ -134,9 +134,11 @@ def trace(
     }
     state = None
     for k, (tok, frame, calib, l2e) in enumerate(tqdm(built, desc="trace", disable=not progress)):
-        rt.lidar2ego = l2e
         if state is None:
             state = rt.new_state(calib)
+        # the keyframe's own LIDAR_TOP calibration, as the stream's
+        state.lidar_extrinsic[:3] = l2e[:3, 3]
+        state.lidar_extrinsic[3:] = matrix_to_quat(l2e[:3, :3])
         tr: dict[str, Any] = {}
         state, result = rt.step(state, frame, trace=tr)
         p = f"f{k}/"

@@ -109,6 +109,7 @@ from uniad.runtime.validation import (
     decode_image,
     encoded_image_size,
     parse_calibration,
+    parse_lidar,
 )
 
 __all__ = [
@@ -264,14 +265,26 @@ class Runtime:
         }
         return out
 
-    def new_state(self, calibration: Mapping[str, Any] | None = None) -> StreamState:
-        """A fresh stream; ``calibration`` maps the six cameras to CameraCalibration / dicts.
+    def new_state(
+        self, calibration: Mapping[str, Any] | None = None, lidar: Mapping[str, Any] | None = None
+    ) -> StreamState:
+        """A fresh stream; ``calibration`` maps the six cameras to CameraCalibration / dicts;
+        ``lidar``: the stream's own LIDAR_TOP calibration ``{"translation", "rotation"}``
+        (official-conventions models; default the model's ``runtime.lidar2ego``).
 
         Without a calibration, every frame must carry one inline (else ``missing_calibration``).
         Raises ``FrameError`` (``bad_calibration``, ``missing_camera``...) for a bad rig.
         """
         cal = parse_calibration(calibration) if calibration is not None else None
-        return StreamState.empty(self.model_name, self.sym, cal)
+        state = StreamState.empty(self.model_name, self.sym, cal)
+        if lidar is not None:
+            state.lidar_extrinsic[:] = parse_lidar(lidar)
+        return state
+
+    def lidar2ego_of(self, state: StreamState) -> np.ndarray:
+        """(4, 4) LiDAR -> ego of a stream: its own calibration, else the model's."""
+        le = state.lidar_extrinsic
+        return lidar2ego_matrix(le[:3], le[3:]) if le.any() else self.lidar2ego
 
     def load_state(self, blob: bytes) -> StreamState:
         """``StreamState.from_bytes`` plus the check that it fits this model (``bad_state``).
@@ -371,9 +384,10 @@ class Runtime:
         reason = reset_reason(state, ts, bool(frame.reset), frame.scene)
         ego2global = transform(pos.tolist(), quat.tolist())
         net_hw = (self.sym["Hi"], self.sym["Wi"])
+        l2e = self.lidar2ego_of(state)
         if self.official:
             imgs, e2i = preprocess_official(
-                frame.images, calib, self.lidar2ego, self.resize_hw, net_hw, sent_hw
+                frame.images, calib, l2e, self.resize_hw, net_hw, sent_hw
             )
         else:
             imgs, e2i = preprocess_cameras(frame.images, calib, net_hw, sent_hw)
@@ -390,7 +404,7 @@ class Runtime:
         if self.official:
             can, shift = self._official_can_bus(new, ego2global, pos, quat, dt, signals)
             # the official model's track references live in the LiDAR frame
-            p2c = np.linalg.inv(self.lidar2ego) @ p2c @ self.lidar2ego
+            p2c = np.linalg.inv(l2e) @ p2c @ l2e
         else:
             can = can_bus_vector(prev_pose, ego2global, dt)
         if prev_pose is not None and new.track_mask.any():

@@ -7,7 +7,8 @@ timestamp, the next free track id, the frame index, the scene and the calibratio
 
 Symbols: Nt track slots, L memory-bank length, D embed dims, HW = H * W BEV cells.
 
-Binary format (``to_bytes``), version 1::
+Binary format (``to_bytes``), version 3 (version 2 snapshots, which lack
+``lidar_extrinsic``, are read too, as the model's default extrinsic)::
 
     b"UNIADSS1" | uint32 little-endian n | n bytes UTF-8 JSON header | np.savez archive
 
@@ -58,11 +59,19 @@ from typing import Any
 import numpy as np
 
 from uniad.conventions import CAMERAS, RESET_MAX_GAP_S
-from uniad.runtime.validation import MAX_GLOBAL_M, CameraCalibration, FrameError, parse_camera
+from uniad.runtime.validation import (
+    MAX_GLOBAL_M,
+    MAX_LIDAR_OFFSET_M,
+    CameraCalibration,
+    FrameError,
+    parse_camera,
+)
 
 STATE_MAGIC = b"UNIADSS1"
 STATE_FORMAT = "uniad-stream-state"
-STATE_VERSION = 2
+STATE_VERSION = 3
+#: Older versions ``from_bytes`` still reads: version -> the ARRAY_FIELDS it lacks (zeros).
+STATE_VERSIONS_READ: dict[int, tuple[str, ...]] = {2: ("lidar_extrinsic",), 3: ()}
 
 #: Array fields of StreamState with their dtype (shape symbols in the class docstring).
 ARRAY_FIELDS: dict[str, str] = {
@@ -78,12 +87,19 @@ ARRAY_FIELDS: dict[str, str] = {
     "memory_mask": "float32",
     "prev_bev": "float32",
     "official_prev": "float64",
+    "lidar_extrinsic": "float64",
 }
 #: ``official_prev``: what an official-conventions model keeps of the previous frame
 #: (``uniad.official``): the can_bus position (0-2) and yaw in degrees (3) that the next
 #: frame's deltas subtract (they survive a reset, as in the official model), the previous
 #: interval's ego-frame velocity (4-6) and 1.0 when it is known (7). Zeros for other models.
 OFFICIAL_PREV_LEN = 8
+#: ``lidar_extrinsic``: the stream's own LiDAR -> ego calibration, translation (3) and w x y z
+#: quaternion (4), for an official-conventions model (registration ``lidar``); all zeros: the
+#: model's (manifest ``runtime.lidar2ego``).
+LIDAR_EXTRINSIC_LEN = 7
+#: Arrays that are not per track slot.
+_NOT_PER_SLOT = ("prev_bev", "official_prev", "lidar_extrinsic")
 #: Arrays a snapshot holds only with ``has_prev_pose`` / ``has_calibration``: (dtype, shape).
 POSE_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {"prev_ego2global": ("float64", (4, 4))}
 CALIBRATION_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
@@ -114,13 +130,17 @@ _CENTRAL_BYTES_PER_MEMBER = 512  # 46 + name + extras: numpy writes about 100
 
 
 def array_specs(
-    sym: dict[str, int] | None, has_prev_pose: bool = True, has_calibration: bool = True
+    sym: dict[str, int] | None,
+    has_prev_pose: bool = True,
+    has_calibration: bool = True,
+    version: int = STATE_VERSION,
 ) -> dict[str, tuple[np.dtype, tuple[int, ...] | None]]:
-    """``{array name: (dtype, shape)}`` of a snapshot with these flags; shapes of the model
-    with shape symbols ``sym`` (None: the shape of ARRAY_FIELDS is not known)."""
+    """``{array name: (dtype, shape)}`` of a snapshot of ``version`` with these flags; shapes of
+    the model with shape symbols ``sym`` (None: the shape of ARRAY_FIELDS is not known)."""
     shapes = array_shapes(sym) if sym is not None else {}
+    lacks = STATE_VERSIONS_READ[version]
     specs: dict[str, tuple[np.dtype, tuple[int, ...] | None]] = {
-        n: (np.dtype(dt), shapes.get(n)) for n, dt in ARRAY_FIELDS.items()
+        n: (np.dtype(dt), shapes.get(n)) for n, dt in ARRAY_FIELDS.items() if n not in lacks
     }
     extra = {
         **(POSE_ARRAYS if has_prev_pose else {}),
@@ -146,6 +166,7 @@ def array_shapes(sym: dict[str, int]) -> dict[str, tuple[int, ...]]:
         "memory_mask": (nt, mem),
         "prev_bev": (hw, d),
         "official_prev": (OFFICIAL_PREV_LEN,),
+        "lidar_extrinsic": (LIDAR_EXTRINSIC_LEN,),
     }
 
 
@@ -176,6 +197,8 @@ class StreamState:
 
     BEV and ego motion: ``prev_bev`` (HW, D) float32 with ``prev_bev_valid``; ``official_prev``
     (8,) float64 (``OFFICIAL_PREV_LEN``; official-conventions models only, else zeros);
+    ``lidar_extrinsic`` (7,) float64 (``LIDAR_EXTRINSIC_LEN``: the stream's LiDAR calibration,
+    zeros for the model's);
     ``prev_ego2global`` (4, 4) float64 or None; ``last_timestamp_us`` int or None.
     Book-keeping: ``next_track_id`` (ids start at 1 and never repeat within a stream),
     ``frame_index`` (frames accepted so far), ``scene`` (the scene name of the last frame or
@@ -195,6 +218,7 @@ class StreamState:
     memory_mask: np.ndarray
     prev_bev: np.ndarray
     official_prev: np.ndarray
+    lidar_extrinsic: np.ndarray
     prev_bev_valid: bool = False
     prev_ego2global: np.ndarray | None = None
     last_timestamp_us: int | None = None
@@ -227,13 +251,14 @@ class StreamState:
             memory_mask=np.zeros((nt, mem), np.float32),
             prev_bev=np.zeros((hw, d), np.float32),
             official_prev=np.zeros((OFFICIAL_PREV_LEN,), np.float64),
+            lidar_extrinsic=np.zeros((LIDAR_EXTRINSIC_LEN,), np.float64),
             calibration=calibration,
         )
 
     def reset_temporal(self) -> None:
         """Forget tracks, memory, previous BEV and pose (in place); keep ids, index, calibration."""
         for name in ARRAY_FIELDS:
-            if name != "official_prev":
+            if name not in ("official_prev", "lidar_extrinsic"):
                 getattr(self, name)[...] = 0
         self.official_prev[4:] = 0  # the velocity; the delta base (0-3) carries on
         self.prev_bev_valid = False
@@ -346,13 +371,19 @@ class StreamState:
         except (UnicodeDecodeError, ValueError, RecursionError) as e:
             raise StateError(f"stream state header is not valid JSON: {e}") from None
         flags = _check_header(header)
+        version = header["version"]
         if model is not None and header["model"] != model:
             raise StateError(
                 f"the state was made by model {header['model']!r}, this runtime serves "
                 f"{model!r}; start a new stream (or restore a snapshot made by the same model)"
             )
-        specs = array_specs(sym, *flags)
+        specs = array_specs(sym, *flags, version=version)
         arrays = _read_arrays(blob[12 + n :], specs)
+        shapes = array_shapes(sym) if sym is not None else {}
+        for name in STATE_VERSIONS_READ[version]:  # fields an older version lacks: zeros
+            arrays[name] = np.zeros(
+                shapes.get(name, (LIDAR_EXTRINSIC_LEN,)), np.dtype(ARRAY_FIELDS[name])
+            )
         _check_values(header, arrays, sym)
         return cls._from_parts(header, arrays)
 
@@ -424,11 +455,12 @@ def _check_header(h: Any) -> tuple[bool, bool]:
     if (
         h.get("format") != STATE_FORMAT
         or not _is_int(h.get("version"))
-        or h["version"] != STATE_VERSION
+        or h["version"] not in STATE_VERSIONS_READ
     ):
         raise StateError(
             f"unsupported stream state format {h.get('format')!r} version "
-            f"{h.get('version')!r}; this runtime reads {STATE_FORMAT} v{STATE_VERSION}"
+            f"{h.get('version')!r}; this runtime reads {STATE_FORMAT} versions "
+            f"{sorted(STATE_VERSIONS_READ)}"
         )
     missing, unknown = sorted(HEADER_KEYS - h.keys()), sorted(h.keys() - HEADER_KEYS)
     if missing or unknown:
@@ -458,7 +490,7 @@ def _check_header(h: Any) -> tuple[bool, bool]:
             "snapshot has_prev_pose, prev_bev_valid and last_timestamp_us disagree (a stream "
             "has all three after its first frame and none before it)"
         )
-    names = sorted(array_specs(None, h["has_prev_pose"], h["has_calibration"]))
+    names = sorted(array_specs(None, h["has_prev_pose"], h["has_calibration"], h["version"]))
     if h["array_names"] != names:
         raise StateError(
             f"snapshot array_names must be {names} for its has_prev_pose / has_calibration "
@@ -600,7 +632,7 @@ def _check_values(
             raise StateError(f"state field {name} contains NaN or infinity")
     shapes = {n: arrays[n].shape for n in ARRAY_FIELDS}
     nt = shapes["track_mask"]
-    per_slot = [n for n in ARRAY_FIELDS if n not in ("prev_bev", "official_prev")]
+    per_slot = [n for n in ARRAY_FIELDS if n not in _NOT_PER_SLOT]
     if len(nt) != 1 or any(shapes[n][:1] != nt for n in per_slot):
         raise StateError(f"state track fields disagree on the number of slots: {shapes}")
     mask_bytes = arrays["track_mask"].view(np.uint8)
@@ -633,6 +665,15 @@ def _check_values(
         raise StateError(
             f"state field official_prev: position beyond {MAX_GLOBAL_M:g} m, yaw beyond 360 "
             "degrees or velocity beyond 1e4 m/s"
+        )
+    le = arrays["lidar_extrinsic"]
+    if le.shape != (LIDAR_EXTRINSIC_LEN,) or (
+        le.any()
+        and (np.abs(le[:3]).max() > MAX_LIDAR_OFFSET_M or abs(np.linalg.norm(le[3:]) - 1) > 1e-6)
+    ):
+        raise StateError(
+            f"state field lidar_extrinsic must be {LIDAR_EXTRINSIC_LEN} zeros or a translation "
+            f"within {MAX_LIDAR_OFFSET_M:g} m and a unit w x y z quaternion"
         )
 
 

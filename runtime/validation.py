@@ -294,6 +294,31 @@ def check_pose(translation: Any, rotation: Any) -> tuple[np.ndarray, np.ndarray]
     return t, q
 
 
+#: The farthest a stream's LiDAR may sit from the ego origin (metres, per axis).
+MAX_LIDAR_OFFSET_M = 10.0
+
+
+def parse_lidar(lidar: Any) -> np.ndarray:
+    """A stream's LiDAR -> ego calibration ``{"translation": [3], "rotation": [w, x, y, z]}``
+    -> (7,) float64 (translation, unit quaternion); raises ``bad_calibration``."""
+    if not isinstance(lidar, Mapping) or set(lidar) != {"translation", "rotation"}:
+        got = sorted(lidar) if isinstance(lidar, Mapping) else type(lidar).__name__
+        raise FrameError(
+            "bad_calibration",
+            f"lidar must be {{'translation': [3], 'rotation': [w, x, y, z]}} (the LIDAR_TOP "
+            f"calibrated sensor), got {got}",
+        )
+    t = _finite_array(lidar["translation"], (3,), "lidar translation", "bad_calibration")
+    if float(np.abs(t).max()) > MAX_LIDAR_OFFSET_M:
+        raise FrameError(
+            "bad_calibration",
+            f"lidar translation {t.tolist()} is more than {MAX_LIDAR_OFFSET_M:g} m from the ego "
+            "origin; send metres in the ego frame",
+        )
+    q = _quaternion(lidar["rotation"], "lidar rotation", "bad_calibration")
+    return np.concatenate([t, q / np.linalg.norm(q)])
+
+
 #: The frame's CAN signals (``Frame.can_signals``): names, and the largest magnitude accepted.
 CAN_SIGNALS: tuple[str, ...] = ("velocity", "acceleration", "rotation_rate")
 MAX_CAN_SIGNAL = 1e3

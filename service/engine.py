@@ -356,8 +356,9 @@ class Engine:
 
         def run(stream: _Stream) -> dict[str, Any]:
             calibration = body.to_calibration()
+            lidar = body.lidar.model_dump() if body.lidar is not None else None
             try:
-                state = rt.new_state(calibration)
+                state = rt.new_state(calibration, lidar)
             except Exception as e:
                 self._drop_if_empty(stream)
                 raise self._frame_error(e, default_code="invalid_calibration") from None

@@ -17,12 +17,14 @@ from uniad.conventions import CAMERAS
 from uniad.runtime.validation import (
     MAX_FOCAL_PX,
     MAX_INTRINSIC_CONDITION,
+    MAX_LIDAR_OFFSET_M,
     MAX_PRINCIPAL_PX,
     MAX_SENSOR_OFFSET_M,
     MIN_FOCAL_PX,
     QUATERNION_NORM_TOLERANCE,
     FrameError,
     parse_camera,
+    parse_lidar,
 )
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -129,12 +131,41 @@ class Rig(BaseModel):
 assert tuple(Rig.model_fields) == CAMERAS  # one camera list, in uniad.conventions
 
 
+class LidarCalibration(BaseModel):
+    """The LIDAR_TOP calibrated sensor: LiDAR-to-ego translation (m) and rotation [w, x, y, z]."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    translation: list[_Metres] = Field(
+        min_length=3,
+        max_length=3,
+        description=f"LiDAR-to-ego [x, y, z] in metres, each within +-{MAX_LIDAR_OFFSET_M:g}",
+    )
+    rotation: list[_QuatPart] = Field(
+        min_length=4, max_length=4, description="LiDAR-to-ego quaternion [w, x, y, z] of norm 1"
+    )
+
+    @model_validator(mode="after")
+    def _plausible(self) -> LidarCalibration:
+        try:
+            parse_lidar(self.model_dump())
+        except FrameError as e:
+            raise ValueError(e.message) from None
+        return self
+
+
 class StreamCreate(BaseModel):
     """``PUT /v1/streams/{id}`` body and the zenoh ``{prefix}/{id}/calibration`` payload."""
 
     model_config = ConfigDict(extra="forbid")
 
     cameras: Rig
+    lidar: LidarCalibration | None = Field(
+        default=None,
+        description="the stream's LIDAR_TOP calibration; an official-conventions model works in "
+        "the LiDAR frame and uses it (default: the model's, manifest runtime.lidar2ego); other "
+        "models ignore it",
+    )
 
     def to_calibration(self) -> dict[str, dict[str, Any]]:
         """The runtime's calibration dict: camera -> {intrinsic, translation, rotation} lists."""

@@ -132,7 +132,7 @@ class Settings(BaseSettings):
     # --- end of part B ---
     # --- issue 29 part A (snapshots): the largest accepted state snapshot ---------------------
     # A snapshot's size follows from the model's shapes: 0.69 MiB for the bundled nano model,
-    # 3.2 MiB for tiny, 39.8 MiB (41,764,156 bytes) for base, where both this limit and
+    # 3.2 MiB for tiny, 39.8 MiB (41,764,493 bytes) for base, where both this limit and
     # UNIAD_MAX_BODY_BYTES (HTTP) must be raised, e.g. to 48 MiB (50331648).
     max_state_bytes: int = Field(
         default=8 * 1024 * 1024,

@@ -1,12 +1,14 @@
 """The ``tiny`` and ``base`` configs export with random weights and run one frame.
 
 The export runs ``uniad export --random-init`` in a subprocess (its memory is returned to the
-system before onnxruntime loads the graphs; peak RSS of the base export measured at the value
-in docs/RUNTIME.md), then the runtime steps one frame of 1600 x 900 images.
+system before onnxruntime loads the graphs), then the runtime steps one frame of 1600 x 900
+images. ``base`` is exported at a network input of 256 x 448 (``--image-size``): the same
+network, weights and BEV grid as at its 928 x 1600 default, at a fifth of the export time.
 """
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -23,19 +25,26 @@ from uniad.wire import rle_decode
 REPO = Path(__file__).resolve().parents[2]
 
 
+SIZES = {"tiny": None, "base": (256, 448)}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["tiny", "base"])
 def test_config_exports_and_runs_one_frame(name: str, tmp_path: Path) -> None:
     out = tmp_path / f"uniad-{name}"
+    size = ["--image-size", "{}x{}".format(*SIZES[name])] if SIZES[name] else []
     proc = subprocess.run(
         [sys.executable, "-m", "uniad.cli", "export", "--config", name, "--random-init",
-         "--seed", "0", "--out", str(out)],
+         "--seed", "0", "--out", str(out), *size],
         capture_output=True, text=True, timeout=1800, cwd=REPO,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-4000:]
     cfg = get_config(name)
     rt = Runtime(out, threads=2, memory_arena=False)  # the true peak, not arena-rounded
     assert rt.model_name == f"uniad-{name}"
+    assert tuple(rt.config["image_size_hw"]) == (SIZES[name] or tuple(cfg.image_size_hw))
+    # the same network apart from the input size
+    assert rt.config["bev"] == json.loads(json.dumps(cfg.to_dict()["bev"]))
     rng = np.random.default_rng(0)
     state = rt.new_state({k: v.to_json() for k, v in default_rig((1600, 900)).items()})
     frame = Frame(

@@ -158,6 +158,11 @@ def test_cli_refuses_a_checkpoint_of_another_config(nano_export, tmp_path: Path,
                str(tmp_path / "x"), "--bf16-graphs", "occ,lidar"])  # fmt: skip
     assert rc == 2
     assert "lidar" in capsys.readouterr().err
+    rc = main(["export", "--config", "nano", "--random-init", "--out", str(tmp_path / "x"),
+               "--image-size", "130x224"])  # fmt: skip
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--image-size" in err and "multiple of 32" in err and "160x224" in err
 
 
 def test_plan_only_planner_exports_with_the_contract_inputs(tmp_path: Path) -> None:

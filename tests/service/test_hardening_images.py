@@ -252,3 +252,34 @@ def test_openapi_states_the_calibration_constraints(live_service) -> None:
     # focal lengths have a lower and upper bound, translations a physical range
     assert '"minimum": 1.0' in text and '"maximum": 1000000.0' in text
     assert '"maximum": 100.0' in text and '"minimum": -100.0' in text
+
+
+def test_lidar_and_can_bus_are_validated(live_service, service_scene) -> None:
+    """``lidar`` at registration and ``can_bus`` in a frame's meta: accepted when plausible
+    (the nano model ignores both), 422 / 400 naming the field otherwise, the stream untouched."""
+    calibration, frames = service_scene
+    url = live_service.url
+    good = calibration_json(calibration)
+    lidar = {"translation": [0.98, 0.0, 1.84], "rotation": [0.7071, 0.0, 0.0, -0.7071]}
+    r = httpx.put(f"{url}/v1/streams/lidar-ok", json={**good, "lidar": lidar})
+    assert r.status_code in (200, 201), r.text
+    for bad in (
+        {**lidar, "translation": [0.0, 0.0, 50.0]},
+        {**lidar, "rotation": [0.0, 0.0, 0.0, 0.0]},
+        {"translation": [0.0, 0.0, 0.0]},
+    ):
+        r = httpx.put(f"{url}/v1/streams/lidar-ok", json={**good, "lidar": bad})
+        assert r.status_code == 422, r.text
+        assert "lidar" in r.text
+    signals = {
+        "velocity": [5.0, 0.0, 0.0],
+        "acceleration": [0.1, 0, 0],
+        "rotation_rate": [0, 0, 0.1],
+    }
+    r = _post(url, "lidar-ok", frames[0].images, {**frames[0].meta, "can_bus": signals})
+    assert r.status_code == 200, r.text
+    for bad in ({**signals, "velocity": [1e4, 0.0, 0.0]}, {"velocity": [1.0, 0.0, 0.0]}):
+        r = _post(url, "lidar-ok", frames[1].images, {**frames[1].meta, "can_bus": bad})
+        assert r.status_code in (400, 422), r.text
+        assert "can_bus" in r.text
+    assert httpx.get(f"{url}/v1/streams/lidar-ok").json()["frames_processed"] == 1

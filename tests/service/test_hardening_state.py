@@ -526,5 +526,5 @@ def test_default_snapshot_limit_fits_the_bundled_model_and_documents_base() -> N
     b = StreamState.empty("uniad-base", base, rig)
     b.prev_ego2global, b.last_timestamp_us, b.prev_bev_valid = pose, 1, True
     b.scene = "s" * MAX_SCENE_CHARS
-    assert abs(len(b.to_bytes()) - 41_764_156) < 200
-    assert "41,764,156" in (REPO / "service" / "settings.py").read_text()
+    assert abs(len(b.to_bytes()) - 41_764_493) < 200
+    assert "41,764,493" in (REPO / "service" / "settings.py").read_text()
