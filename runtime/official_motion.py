@@ -4,7 +4,8 @@ the decode of its outputs into the official ``traj`` / ``traj_scores`` (torch-fr
 The official ``MotionHead.forward_test`` forecasts the kept tracks (the tracker's reported
 tracks, in the reported order) and the ego, appended as the last row. The graph
 (``uniad.graph_spec.official_motion_graph``) has Na agent rows and the ego row Na: the kept
-tracks go to rows 0..n-1 in kept order, rows n..Na-1 are masked (never attended; their outputs
+tracks go to rows 0..n-1 in kept order (``official_agents``, also the occupancy graph's rows),
+rows n..Na-1 are masked (never attended; their outputs
 are meaningless). Every agent row depends only on the attended rows, so the rows beyond n change
 nothing.
 
@@ -21,7 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from uniad.runtime.tracker import sigmoid
+from uniad.runtime.decode import Agents
+from uniad.runtime.stream_state import StreamState
+from uniad.runtime.tracker import output_order_official, sigmoid
 
 F32 = np.float32
 
@@ -36,60 +39,70 @@ def sdc_label(sdc_cls_logits: np.ndarray) -> int:
     return int(np.argmax(sigmoid(logits)))
 
 
+def official_agents(state: StreamState, agent_queries: np.ndarray, num_agents: int) -> Agents:
+    """The motion / occupancy rows of an official model: the kept tracks
+    (``uniad.runtime.tracker.output_order_official``) in kept order in rows 0..n-1, the other
+    rows zero and masked.
+
+    Args:
+        state: the stream state after the official tracker of this frame.
+        agent_queries: (Nt, D) the slots' decoder output embeddings (before the memory bank;
+            ``Tracked.agent_queries`` of an official model).
+        num_agents: Na, the graphs' agent rows.
+
+    Returns:
+        ``Agents`` with ``slots`` the kept slots in kept order (not ascending), ``reported``
+        the same slots ordered by track id.
+    """
+    kept = output_order_official(state)
+    n = int(kept.size)
+    if n > num_agents:
+        raise ValueError(
+            f"{n} kept tracks but the motion graph has {num_agents} agent rows; export with "
+            f"motion.max_agents (or track.track_capacity) >= {n}"
+        )
+    q = np.asarray(agent_queries, F32)
+    queries = np.zeros((num_agents, q.shape[-1]), F32)
+    boxes = np.zeros((num_agents, 9), F32)
+    labels = np.zeros((num_agents,), np.int64)
+    mask = np.zeros((num_agents,), F32)
+    queries[:n] = q[kept]
+    boxes[:n] = state.track_boxes[kept]
+    labels[:n] = state.track_labels[kept]
+    mask[:n] = 1.0
+    reported = kept[np.argsort(state.track_ids[kept], kind="stable")]
+    return Agents(kept, queries, boxes, labels, mask, reported)
+
+
 def official_motion_inputs(
     *,
     bev: np.ndarray,
-    track_queries: np.ndarray,
-    track_boxes: np.ndarray,
-    track_labels: np.ndarray,
-    kept: np.ndarray,
+    agents: Agents,
     sdc_query: np.ndarray,
     sdc_box: np.ndarray,
     sdc_cls_logits: np.ndarray,
     map_queries: np.ndarray,
     map_query_pos: np.ndarray,
-    num_agents: int,
 ) -> dict[str, np.ndarray]:
     """The official ``motion`` graph's feed.
 
     Args:
         bev: (1, H*W, D) the ``bev_encoder`` output.
-        track_queries: (Nt, D) the slots' decoder output embeddings (before the memory bank).
-        track_boxes: (Nt, 9) official boxes (x, y, z, w, l, h, yaw, vx, vy), LiDAR frame;
-            track_labels (Nt,) int predicted classes.
-        kept: (n,) slot indices of the kept tracks in kept order
-            (``uniad.runtime.tracker.output_order_official``); n <= num_agents.
+        agents: ``official_agents`` of this frame (Na rows).
         sdc_query: (1, 1, D) the ``track`` graph's ``sdc_query``; sdc_box (1, 9) or (9,) its
-            decoded box; sdc_cls_logits (1, 1, C) its class logits.
+            decoded box (``decode_boxes_official``); sdc_cls_logits (1, 1, C) its class logits.
         map_queries, map_query_pos: (1, M, D) the ``map`` graph's outputs.
-        num_agents: Na, the graph's agent rows.
 
     Returns:
-        ``{input name: array}`` for every input of the spec.
+        ``{input name: array}`` for every input of the spec, in spec order.
     """
-    kept = np.asarray(kept, dtype=np.int64).reshape(-1)
-    n = int(kept.size)
-    if n > num_agents:
-        raise ValueError(
-            f"{n} kept tracks but the motion graph has {num_agents} agent rows; re-export with "
-            "motion.max_agents (or track.track_capacity) >= the tracker's output limit"
-        )
-    q = np.asarray(track_queries, F32)
-    d = q.shape[-1]
-    queries = np.zeros((1, num_agents, d), F32)
-    boxes = np.zeros((1, num_agents, 9), F32)
-    labels = np.zeros((1, num_agents), np.int64)
-    mask = np.zeros((1, num_agents), F32)
-    queries[0, :n] = q[kept]
-    boxes[0, :n] = np.asarray(track_boxes, F32)[kept]
-    labels[0, :n] = np.asarray(track_labels, np.int64)[kept]
-    mask[0, :n] = 1.0
+    d = agents.queries.shape[-1]
     return {
         "bev": np.asarray(bev, F32),
-        "agent_queries": queries,
-        "agent_boxes": boxes,
-        "agent_labels": labels,
-        "agent_mask": mask,
+        "agent_queries": agents.queries[None].astype(F32),
+        "agent_boxes": agents.boxes[None].astype(F32),
+        "agent_labels": agents.labels[None].astype(np.int64),
+        "agent_mask": agents.mask[None].astype(F32),
         "sdc_query": np.asarray(sdc_query, F32).reshape(1, 1, d),
         "sdc_box": np.asarray(sdc_box, F32).reshape(1, 1, 9),
         "sdc_label": np.array([[sdc_label(sdc_cls_logits)]], np.int64),
@@ -104,7 +117,7 @@ def decode_official_motion(outputs: dict[str, Any], n: int) -> dict[str, np.ndar
     Args:
         outputs: the ``motion`` graph's outputs: ``traj`` (1, Na+1, K, T, 5), ``traj_scores``
             (1, Na+1, K), ``motion_queries`` (1, Na+1, K, D).
-        n: the number of kept tracks (graph rows 0..n-1, fed by ``official_motion_inputs``).
+        n: the number of kept tracks (graph rows 0..n-1, ``official_agents``).
 
     Returns:
         ``traj`` (n+1, K, T, 5) float32 and ``traj_scores`` (n+1, K) float32: the kept tracks
