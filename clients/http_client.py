@@ -112,9 +112,16 @@ class HttpClient:
 
         return with_retry(once, self.retry_s, on_retry=next_worker)
 
-    def register_stream(self, calibration: Mapping[str, Any]) -> dict[str, Any]:
-        """PUT the six cameras' calibration; -> stream status (``created`` true if it is new)."""
-        return self._request("PUT", self._path, json=calibration_json(calibration)).json()
+    def register_stream(
+        self, calibration: Mapping[str, Any], lidar: Mapping[str, Any] | None = None
+    ) -> dict[str, Any]:
+        """PUT the six cameras' calibration (and, for an official-conventions model, the
+        stream's LiDAR extrinsic ``{"translation", "rotation"}``); -> stream status
+        (``created`` true if it is new)."""
+        body = calibration_json(calibration)
+        if lidar is not None:
+            body["lidar"] = {k: [float(v) for v in lidar[k]] for k in ("translation", "rotation")}
+        return self._request("PUT", self._path, json=body).json()
 
     def send_frame(
         self, images: Mapping[str, bytes | np.ndarray], meta: Mapping[str, Any]

@@ -83,6 +83,7 @@ from uniad.runtime.manifest import (
     load_manifest,
     manifest_summary,
 )
+from uniad.runtime.official_frame import boxes_to_ego
 from uniad.runtime.preprocess import CellsSeenCheck, preprocess_cameras, preprocess_official
 from uniad.runtime.providers import default_provider, resolve_provider
 from uniad.runtime.result import forecasts_json, map_json, occupancy_json, tracks_json
@@ -705,7 +706,10 @@ class Runtime:
                 new.track_ids[out],
                 new.track_labels[out],
                 new.track_scores[out],
-                new.track_boxes[out],
+                # an official model's boxes are in its LiDAR frame: the API's are ego frame
+                boxes_to_ego(new.track_boxes[out], self.lidar2ego_of(new))
+                if self.official
+                else new.track_boxes[out],
             ),
             "forecasts": forecasts_json(
                 ids[by_id], traj[:n, :, :, :2][by_id], mode_probs[:n][by_id]
