@@ -15,7 +15,7 @@ from tests.fixtures.onnx_export import export_checked
 from uniad.graph_spec import OFFICIAL_MAP_THINGS, graph_specs
 from uniad.model.config import nano
 from uniad.model.deformable_attention import MultiScaleDeformableAttention, ms_deform_attn_naive
-from uniad.model.graphs import OfficialMapGraph, example_inputs
+from uniad.model.graphs import OfficialMapGraph, build_graph, example_inputs
 from uniad.model.map_former import (
     MapFormer,
     OfficialSegAttention,
@@ -232,3 +232,18 @@ def test_both_variants_export_and_run(levels):
     assert b["lane"].any() and b["drivable"].any() and not b["drivable"].all()
     for key in ("drivable", "lane", "panoptic"):
         assert np.mean(a[key] == b[key]) >= 0.999, key
+
+
+def test_an_official_model_gets_the_official_map_graph():
+    from uniad.model.uniad import build_uniad
+
+    cfg = nano()
+    cfg.conventions = "official"
+    torch.manual_seed(0)
+    graph = build_graph(build_uniad(cfg).eval(), "map")
+    assert isinstance(graph, OfficialMapGraph)
+    spec = graph_specs(cfg.to_dict())["map"]["outputs"]
+    with torch.no_grad():
+        out = graph(*example_inputs(cfg, "map"))
+    assert [tuple(o.shape) for o in out] == [s for _, s, _ in spec]
+    assert [str(o.dtype).removeprefix("torch.") for o in out] == [d for _, _, d in spec]
