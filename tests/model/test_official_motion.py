@@ -1,6 +1,7 @@
 """The official motion head (``MotionHead.forward_official``) against its formulas written out.
 
-- anchors: each agent's anchors are its class group's (``group_id_list`` [[0..4], [6, 7], [8],
+- anchors: the official anchors file reaches the head in file order (groups, modes); each
+  agent's anchors are its class group's (``group_id_list`` [[0..4], [6, 7], [8],
   [5, 9]]), the ego's from its predicted class; the scene-level anchors are the agent-frame
   anchors rotated by ``yaw - 3.1415953`` (the official ``anchor_coordinate_transform``) and
   moved to the box centre; after a layer the predicted goal goes back to the agent frame by the
@@ -12,6 +13,7 @@
 
 from __future__ import annotations
 
+import pickle
 from types import SimpleNamespace
 
 import numpy as np
@@ -20,6 +22,7 @@ import pytest
 import torch
 
 from tests.fixtures.onnx_export import export_checked
+from uniad.export.official import read_anchors
 from uniad.graph_spec import graph_specs
 from uniad.model.config import official
 from uniad.model.graphs import OfficialMotionGraph, build_graph
@@ -111,6 +114,18 @@ def _record_embeds(head: MotionHead, inp: dict[str, torch.Tensor]) -> tuple[dict
     finally:
         del head._embed
     return out, calls
+
+
+def test_anchors_file_reaches_the_head_in_file_order(tmp_path) -> None:
+    rng = np.random.default_rng(4)
+    groups = [rng.normal(size=(K, T, 2)).astype(np.float32) for _ in range(4)]
+    path = tmp_path / "motion_anchor_infos_mode6.pkl"
+    with open(path, "wb") as f:
+        pickle.dump({"anchors_all": groups}, f)
+    h = build_motion_head(CFG)
+    h.set_anchors(read_anchors(path))  # as uniad convert does
+    for g in range(4):  # group g = group_id_list[g], mode k = row k of the file's array
+        np.testing.assert_array_equal(h.kmeans_anchors[g].numpy(), groups[g])
 
 
 def test_anchor_convention_and_group_selection(head: MotionHead) -> None:
