@@ -279,3 +279,51 @@ def test_exported_official_motion_graph_runs(head: MotionHead) -> None:
     for (name, shape, _), w, o in zip(spec["outputs"], want, got, strict=True):
         assert o.shape == shape, name
         np.testing.assert_allclose(o, w.numpy(), atol=1e-4, err_msg=name)
+
+
+def test_served_motion_graph_with_the_runtime_feed_and_decode(official_small) -> None:
+    """The exported ``motion.onnx`` of a small official model, fed by
+    ``runtime.official_motion`` from a tracker state, decoded into the official rows, equals
+    torch eager of the same model."""
+    from uniad.graph_spec import symbols
+    from uniad.runtime.official_motion import (
+        decode_official_motion,
+        official_agents,
+        official_motion_inputs,
+    )
+    from uniad.runtime.stream_state import StreamState
+
+    out_dir, model = official_small
+    cfg = model.config.to_dict()
+    sym = symbols(cfg)
+    rng = np.random.default_rng(7)
+    st = StreamState.empty("m", sym)
+    live = rng.permutation(sym["Nt"])[:5]
+    st.track_mask[live] = True
+    st.track_scores[live] = [0.9, 0.3, 0.6, 0.5, 0.8]  # one below 0.35: not kept
+    st.track_labels[live] = [0, 8, 5, 1, 6]
+    st.track_boxes[live] = np.c_[rng.uniform(-30, 30, (5, 2)), np.zeros((5, 4)) + 1.5,
+                                 rng.uniform(-3, 3, 5), np.zeros((5, 2))]  # fmt: skip
+    d, m = sym["D"], sym["M"]
+    agents = official_agents(st, rng.normal(size=(sym["Nt"], d)).astype(np.float32), sym["Na"])
+    assert agents.slots.tolist() == [live[0], live[4], live[2], live[3]]
+    feed = official_motion_inputs(
+        bev=rng.normal(size=(1, sym["H"] * sym["W"], d)).astype(np.float32),
+        agents=agents,
+        sdc_query=rng.normal(size=(1, 1, d)).astype(np.float32),
+        sdc_box=np.array([0.5, -1.0, -0.9, 1.9, 4.1, 1.5, 1.0, 2.0, 0.0], np.float32),
+        sdc_cls_logits=np.eye(sym["C"], dtype=np.float32)[None, 8:9] * 3,
+        map_queries=rng.normal(size=(1, m, d)).astype(np.float32),
+        map_query_pos=rng.normal(size=(1, m, d)).astype(np.float32),
+    )
+    sess = ort.InferenceSession(str(out_dir / "motion.onnx"), providers=["CPUExecutionProvider"])
+    names = [o.name for o in sess.get_outputs()]
+    got = decode_official_motion(dict(zip(names, sess.run(None, feed), strict=True)), agents.n)
+    with torch.no_grad():
+        want = model.motion_head.forward_official(
+            **{k: torch.from_numpy(v) for k, v in feed.items()}
+        )
+    rows = [0, 1, 2, 3, sym["Na"]]
+    np.testing.assert_allclose(got["traj"], want["traj"][0, rows].numpy(), atol=1e-5)
+    np.testing.assert_allclose(got["traj_scores"], want["traj_scores"][0, rows].numpy(), atol=1e-5)
+    assert got["traj"].shape == (5, K, T, 5)
