@@ -42,7 +42,7 @@ from uniad.model.layers import (
     embedding_mlp,
     pos2posemb2d,
 )
-from uniad.official_planning import OCC_GRID
+from uniad.official_planning import official_occ_grid
 
 #: Occupancy logit of invalid agent slots (sigmoid ~ 2e-9).
 INVALID_LOGIT = -20.0
@@ -412,9 +412,11 @@ class OccHead(nn.Module):
 
 def build_occ_head(cfg: UniADConfig) -> OccHead:
     """The OccFormer head of a config; official conventions put its output on the official
-    occupancy grid (``uniad.official_planning.OCC_GRID``)."""
+    occupancy grid (``uniad.official_planning.official_occ_grid``: +-50 m, the BEV's cell
+    count)."""
     o = cfg.occ
-    occ_grid = OCC_GRID if cfg.conventions == "official" else None
+    official = cfg.conventions == "official"
+    occ_grid = official_occ_grid(cfg.bev.bev_w, cfg.bev.bev_h) if official else None
     return OccHead(
         embed_dims=cfg.embed_dims,
         hidden_dim=o.hidden_dim,

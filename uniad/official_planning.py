@@ -38,9 +38,19 @@ import numpy as np
 
 from uniad.conventions import BEVGrid
 
-#: The official occupancy grid (``occflow_grid_conf``): 200 x 200 cells of 0.5 m over +-50 m of
-#: the LiDAR frame, rows y, columns x.
-OCC_GRID = BEVGrid(-50.0, 50.0, -50.0, 50.0, 200, 200)
+#: Half extent (m) of the official occupancy grid (``occflow_grid_conf``).
+OCC_RANGE_M = 50.0
+
+
+def official_occ_grid(nx: int = 200, ny: int = 200) -> BEVGrid:
+    """The official occupancy grid: +-50 m of the LiDAR frame, rows y, columns x, with as many
+    cells as the BEV (the official 200 x 200 BEV: 0.5 m cells, ``occflow_grid_conf``; a smaller
+    BEV, as in the project's small official-conventions test models, keeps the extent)."""
+    return BEVGrid(-OCC_RANGE_M, OCC_RANGE_M, -OCC_RANGE_M, OCC_RANGE_M, int(nx), int(ny))
+
+
+#: The official occupancy grid of the official model: 200 x 200 cells of 0.5 m.
+OCC_GRID = official_occ_grid(200, 200)
 
 #: ``PlanningHeadSingleMode`` ``col_optim_args`` and ``CollisionNonlinearOptimizer`` constants.
 SIGMA = 1.0
