@@ -6,7 +6,9 @@ decoder layers attend the BEV B (with its learned positional encoding, after a r
 adapter); an MLP regresses T_p per-step offsets that are cumulative-summed into waypoints (ego
 frame, x forward, metres). As the official ``PlanningHeadSingleMode`` (``planning_head.*``),
 including the detached ego track query. The collision optimizer runs after the graph, in numpy
-(``uniad.planning.optimize_plan``).
+(``uniad.planning.optimize_plan``; for a model with the official conventions the plan is in the
+LiDAR frame and the official optimizer ``uniad.official_planning.collision_optimize`` runs on the
+official occupancy, ``uniad.runtime.official_occ``).
 
 The BEV positional encoding is the official track head's ``LearnedPositionalEncoding``
 (``pts_bbox_head.positional_encoding``); this head owns a copy (``positional_encoding``) so that
