@@ -199,6 +199,17 @@ def test_masked_agents_are_as_if_absent() -> None:
     assert (a[others] == INVALID_LOGIT).all()
 
 
+def test_no_vehicle_gives_finite_invalid_logits_and_no_occupancy() -> None:
+    """The official ``no_query`` frame: the graph still runs (all rows masked) and decodes to
+    nothing."""
+    head = _small_head()
+    with torch.no_grad():
+        lg = head(**_inputs(5, n_valid=0))["occ_logits"]
+    assert torch.isfinite(lg).all() and (lg == INVALID_LOGIT).all()
+    out = decode_official_occ(lg.numpy(), np.arange(3), np.array([8, 9, 5]), np.ones(3))
+    assert len(out.ins_kept_index) == 0 and not out.seg_out.any()
+
+
 def test_exported_official_occ_graph_runs_and_matches_torch() -> None:
     head = _small_head()
     names = ["bev", "agent_queries", "motion_queries", "agent_boxes", "agent_mask"]
