@@ -22,8 +22,18 @@ against it key by key:
   official tracker reports, highest score first; ``track/sdc_boxes_3d`` (1, 9),
   ``sdc_scores_3d`` (1,).
 
-Keys of later stages follow as the runtime computes them in the official way; a key that is
-not written is one this trace does not hold yet (docs/OFFICIAL.md lists them).
+- the heads (``uniad.runtime.official_heads.OfficialHeads.trace``): ``seg/drivable`` (H, W)
+  bool, ``seg/lane`` (3, H, W) and ``seg/lane_score`` in the official class order, the thing
+  results (``seg/thing_bbox``, ``thing_labels``, ``thing_masks``, ``thing_mask_area``,
+  ``score_list_sum``, ``panoptic``); ``motion/traj`` (n + 1, K, T, 5) (offsets from the box
+  centre, sigmas, rho) and ``motion/traj_scores`` (n + 1, K) log-probabilities, rows the kept
+  tracks in kept order then the ego; ``occ/seg_out`` (1, T_o, 1, H, W), ``occ/ins_occ_logits``
+  (Q, T_o, H, W) of the vehicle tracks, ``occ/ins_kept_index``, ``occ/ins_occ_sigmoid_max``;
+  ``plan/sdc_traj_raw`` and ``plan/sdc_traj`` (1, T_p, 2) (before and after the collision
+  optimizer), ``plan/optimizer_ran``.
+
+Everything is in the model's LiDAR frame; the service reports the same results in the ego
+frame (``uniad.runtime.official_frame``).
 """
 
 from __future__ import annotations
@@ -163,6 +173,8 @@ def trace(
         for key, v in tr.get("tracker", {}).get("outputs", {}).items():  # official lifecycle
             if key != "kept_slots":
                 arrays[p + "track/" + key] = np.asarray(v)
+        for key, v in tr["official_heads"]["outputs"].items():  # seg/, motion/, occ/, plan/
+            arrays[p + key] = np.asarray(v)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, **arrays)

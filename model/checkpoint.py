@@ -331,6 +331,10 @@ def convert_official_state_dict(
         if src is None:
             problems.append(f"{name} (for {key}) is missing")
             continue
+        if name.endswith("seg_head.transformer.level_embeds") and src.shape[0] > ours[key].shape[0]:
+            # the official transformer keeps 4 level embeddings whatever its attention's level
+            # count; only the first is ever added (one BEV level)
+            src = src[: ours[key].shape[0]]
         if tuple(src.shape) != tuple(ours[key].shape):
             problems.append(
                 f"{name}: shape {tuple(src.shape)} != ours {tuple(ours[key].shape)} ({key})"

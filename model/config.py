@@ -224,6 +224,9 @@ def base() -> UniADConfig:
 #: births without limit (random official-layout weights on a 6-keyframe scene: 289 live tracks at
 #: the sixth keyframe; trained weights on nuScenes far fewer); motion / occupancy get as many rows
 OFFICIAL_TRACK_CAPACITY = 512
+#: Motion / occupancy agent rows of the official config: the official track coder reports at
+#: most 300 tracks (``uniad.runtime.tracker.OFFICIAL_MAX_OUTPUT``), and only those are forecast.
+OFFICIAL_MAX_AGENTS = 300
 
 
 def official(resize_hw: tuple[int, int] = NUSCENES_IMAGE_HW) -> UniADConfig:
@@ -243,6 +246,9 @@ def official(resize_hw: tuple[int, int] = NUSCENES_IMAGE_HW) -> UniADConfig:
     # slots hold OFFICIAL_TRACK_CAPACITY live tracks; beyond that the runtime drops the
     # lowest-scoring births (docs/OFFICIAL.md, "Tracking")
     cfg.track.track_capacity = OFFICIAL_TRACK_CAPACITY
+    cfg.motion.max_agents = OFFICIAL_MAX_AGENTS
+    # occupancy: the official OccHead's attention-mask threshold (attn_mask_thresh 0.3)
+    cfg.occ.mask_threshold = 0.3
     return cfg
 
 

@@ -170,6 +170,29 @@ class MapGraph(nn.Module):
         )
 
 
+class OfficialMapGraph(nn.Module):
+    """``map`` of an official-conventions model (``MapFormer.forward_official``): Q_M and its
+    learned positions, classes, boxes, the top-k things' index and scores, their ReLU masks
+    and the stuff mask (``uniad.graph_spec.official_map_graph``)."""
+
+    def __init__(self, model: UniAD) -> None:
+        super().__init__()
+        self.seg_head = model.seg_head
+
+    def forward(self, bev: Tensor) -> tuple[Tensor, ...]:
+        o = self.seg_head.forward_official(bev)
+        return (
+            o["map_queries"],
+            o["map_query_pos"],
+            o["map_cls_logits"],
+            o["map_boxes"],
+            o["map_thing_index"],
+            o["map_thing_scores"],
+            o["map_thing_masks"],
+            o["map_stuff_masks"],
+        )
+
+
 class MotionGraph(nn.Module):
     """``motion``: MotionFormer over the agent slots and the ego row."""
 
@@ -203,6 +226,42 @@ class MotionGraph(nn.Module):
             map_mask,
         )
         return o["traj"], o["traj_logits"], o["motion_queries"]
+
+
+class OfficialMotionGraph(nn.Module):
+    """``motion`` of an official-conventions model (``MotionHead.forward_official``; spec
+    ``uniad.graph_spec.official_motion_graph``)."""
+
+    def __init__(self, model: UniAD) -> None:
+        super().__init__()
+        self.motion_head = model.motion_head
+
+    def forward(
+        self,
+        bev: Tensor,
+        agent_queries: Tensor,
+        agent_boxes: Tensor,
+        agent_labels: Tensor,
+        agent_mask: Tensor,
+        sdc_query: Tensor,
+        sdc_box: Tensor,
+        sdc_label: Tensor,
+        map_queries: Tensor,
+        map_query_pos: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        o = self.motion_head.forward_official(
+            bev,
+            agent_queries,
+            agent_boxes,
+            agent_labels,
+            agent_mask,
+            sdc_query,
+            sdc_box,
+            sdc_label,
+            map_queries,
+            map_query_pos,
+        )
+        return o["traj"], o["traj_scores"], o["motion_queries"]
 
 
 class OccGraph(nn.Module):
@@ -274,6 +333,10 @@ def build_graph(model: UniAD, graph: str) -> nn.Module:
             "track": OfficialTrackGraph,
             "track_update": OfficialTrackUpdateGraph,
         }
+    if model.config.conventions == "official":
+        wrappers = {**wrappers, "map": OfficialMapGraph}
+    if model.config.conventions == "official":
+        wrappers = {**wrappers, "motion": OfficialMotionGraph}
     wrapper = wrappers[graph](model)
     wrapper.training = model.training  # this module only; see build_graphs
     return wrapper
@@ -373,6 +436,8 @@ def _example(
         box[0, :, 2] = 0.8
         box[0, :, 3:6] = torch.tensor([1.9, 4.5, 1.6]).expand(n, 3)
         return box
+    if name == "sdc_label":  # official motion: the ego query's predicted class
+        return torch.randint(0, int(cfg["track"]["num_classes"]), shape, generator=g)
     if name == "agent_labels":
         return torch.randint(0, int(cfg["track"]["num_classes"]), shape, generator=g)
     if name == "map_boxes":

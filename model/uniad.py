@@ -182,11 +182,14 @@ def build_uniad(cfg: UniADConfig) -> UniAD:
     from uniad.model.planner import build_planning_head
 
     d, t = cfg.embed_dims, cfg.track
-    if cfg.max_agents != t.track_capacity:
+    # project conventions: MotionFormer's agents are the track slots; official: the kept
+    # tracks (at most OFFICIAL_MAX_AGENTS) packed into the first rows (runtime.official_motion)
+    official = cfg.conventions == "official"
+    if cfg.max_agents > t.track_capacity or (not official and cfg.max_agents != t.track_capacity):
         raise ValueError(
             f"motion.max_agents ({cfg.max_agents}) must equal track.track_capacity "
-            f"({t.track_capacity}): the agents of MotionFormer are the track slots; set "
-            "max_agents = 0 (same as the capacity)"
+            f"({t.track_capacity}) (at most the capacity with the official conventions): the "
+            "agents of MotionFormer are the track slots; set max_agents = 0 (same as the capacity)"
         )
     # the official memory bank and QIM use 8 heads and D-wide FFNs at D = 256
     return UniAD(

@@ -25,12 +25,15 @@ class Tracked:
     """What tracking hands on: the track graph's ego outputs and the track_update outputs.
 
     ``sdc_query`` (1, 1, D) the ego query; ``sdc_box`` (1, 9) its decoded box;
-    ``agent_queries`` (Nt, D) the updated track queries Q_A of every slot.
+    ``agent_queries`` (Nt, D) the updated track queries Q_A of every slot;
+    ``sdc_cls_logits`` (1, 1, C) the ego query's class logits (official-conventions models:
+    its predicted class picks its motion anchors), else None.
     """
 
     sdc_query: np.ndarray
     sdc_box: np.ndarray
     agent_queries: np.ndarray
+    sdc_cls_logits: np.ndarray | None = None
 
 
 @dataclass

@@ -84,6 +84,13 @@ from uniad.runtime.manifest import (
     manifest_summary,
 )
 from uniad.runtime.official_frame import boxes_to_ego
+from uniad.runtime.official_heads import (
+    forecasts_ego,
+    map_ego,
+    occupancy_ego,
+    official_heads,
+    plan_ego,
+)
 from uniad.runtime.preprocess import CellsSeenCheck, preprocess_cameras, preprocess_official
 from uniad.runtime.providers import default_provider, resolve_provider
 from uniad.runtime.result import forecasts_json, map_json, occupancy_json, tracks_json
@@ -337,6 +344,11 @@ class Runtime:
         bev = self._encode_bev(p, timing, trace)
         map_job = self._submit("map", {"bev": bev}, timing, trace)  # beside tracking (overlap)
         tracked = self._track(p, bev, timing, trace)
+        if self.official:
+            return self._step_official(
+                p, bev, tracked, map_job(), timing, trace, include_map, include_occupancy,
+                t_start, stages_ms, queue_ms,
+            )  # fmt: skip
         agents = select_agents(p.state, tracked.agent_queries, self.sym["Na"], self.sym["D"])
         mp = decode_map(map_job(), self.settings)
         motion, occupancy, plan_job = self._forecast(bev, tracked, agents, mp, p, timing, trace)
@@ -348,13 +360,63 @@ class Runtime:
             include_map, include_occupancy,
         )  # fmt: skip
         timing["postprocess"] = _ms(t0)
-        timing["total"] = _ms(t_start)
-        if stages_ms:
-            timing.update({k: round(float(v), 3) for k, v in stages_ms.items()})
-            timing["total"] = round(timing["total"] + sum(float(v) for v in stages_ms.values()), 3)
-        if queue_ms is not None:
-            timing["queue"] = round(float(queue_ms), 3)
+        _finish_timing(timing, t_start, stages_ms, queue_ms)
         return p.state, result
+
+    def _step_official(
+        self,
+        p: Prepared,
+        bev: np.ndarray,
+        tracked: Tracked,
+        map_outputs: dict[str, np.ndarray],
+        timing: Timing,
+        trace: Trace | None,
+        include_map: bool,
+        include_occupancy: bool,
+        t_start: float,
+        stages_ms: Mapping[str, float] | None,
+        queue_ms: float | None,
+    ) -> tuple[StreamState, dict[str, Any]]:
+        """An official model after tracking: the official heads (``runtime.official_heads``),
+        then the result in the ego frame."""
+        heads = official_heads(
+            lambda g, inputs: self._run(g, inputs, timing, trace),
+            lambda g, inputs: self._submit(g, inputs, timing, trace),
+            bev, tracked, p.state, map_outputs, p.command, self.sym["Na"], timing,
+        )  # fmt: skip
+        if trace is not None:
+            trace["official_heads"] = {"inputs": {}, "outputs": heads.trace()}
+        frame_index = self._advance(p, bev)
+        t0 = time.perf_counter()
+        new = p.state
+        l2e = self.lidar2ego_of(new)
+        out = heads.agents.reported
+        plan_raw, plan = plan_ego(heads, l2e)
+        result = {
+            "frame_index": frame_index,
+            "timestamp": int(p.timestamp_us),
+            "model": {"name": self.model_name, "version": self.model_version},
+            "reset": p.reset_reason is not None,
+            "reset_reason": p.reset_reason,
+            "timing_ms": timing,
+            "tracks": tracks_json(
+                new.track_ids[out],
+                new.track_labels[out],
+                new.track_scores[out],
+                boxes_to_ego(new.track_boxes[out], l2e),
+            ),
+            "forecasts": forecasts_ego(heads, new, l2e),
+            "occupancy": occupancy_ego(heads, l2e) if include_occupancy else None,
+            "map": map_ego(heads, self.grid, l2e) if include_map else None,
+            "plan": {
+                "command": COMMANDS[p.command],
+                "trajectory": plan.tolist(),
+                "trajectory_raw": plan_raw.tolist(),
+            },
+        }
+        timing["postprocess"] = _ms(t0)
+        _finish_timing(timing, t_start, stages_ms, queue_ms)
+        return new, result
 
     # --- the stages ---------------------------------------------------------------------------
     def prepare(self, state: StreamState, frame: Frame) -> Prepared:
@@ -578,7 +640,7 @@ class Runtime:
         push_memory_where(new, tu["memory_entry"][0], save)
         new.track_query = np.where(live[:, None], tu["next_track_query"][0], 0.0).astype(F32)
         sdc_box = decode_boxes_official(tr["sdc_box_code"][0])  # (1, 9)
-        return Tracked(tr["sdc_query"], sdc_box, qf)
+        return Tracked(tr["sdc_query"], sdc_box, qf, tr["sdc_cls_logits"])
 
     def _forecast(
         self,
@@ -778,6 +840,18 @@ class Runtime:
         keep = mp.keep
         boxes = mp.outputs["map_boxes"][0][keep]
         return map_json(things, mp.labels[keep], mp.scores[keep], boxes, stuff, self.grid)
+
+
+def _finish_timing(
+    timing: Timing, t_start: float, stages_ms: Mapping[str, float] | None, queue_ms: float | None
+) -> None:
+    """``total`` (the step plus the caller's ``stages_ms``) and ``queue`` into ``timing``."""
+    timing["total"] = _ms(t_start)
+    if stages_ms:
+        timing.update({k: round(float(v), 3) for k, v in stages_ms.items()})
+        timing["total"] = round(timing["total"] + sum(float(v) for v in stages_ms.values()), 3)
+    if queue_ms is not None:
+        timing["queue"] = round(float(queue_ms), 3)
 
 
 def _ms(t0: float) -> float:

@@ -217,6 +217,8 @@ def graph_specs(
     }
     if official(cfg):
         official_track_graphs(specs, s)
+        official_map_graph(specs, s)
+        official_motion_graph(specs, s)
     return specs
 
 
@@ -230,3 +232,57 @@ def official_track_graphs(specs: dict[str, Any], s: Mapping[str, int]) -> None:
     specs["track"]["outputs"].insert(5, ("query_content", (1, s["Nq"], D), f))
     specs["track"]["outputs"].append(("sdc_cls_logits", (1, 1, s["C"]), f))
     specs["track_update"]["inputs"].insert(2, ("query_content", (1, s["Nt"], D), f))
+
+
+#: The official map head's thing count: the top-k (query, class) pairs of its location decoder
+#: that get a mask (the official ``PansegformerHead`` ``test_cfg.max_per_img``).
+OFFICIAL_MAP_THINGS = 100
+
+
+def official_map_graph(specs: dict[str, Any], s: Mapping[str, int]) -> None:
+    """The official model's ``map`` graph (in place on ``specs``; ``MapFormer.forward_official``):
+    masks at the BEV resolution for the K = ``OFFICIAL_MAP_THINGS`` best (query, class) pairs
+    only (``map_thing_index`` query * MC + class, best first; ``map_thing_scores`` their sigmoid
+    scores), ReLU mask scores (thresholded raw at 0.5, ``uniad.runtime.official_map``), and the
+    learned ``map_query_pos`` beside ``map_queries`` (the official motion head's map keys)."""
+    D, M, H, W, f = s["D"], s["M"], s["H"], s["W"], "float32"
+    k = min(OFFICIAL_MAP_THINGS, M * s["MC"])
+    specs["map"]["outputs"] = [
+        ("map_queries", (1, M, D), f),  # the last location-decoder layer's queries
+        ("map_query_pos", (1, M, D), f),  # their learned positions
+        ("map_cls_logits", (1, M, s["MC"]), f),  # official classes: divider, crossing, contour
+        ("map_boxes", (1, M, 4), f),  # normalised (cx, cy, w, h) on the BEV grid
+        ("map_thing_index", (1, k), "int64"),  # top-k query * MC + class, best first
+        ("map_thing_scores", (1, k), f),  # their sigmoid scores
+        ("map_thing_masks", (1, k, H, W), f),  # ReLU mask scores of those pairs' queries
+        ("map_stuff_masks", (1, s["S"], H, W), f),  # ReLU mask score (drivable)
+    ]
+
+
+def official_motion_graph(specs: dict[str, Any], s: Mapping[str, int]) -> None:
+    """The official model's ``motion`` graph (in place on ``specs``;
+    ``MotionHead.forward_official``): LiDAR-frame official boxes, the ego's predicted class
+    (``sdc_label``, its anchor group), all M map queries with their learned positions as keys
+    (no mask), and the official outputs (``uniad.runtime.official_motion`` decodes them)."""
+    D, Na, K, T, f, i64 = s["D"], s["Na"], s["K"], s["T"], "float32", "int64"
+    specs["motion"] = {
+        "inputs": [
+            ("bev", (1, s["H"] * s["W"], D), f),
+            ("agent_queries", (1, Na, D), f),  # kept tracks' decoder output embeddings
+            ("agent_boxes", (1, Na, 9), f),  # official boxes (x, y, z, w, l, h, yaw, vx, vy)
+            ("agent_labels", (1, Na), i64),
+            ("agent_mask", (1, Na), f),  # 1.0 = a kept track
+            ("sdc_query", (1, 1, D), f),
+            ("sdc_box", (1, 1, 9), f),
+            ("sdc_label", (1, 1), i64),  # argmax of the ego query's class logits
+            ("map_queries", (1, s["M"], D), f),  # all thing queries, last location layer
+            ("map_query_pos", (1, s["M"], D), f),  # their learned positions
+        ],
+        "outputs": [
+            # row Na is the ego; x, y offsets from the agent's centre (LiDAR axes, metres),
+            # sigma x, sigma y, rho: the official ``traj``
+            ("traj", (1, Na + 1, K, T, 5), f),
+            ("traj_scores", (1, Na + 1, K), f),  # log-softmax over the modes
+            ("motion_queries", (1, Na + 1, K, D), f),  # last layer's traj_query
+        ],
+    }

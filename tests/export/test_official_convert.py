@@ -22,7 +22,9 @@ from uniad.export.official import (
 from uniad.model.checkpoint import read_official_tsv
 
 
-def official_layout(seed: int = 0, levels: int = 4) -> dict[str, torch.Tensor]:
+def official_layout(
+    seed: int = 0, levels: int = 4, level_embeds: int | None = None
+) -> dict[str, torch.Tensor]:
     """Random tensors with every official name and shape (model/reference/...tsv)."""
     g = torch.Generator().manual_seed(seed)
     out = {}
@@ -41,7 +43,8 @@ def official_layout(seed: int = 0, levels: int = 4) -> dict[str, torch.Tensor]:
                 out[name] = out[name][: out[name].shape[0] // 4].clone()
             if name.startswith("seg_head.") and "sampling_offsets" in name:
                 out[name] = out[name][: out[name].shape[0] // 4].clone()
-        out["seg_head.transformer.level_embeds"] = out["seg_head.transformer.level_embeds"][:1]
+        rows = level_embeds or 1  # the official transformer may keep 4 whatever the levels
+        out["seg_head.transformer.level_embeds"] = out["seg_head.transformer.level_embeds"][:rows]
     return out
 
 
@@ -105,9 +108,9 @@ def test_anchors_file_rules(tmp_path):
         read_anchors(other)
 
 
-@pytest.mark.parametrize("levels", [4, 1])
-def test_conversion_of_random_official_weights(tmp_path, levels):
-    sd = official_layout(seed=levels, levels=levels)
+@pytest.mark.parametrize("levels,embeds", [(4, 4), (1, 1), (1, 4)])
+def test_conversion_of_random_official_weights(tmp_path, levels, embeds):
+    sd = official_layout(seed=levels, levels=levels, level_embeds=embeds)
     pth = tmp_path / "official.pth"
     torch.save({"meta": {"epoch": 20}, "state_dict": sd}, pth)
     info = convert(pth, anchors_file(tmp_path / "a.pkl"), tmp_path / "m", (448, 800), export=False)
@@ -117,6 +120,10 @@ def test_conversion_of_random_official_weights(tmp_path, levels):
     assert cfg["conventions"] == "official" and tuple(cfg["image_size_hw"]) == (448, 800)
     assert cfg["map"]["attn_levels"] == levels
     w = ckpt["model"]
+    emb = w["seg_head.transformer.level_embeds"]
+    assert emb.shape[0] == levels and torch.equal(
+        emb, sd["seg_head.transformer.level_embeds"][:levels]
+    )
     # the DCNv2 offsets, the caffe backbone and the BEV queries arrive unchanged
     off = "img_backbone.layer3.0.conv2.conv_offset.weight"
     ours = [k for k in w if k.endswith("layer3.0.conv2.conv_offset.weight")]

@@ -39,6 +39,7 @@ def small_config():
     cfg.embed_dims = 32
     cfg.bev.bev_h = cfg.bev.bev_w = 20
     cfg.track.track_capacity = 6
+    cfg.motion.max_agents = 0  # the capacity
     cfg.map.num_thing_queries = 10
     cfg.motion.layers, cfg.motion.num_heads, cfg.motion.ffn_dim = 2, 4, 64
     return cfg

@@ -46,7 +46,9 @@ def test_sent_signals_replace_the_estimate(two_frames):
     )
     want, _, _ = can_bus_delta(raw, state.official_prev[0:3], float(state.official_prev[3]))
     np.testing.assert_allclose(got, want, atol=1e-9)
-    np.testing.assert_allclose(got[7:16], np.concatenate(list(SIGNALS.values())), atol=1e-12)
+    # the official layout: acceleration (7-9), rotation rate (10-12), velocity (13-15)
+    sent = [SIGNALS[k] for k in ("acceleration", "rotation_rate", "velocity")]
+    np.testing.assert_allclose(got[7:16], np.concatenate(sent), atol=1e-12)
     est = tr_est["prepare"]["outputs"]["can_bus"]
     assert not np.allclose(est[7:16], got[7:16])  # the pose estimate differs
     np.testing.assert_allclose(est[[0, 1, 2, 16, 17]], got[[0, 1, 2, 16, 17]])  # deltas alike
