@@ -319,7 +319,10 @@ class Runtime:
 
         ``include_map`` / ``include_occupancy`` only choose what the result carries (map and
         occupancy are always computed: motion and the planner need them); the omitted key is
-        None. ``trace``, if given, receives ``{graph: {"inputs": ..., "outputs": ...}}``.
+        None. ``trace``, if given, receives ``{graph: {"inputs": ..., "outputs": ...}}`` and the
+        runtime's own stages in the same form: ``prepare`` (the graphs' first inputs at full
+        precision) and, for an official model, ``tracker`` (the official lifecycle's outputs)
+        and ``official_heads`` (``OfficialHeads.trace``: the official key names).
         ``stages_ms``: the caller's own work on this frame before the step (the service's
         ``decode``), reported in ``timing_ms`` and counted into ``total``; ``queue_ms``: how
         long the frame waited before its work began, reported as ``queue`` (not in ``total``).
