@@ -21,7 +21,7 @@ run: venv
 	$(VENV)/bin/uniad serve
 
 test: venv
-	$(VENV)/bin/python -m pytest -q -ra --durations=25
+	$(VENV)/bin/python -m pytest -q -ra --durations=25 -n 2 --dist loadfile
 
 lint: venv
 	$(VENV)/bin/ruff check .
