@@ -396,12 +396,7 @@ class Runtime:
         out = heads.agents.reported
         plan_raw, plan = plan_ego(heads, l2e)
         result = {
-            "frame_index": frame_index,
-            "timestamp": int(p.timestamp_us),
-            "model": {"name": self.model_name, "version": self.model_version},
-            "reset": p.reset_reason is not None,
-            "reset_reason": p.reset_reason,
-            "timing_ms": timing,
+            **self._result_header(p, frame_index, timing),
             "tracks": tracks_json(
                 new.track_ids[out],
                 new.track_labels[out],
@@ -761,20 +756,12 @@ class Runtime:
         by_id = np.argsort(ids, kind="stable")
         out = agents.reported
         return {
-            "frame_index": frame_index,
-            "timestamp": int(p.timestamp_us),
-            "model": {"name": self.model_name, "version": self.model_version},
-            "reset": p.reset_reason is not None,
-            "reset_reason": p.reset_reason,
-            "timing_ms": timing,
+            **self._result_header(p, frame_index, timing),
             "tracks": tracks_json(
                 new.track_ids[out],
                 new.track_labels[out],
                 new.track_scores[out],
-                # an official model's boxes are in its LiDAR frame: the API's are ego frame
-                boxes_to_ego(new.track_boxes[out], self.lidar2ego_of(new))
-                if self.official
-                else new.track_boxes[out],
+                new.track_boxes[out],
             ),
             "forecasts": forecasts_json(
                 ids[by_id], traj[:n, :, :, :2][by_id], mode_probs[:n][by_id]
@@ -789,6 +776,17 @@ class Runtime:
         }
 
     # --- helpers -----------------------------------------------------------------------------
+    def _result_header(self, p: Prepared, frame_index: int, timing: Timing) -> dict[str, Any]:
+        """The result's keys before ``tracks`` (docs/ARCHITECTURE.md), for every model."""
+        return {
+            "frame_index": frame_index,
+            "timestamp": int(p.timestamp_us),
+            "model": {"name": self.model_name, "version": self.model_version},
+            "reset": p.reset_reason is not None,
+            "reset_reason": p.reset_reason,
+            "timing_ms": timing,
+        }
+
     def _submit(
         self,
         graph: str,
