@@ -21,7 +21,7 @@ run: venv
 	$(VENV)/bin/uniad serve
 
 test: venv
-	$(VENV)/bin/python -m pytest -q -ra --durations=25 -n 2 --dist loadfile
+	$(VENV)/bin/python -m pytest -q -ra --durations=25 -n 2 --dist loadfile --no-loadscope-reorder
 
 lint: venv
 	$(VENV)/bin/ruff check .
