@@ -30,6 +30,10 @@ so what is measured is what is served)::
 7. ``_plan``: the collision optimizer ``uniad.planning.optimize_plan`` on the raw plan;
 8. ``_advance``: the state for the next frame; 9. ``_result``: the result dict
    (docs/ARCHITECTURE.md schema minus ``stream_id``).
+
+An official-conventions model (``uniad.official``) runs the same sequence; where it differs,
+the stages call ``uniad.runtime.official_step`` (can_bus, lifecycle, result in the ego frame)
+and ``uniad.runtime.official_heads`` (steps 4 to 7).
 """
 
 from __future__ import annotations
@@ -54,15 +58,7 @@ from uniad.ego_motion import can_bus_vector, prev2curr
 from uniad.frame import Frame
 from uniad.geometry import transform
 from uniad.graph_spec import graph_specs, official, symbols, velocity_update
-from uniad.official import (
-    LIDAR2EGO_ROTATION,
-    LIDAR2EGO_TRANSLATION,
-    bev_alignment,
-    can_bus_delta,
-    can_bus_raw,
-    lidar2ego_matrix,
-    motion_signals_step,
-)
+from uniad.official import LIDAR2EGO_ROTATION, LIDAR2EGO_TRANSLATION, lidar2ego_matrix
 from uniad.planning import optimize_plan
 from uniad.runtime.backend import Backend, OnnxBackend, freeze_heap, overlap_threads
 from uniad.runtime.decode import (
@@ -83,28 +79,13 @@ from uniad.runtime.manifest import (
     load_manifest,
     manifest_summary,
 )
-from uniad.runtime.official_frame import boxes_to_ego
-from uniad.runtime.official_heads import (
-    forecasts_ego,
-    map_ego,
-    occupancy_ego,
-    official_heads,
-    plan_ego,
-)
+from uniad.runtime.official_heads import official_heads
+from uniad.runtime.official_step import official_can_bus, official_result, official_track
 from uniad.runtime.preprocess import CellsSeenCheck, preprocess_cameras, preprocess_official
 from uniad.runtime.providers import default_provider, resolve_provider
 from uniad.runtime.result import forecasts_json, map_json, occupancy_json, tracks_json
 from uniad.runtime.stream_state import StateError, StreamState, reset_reason
-from uniad.runtime.tracker import (
-    compensate_refs,
-    decode_boxes_official,
-    output_order_official,
-    push_memory,
-    push_memory_where,
-    sigmoid,
-    update_tracks,
-    update_tracks_official,
-)
+from uniad.runtime.tracker import compensate_refs, push_memory, sigmoid, update_tracks
 from uniad.runtime.validation import (
     CameraCalibration,
     FrameError,
@@ -299,7 +280,7 @@ class Runtime:
 
         The model's name and shape symbols go to ``from_bytes``, so a snapshot of another model
         (or a crafted one) is refused from its header and zip directory, before its arrays are
-        read (runtime/stream_state.py, module docstring)."""
+        read (``uniad.runtime.snapshot``, module docstring)."""
         state = StreamState.from_bytes(blob, sym=self.sym, model=self.model_name)
         state.check(self.model_name, self.sym)
         return state
@@ -392,26 +373,10 @@ class Runtime:
         frame_index = self._advance(p, bev)
         t0 = time.perf_counter()
         new = p.state
-        l2e = self.lidar2ego_of(new)
-        out = heads.agents.reported
-        plan_raw, plan = plan_ego(heads, l2e)
-        result = {
-            **self._result_header(p, frame_index, timing),
-            "tracks": tracks_json(
-                new.track_ids[out],
-                new.track_labels[out],
-                new.track_scores[out],
-                boxes_to_ego(new.track_boxes[out], l2e),
-            ),
-            "forecasts": forecasts_ego(heads, new, l2e),
-            "occupancy": occupancy_ego(heads, l2e) if include_occupancy else None,
-            "map": map_ego(heads, self.grid, l2e) if include_map else None,
-            "plan": {
-                "command": COMMANDS[p.command],
-                "trajectory": plan.tolist(),
-                "trajectory_raw": plan_raw.tolist(),
-            },
-        }
+        result = official_result(
+            self._result_header(p, frame_index, timing), heads, new, self.lidar2ego_of(new),
+            self.grid, p.command, include_map, include_occupancy,
+        )  # fmt: skip
         timing["postprocess"] = _ms(t0)
         _finish_timing(timing, t_start, stages_ms, queue_ms)
         return new, result
@@ -463,7 +428,9 @@ class Runtime:
         p2c = np.eye(4) if prev_pose is None else prev2curr(prev_pose, ego2global)
         shift = None
         if self.official:
-            can, shift = self._official_can_bus(new, ego2global, pos, quat, dt, signals)
+            can, shift = official_can_bus(
+                new, ego2global, pos, quat, dt, signals, self.grid, (self.sym["H"], self.sym["W"])
+            )
             # the official model's track references live in the LiDAR frame
             p2c = np.linalg.inv(l2e) @ p2c @ l2e
         else:
@@ -477,31 +444,6 @@ class Runtime:
         return Prepared(
             new, ts, cmd, ego2global, dt, p2c, can, imgs, e2i, reason, frame.scene, shift
         )
-
-    def _official_can_bus(
-        self,
-        new: StreamState,
-        ego2global: np.ndarray,
-        pos: np.ndarray,
-        quat: np.ndarray,
-        dt: float,
-        signals: Mapping[str, np.ndarray] | None = None,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The model ``can_bus`` of an official model and its BEV alignment; updates
-        ``new.official_prev`` (``uniad.official``: the frame's CAN ``signals`` where it sent
-        them, else signals from the poses by backward differences; then ``forward_test``'s
-        deltas)."""
-        op = new.official_prev
-        prev_pose = new.prev_ego2global
-        prev_vel = op[4:7].copy() if op[7] else None
-        sig = signals or motion_signals_step(ego2global, prev_pose, dt, prev_vel)
-        raw = can_bus_raw(pos, quat, sig["velocity"], sig["acceleration"], sig["rotation_rate"])
-        can, prev_pos, prev_angle = can_bus_delta(raw, op[0:3], float(op[3]))
-        op[0:3], op[3] = prev_pos, prev_angle
-        op[4:7], op[7] = sig["velocity"], 1.0 if prev_pose is not None else 0.0
-        g = self.grid
-        align = bev_alignment(can, (g.x_max - g.x_min) / g.nx, (self.sym["H"], self.sym["W"]))
-        return can, align
 
     def settings_lidar2ego(self) -> tuple[list[float], list[float]]:
         """The model's LiDAR extrinsic (translation, w x y z rotation): the manifest's
@@ -545,7 +487,8 @@ class Runtime:
             trace,
         )
         if self.official:
-            return self._track_official(p, tr, timing, trace)
+            run = lambda g, inputs: self._run(g, inputs, timing, trace)  # noqa: E731
+            return official_track(new, tr, self.sym["Nd"], run, timing, trace)
         t0 = time.perf_counter()
         probs = sigmoid(tr["cls_logits"][0] + self.settings.track_logit_offset)  # (Nq, C)
         scores = probs.max(axis=1).astype(F32)
@@ -575,70 +518,6 @@ class Runtime:
         new.track_query = np.where(live[:, None], tu["next_track_query"][0], 0.0).astype(F32)
         sdc_box = decode_boxes(tr["sdc_box_code"][0])  # (1, 9)
         return Tracked(tr["sdc_query"], sdc_box, tu["agent_queries"][0])
-
-    def _track_official(
-        self, p: Prepared, tr: dict[str, np.ndarray], timing: Timing, trace: Trace | None
-    ) -> Tracked:
-        """The official tracker on the ``track`` outputs (``tracker.update_tracks_official``),
-        then ``track_update`` (memory bank, QIM on the slots' input content queries); the
-        memory is appended on the official save schedule. Motion and occupancy take the
-        decoder output embeddings, selected before the memory bank (official
-        ``select_active_track_query``)."""
-        new = p.state
-        t0 = time.perf_counter()
-        nd = self.sym["Nd"]
-        was_live = new.track_mask.copy()
-        probs = sigmoid(tr["cls_logits"][0])  # (Nq, C)
-        scores = probs.max(axis=1).astype(F32)
-        labels = probs.argmax(axis=1).astype(np.int64)
-        boxes = decode_boxes_official(tr["box_code"][0])  # (Nq, 9) LiDAR frame
-        src, save = update_tracks_official(new, scores, labels, boxes, nd)
-        live = new.track_mask
-        safe = np.where(live, src, 0)
-
-        def pick(name: str) -> np.ndarray:
-            return np.where(live[:, None], tr[name][0][safe], 0.0).astype(F32)
-
-        qf, qp, qc = pick("query_feat"), pick("query_pos"), pick("query_content")
-        new.track_ref = pick("ref_points")
-        timing["lifecycle"] = _ms(t0)
-        if trace is not None:
-            sdc_score = sigmoid(tr["sdc_cls_logits"][0, 0]).max()
-            kept = output_order_official(new)
-            trace["tracker"] = {
-                "inputs": {},
-                "outputs": {
-                    # every query the official decoder sees: detections, ego, active tracks
-                    "scores_all": np.concatenate(
-                        [scores[:nd], [sdc_score], scores[nd:][was_live]]
-                    ).astype(F32),
-                    "kept_slots": kept,
-                    "kept_boxes_3d": new.track_boxes[kept],
-                    "kept_scores_3d": new.track_scores[kept],
-                    "kept_labels_3d": new.track_labels[kept],
-                    "kept_track_scores": new.track_scores[kept],
-                    "kept_track_ids": new.track_ids[kept],
-                    "sdc_boxes_3d": decode_boxes_official(tr["sdc_box_code"][0]),
-                    "sdc_scores_3d": np.array([sdc_score], F32),
-                },
-            }
-        tu = self._run(
-            "track_update",
-            {
-                "query_feat": qf[None],
-                "query_pos": qp[None],
-                "query_content": qc[None],
-                "track_mask": live[None].astype(F32),
-                "memory": new.memory[None],
-                "memory_mask": new.memory_mask[None],
-            },
-            timing,
-            trace,
-        )
-        push_memory_where(new, tu["memory_entry"][0], save)
-        new.track_query = np.where(live[:, None], tu["next_track_query"][0], 0.0).astype(F32)
-        sdc_box = decode_boxes_official(tr["sdc_box_code"][0])  # (1, 9)
-        return Tracked(tr["sdc_query"], sdc_box, qf, tr["sdc_cls_logits"])
 
     def _forecast(
         self,

@@ -13,7 +13,8 @@ import pytest
 from uniad.conventions import default_rig
 from uniad.geometry import matrix_to_quat, transform
 from uniad.runtime.orchestrator import FrameError, Runtime
-from uniad.runtime.stream_state import STATE_MAGIC, StreamState
+from uniad.runtime.snapshot import STATE_MAGIC
+from uniad.runtime.stream_state import StreamState
 from uniad.runtime.validation import parse_calibration, parse_lidar
 
 OWN = {"translation": [1.2, 0.1, 1.9], "rotation": [0.7, 0.0, 0.0, -0.71]}  # normalised

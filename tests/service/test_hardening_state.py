@@ -28,7 +28,7 @@ import zenoh
 
 from tests.fixtures.service import strip_timing
 from uniad.clients.http_client import HttpClient, calibration_json
-from uniad.runtime.stream_state import STATE_MAGIC
+from uniad.runtime.snapshot import STATE_MAGIC
 from uniad.service.schemas import STREAM_ID_PATTERN
 from uniad.wire import dumps_json, zenoh_config
 
@@ -508,7 +508,8 @@ def test_default_snapshot_limit_fits_the_bundled_model_and_documents_base() -> N
     from uniad.conventions import default_rig
     from uniad.geometry import transform, yaw_to_quat
     from uniad.graph_spec import symbols
-    from uniad.runtime.stream_state import MAX_SCENE_CHARS, StreamState
+    from uniad.runtime.snapshot import MAX_SCENE_CHARS
+    from uniad.runtime.stream_state import StreamState
     from uniad.runtime.validation import parse_calibration
     from uniad.service.settings import Settings
 
