@@ -18,8 +18,7 @@ Expiry
     A reaper thread removes streams idle for longer than ``stream_idle_s``.
 Image cache
     The last frame's encoded images of each stream (the viewer's camera endpoint) are kept
-    within ``image_cache_bytes`` over all streams together: beyond it the images of the
-    streams updated least recently are dropped (their results stay); 0 keeps none.
+    within ``image_cache_bytes`` over all streams together (``uniad.service.image_cache``).
 
 Nothing here blocks a caller: ``submit_*`` return ``concurrent.futures.Future`` objects, which
 the HTTP routes await and the zenoh callbacks chain replies onto.
@@ -32,7 +31,7 @@ import logging
 import os
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -45,6 +44,7 @@ from uniad.frame import Frame
 from uniad.runtime.providers import describe_graph_precision
 from uniad.runtime.validation import FrameError, check_camera_names, decode_encoded_image
 from uniad.service.errors import FRAME_ERROR_STATUS, ServiceError, overloaded, unknown_stream
+from uniad.service.image_cache import ImageCache
 from uniad.service.metrics import Metrics
 from uniad.service.schemas import FrameMeta, StreamCreate
 from uniad.service.settings import Settings
@@ -125,8 +125,6 @@ class _Stream:
     last_timestamp: int | None = None
     live_tracks: int = 0
     last_result: dict[str, Any] | None = None
-    last_images: dict[str, bytes] = field(default_factory=dict)  # in the engine's image cache
-    last_images_bytes: int = 0
     last_used: float = field(default_factory=time.monotonic)
     pending: deque[_Job] = field(default_factory=deque)
     running: bool = False
@@ -154,9 +152,8 @@ class Engine:
         self._lock = threading.Lock()
         self._streams: dict[str, _Stream] = {}
         self._queued = 0
-        #: streams holding last-frame images, least recently updated first (under ``_lock``)
-        self._image_cache: OrderedDict[str, _Stream] = OrderedDict()
-        self._image_cache_bytes = 0
+        #: the last frame's encoded images of each stream, for the viewer (under ``_lock``)
+        self._images = ImageCache(settings.image_cache_bytes)
         self._pool = ThreadPoolExecutor(
             max_workers=settings.max_concurrent_streams, thread_name_prefix="uniad-stream"
         )
@@ -364,15 +361,7 @@ class Engine:
                 raise self._frame_error(e, default_code="invalid_calibration") from None
             if self.cluster is not None:
                 stream.seq = self._commit(stream, None, state, None, None, clear=True)
-            stream.state = state
-            stream.calibration = calibration
-            stream.frames_processed = 0
-            stream.last_timestamp = None
-            stream.live_tracks = 0
-            stream.last_result = None
-            with self._lock:
-                self._uncache_images(stream)
-            stream.version += 1
+            self._adopt(stream, state, calibration)
             return self._status(stream, created=created)
 
         return self._submit(stream_id, run, is_frame=False, create=True)
@@ -471,17 +460,8 @@ class Engine:
                     clear=bool(result.get("reset")),
                     calibration=calibration,
                 )
-            stream.state = new_state
-            if calibration is not None:
-                stream.calibration = calibration
-            summary = new_state.summary()
-            stream.frames_processed = int(summary["frames_processed"])
-            stream.last_timestamp = summary["last_timestamp"]
-            stream.live_tracks = int(summary["live_tracks"])
-            stream.last_result = out
-            with self._lock:
-                self._cache_images(stream, images)
-            stream.version += 1
+            cams = calibration if calibration is not None else stream.calibration
+            self._adopt(stream, new_state, cams, result=out, images=images)
             self.metrics.observe_stages(timing)
             self.metrics.frames.labels(transport=transport).inc()
             return out
@@ -537,16 +517,7 @@ class Engine:
                 ) from None
             if self.cluster is not None:
                 stream.seq = self._commit(stream, None, state, None, None, clear=True)
-            stream.state = state
-            stream.calibration = state.calibration
-            summary = state.summary()
-            stream.frames_processed = int(summary["frames_processed"])
-            stream.last_timestamp = summary["last_timestamp"]
-            stream.live_tracks = int(summary["live_tracks"])
-            stream.last_result = None
-            with self._lock:
-                self._uncache_images(stream)
-            stream.version += 1
+            self._adopt(stream, state, state.calibration)
             return {"stream_id": stream_id, "restored_bytes": len(blob), "created": created}
 
         return self._submit(stream_id, run, is_frame=False, create=True)
@@ -595,12 +566,12 @@ class Engine:
             stream = self._streams.get(stream_id)
             if stream is None or stream.state is None:
                 raise unknown_stream(stream_id)
-            return stream.version, stream.last_result, dict(stream.last_images)
+            return stream.version, stream.last_result, self._images.get(stream_id, stream)
 
     @property
     def image_cache_bytes(self) -> int:
         """Bytes of encoded images the viewer's image cache holds now (all streams)."""
-        return self._image_cache_bytes
+        return self._images.bytes
 
     @property
     def queue_depth(self) -> int:
@@ -633,16 +604,8 @@ class Engine:
             raise unknown_stream(stream.stream_id)
         if rec.state is not None:
             state = self.runtime.load_state(rec.state)
-            stream.state, stream.seq = state, rec.seq
-            stream.calibration = state.calibration
-            summary = state.summary()
-            stream.frames_processed = int(summary["frames_processed"])
-            stream.last_timestamp = summary["last_timestamp"]
-            stream.live_tracks = int(summary["live_tracks"])
-            stream.last_result = None
-            with self._lock:
-                self._uncache_images(stream)
-            stream.version += 1
+            stream.seq = rec.seq
+            self._adopt(stream, state, state.calibration)
             log.info("stream %s loaded from the store (seq %s)", stream.stream_id, rec.seq)
         return rec.result
 
@@ -716,37 +679,35 @@ class Engine:
             "cameras": list(stream.calibration or {}),
         }
 
-    def _cache_images(self, stream: _Stream, images: dict[str, bytes]) -> None:
-        """Keep ``images`` as the stream's last frame's, then drop the least recently updated
-        streams' images until the cache fits ``image_cache_bytes``. Under ``_lock``."""
-        self._uncache_images(stream)
-        limit = self.settings.image_cache_bytes
-        size = sum(len(b) for b in images.values())
-        if stream.deleted or size > limit:
-            return
-        stream.last_images, stream.last_images_bytes = dict(images), size
-        prev = self._image_cache.pop(stream.stream_id, None)  # a stream of the same id before
-        if prev is not None:
-            self._image_cache_bytes -= prev.last_images_bytes
-            prev.last_images, prev.last_images_bytes = {}, 0
-        self._image_cache[stream.stream_id] = stream
-        self._image_cache_bytes += size
-        while self._image_cache_bytes > limit:
-            _, old = self._image_cache.popitem(last=False)
-            self._image_cache_bytes -= old.last_images_bytes
-            old.last_images, old.last_images_bytes = {}, 0
-
-    def _uncache_images(self, stream: _Stream) -> None:
-        """Drop the stream's last-frame images from the cache. Under ``_lock``."""
-        if self._image_cache.get(stream.stream_id) is stream:
-            del self._image_cache[stream.stream_id]
-            self._image_cache_bytes -= stream.last_images_bytes
-        stream.last_images, stream.last_images_bytes = {}, 0
+    def _adopt(
+        self,
+        stream: _Stream,
+        state: Any,
+        calibration: dict[str, Any] | None,
+        result: dict[str, Any] | None = None,
+        images: dict[str, bytes] | None = None,
+    ) -> None:
+        """Make ``state`` the stream's, after a job succeeded: its calibration, the summary
+        the status reports, ``result`` (None for a registered or restored state) and the
+        viewer's images (``images``: this frame's; None drops the stream's cached ones)."""
+        stream.state = state
+        stream.calibration = calibration
+        summary = state.summary()
+        stream.frames_processed = int(summary["frames_processed"])
+        stream.last_timestamp = summary["last_timestamp"]
+        stream.live_tracks = int(summary["live_tracks"])
+        stream.last_result = result
+        with self._lock:
+            if images is not None and not stream.deleted:
+                self._images.put(stream.stream_id, stream, images)
+            else:
+                self._images.drop(stream.stream_id, stream)
+        stream.version += 1
 
     def _remove(self, stream: _Stream) -> None:
         with self._lock:
             stream.deleted = True
-            self._uncache_images(stream)
+            self._images.drop(stream.stream_id, stream)
             if self._streams.get(stream.stream_id) is stream:
                 del self._streams[stream.stream_id]
 
@@ -786,7 +747,7 @@ class Engine:
                     and now - s.last_used > self.settings.stream_idle_s
                 ):
                     s.deleted = True
-                    self._uncache_images(s)
+                    self._images.drop(sid, s)
                     del self._streams[sid]
                     gone.append(sid)
         for sid in gone:
