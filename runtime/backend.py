@@ -8,7 +8,7 @@ shapes of ``uniad.graph_spec``. ``OnnxBackend`` is what is served; the torch bac
 from __future__ import annotations
 
 import gc
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -38,6 +38,10 @@ class Backend(Protocol):
 #: Graphs that run beside another one with ``overlap``: ``map`` beside ``track`` and
 #: ``track_update``, ``planner`` beside ``occ`` (which runs on alone after the short planner).
 SIDE_BY_SIDE = ("track", "track_update", "map", "planner")
+#: ``Runtime._run`` bound to a step: (graph, inputs) -> outputs
+RunGraph = Callable[[str, dict[str, np.ndarray]], dict[str, np.ndarray]]
+#: ``Runtime._submit`` bound to a step: (graph, inputs) -> a call that returns the outputs
+SubmitGraph = Callable[[str, dict[str, np.ndarray]], Callable[[], dict[str, np.ndarray]]]
 
 
 def freeze_heap() -> int:

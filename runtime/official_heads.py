@@ -14,7 +14,6 @@ extrinsic.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +21,7 @@ import numpy as np
 
 from uniad.conventions import BEVGrid
 from uniad.official_planning import collision_optimize, official_occ_grid
+from uniad.runtime.backend import RunGraph, SubmitGraph
 from uniad.runtime.decode import Agents, Tracked
 from uniad.runtime.official_frame import points_to_ego, raster_to_ego
 from uniad.runtime.official_map import (
@@ -45,9 +45,6 @@ from uniad.runtime.official_occ import (
 from uniad.runtime.result import forecasts_json, map_json, occupancy_json
 
 F32 = np.float32
-#: ``Runtime._run``-like: (graph, inputs) -> outputs
-RunGraph = Callable[[str, dict[str, np.ndarray]], dict[str, np.ndarray]]
-SubmitGraph = Callable[[str, dict[str, np.ndarray]], Callable[[], dict[str, np.ndarray]]]
 
 
 @dataclass

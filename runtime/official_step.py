@@ -26,11 +26,11 @@ import numpy as np
 
 from uniad.conventions import COMMANDS, BEVGrid
 from uniad.official import bev_alignment, can_bus_delta, can_bus_raw, motion_signals_step
+from uniad.runtime.backend import RunGraph
 from uniad.runtime.decode import Tracked
 from uniad.runtime.official_frame import boxes_to_ego
 from uniad.runtime.official_heads import (
     OfficialHeads,
-    RunGraph,
     forecasts_ego,
     map_ego,
     occupancy_ego,

@@ -22,18 +22,17 @@ so what is measured is what is served)::
    ``prev_bev_valid = 0`` on a first frame); ``map`` starts beside tracking (``overlap``);
 3. ``_track``: the ``track`` graph, the lifecycle (``tracker``), ``track_update`` (memory
    bank + QIM), the memory bank shifted in numpy;
-4. ``select_agents``: the reported tracks that get a motion / occupancy row;
-5. ``_decode_map``: thing queries with score < ``motion_map_score`` (the training's
-   ``MAP_QUERY_SCORE``) are masked out of motion;
-6. ``_forecast``: ``motion`` for the agents plus the ego row, then ``planner`` (beside ``occ``
-   with ``overlap``) and ``occ``, thresholded and merged;
-7. ``_plan``: the collision optimizer ``uniad.planning.optimize_plan`` on the raw plan;
-8. ``_advance``: the state for the next frame; 9. ``_result``: the result dict
-   (docs/ARCHITECTURE.md schema minus ``stream_id``).
+4. the heads (``uniad.runtime.heads.project_heads``): the agents that get a motion /
+   occupancy row, the map decode (thing queries below ``motion_map_score`` are masked out of
+   motion), ``motion`` for the agents plus the ego row, ``planner`` (beside ``occ`` with
+   ``overlap``) and ``occ``, thresholded and merged, the collision optimizer
+   (``uniad.planning.optimize_plan``) on the raw plan;
+5. ``_advance``: the state for the next frame; 6. the result dict
+   (``uniad.runtime.heads.project_result``: docs/ARCHITECTURE.md schema minus ``stream_id``).
 
 An official-conventions model (``uniad.official``) runs the same sequence; where it differs,
 the stages call ``uniad.runtime.official_step`` (can_bus, lifecycle, result in the ego frame)
-and ``uniad.runtime.official_heads`` (steps 4 to 7).
+and ``uniad.runtime.official_heads.official_heads`` (step 4).
 """
 
 from __future__ import annotations
@@ -50,7 +49,6 @@ import numpy as np
 
 from uniad.conventions import (
     BOX_VELOCITY,
-    COMMANDS,
     BEVGrid,
     decode_boxes,
 )
@@ -59,18 +57,16 @@ from uniad.frame import Frame
 from uniad.geometry import transform
 from uniad.graph_spec import graph_specs, official, symbols, velocity_update
 from uniad.official import LIDAR2EGO_ROTATION, LIDAR2EGO_TRANSLATION, lidar2ego_matrix
-from uniad.planning import optimize_plan
-from uniad.runtime.backend import Backend, OnnxBackend, freeze_heap, overlap_threads
-from uniad.runtime.decode import (
-    Agents,
-    MapDecoded,
-    Tracked,
-    decode_map,
-    map_masks,
-    merge_occupancy,
-    select_agents,
-    softmax,
+from uniad.runtime.backend import (
+    Backend,
+    OnnxBackend,
+    RunGraph,
+    SubmitGraph,
+    freeze_heap,
+    overlap_threads,
 )
+from uniad.runtime.decode import Tracked
+from uniad.runtime.heads import project_heads, project_result
 from uniad.runtime.manifest import (
     ManifestError,
     RuntimeSettings,
@@ -83,7 +79,6 @@ from uniad.runtime.official_heads import official_heads
 from uniad.runtime.official_step import official_can_bus, official_result, official_track
 from uniad.runtime.preprocess import CellsSeenCheck, preprocess_cameras, preprocess_official
 from uniad.runtime.providers import default_provider, resolve_provider
-from uniad.runtime.result import forecasts_json, map_json, occupancy_json, tracks_json
 from uniad.runtime.stream_state import StateError, StreamState, reset_reason
 from uniad.runtime.tracker import compensate_refs, push_memory, sigmoid, update_tracks
 from uniad.runtime.validation import (
@@ -333,15 +328,15 @@ class Runtime:
                 p, bev, tracked, map_job(), timing, trace, include_map, include_occupancy,
                 t_start, stages_ms, queue_ms,
             )  # fmt: skip
-        agents = select_agents(p.state, tracked.agent_queries, self.sym["Na"], self.sym["D"])
-        mp = decode_map(map_job(), self.settings)
-        motion, occupancy, plan_job = self._forecast(bev, tracked, agents, mp, p, timing, trace)
-        plan_raw, plan = self._plan(plan_job(), occupancy, timing)
+        heads = project_heads(
+            *self._bound(timing, trace), bev, tracked, p.state, map_job, p.command, self.sym,
+            self.settings, self.grid, timing,
+        )  # fmt: skip
         frame_index = self._advance(p, bev)
         t0 = time.perf_counter()
-        result = self._result(
-            p, frame_index, agents, motion, occupancy, mp, plan_raw, plan, timing,
-            include_map, include_occupancy,
+        result = project_result(
+            self._result_header(p, frame_index, timing), heads, p.state, self.grid,
+            self.settings, p.command, include_map, include_occupancy,
         )  # fmt: skip
         timing["postprocess"] = _ms(t0)
         _finish_timing(timing, t_start, stages_ms, queue_ms)
@@ -364,9 +359,7 @@ class Runtime:
         """An official model after tracking: the official heads (``runtime.official_heads``),
         then the result in the ego frame."""
         heads = official_heads(
-            lambda g, inputs: self._run(g, inputs, timing, trace),
-            lambda g, inputs: self._submit(g, inputs, timing, trace),
-            bev, tracked, p.state, map_outputs, p.command, self.sym["Na"], timing,
+            *self._bound(timing, trace), bev, tracked, p.state, map_outputs, p.command, self.sym["Na"], timing,
         )  # fmt: skip
         if trace is not None:
             trace["official_heads"] = {"inputs": {}, "outputs": heads.trace()}
@@ -487,7 +480,7 @@ class Runtime:
             trace,
         )
         if self.official:
-            run = lambda g, inputs: self._run(g, inputs, timing, trace)  # noqa: E731
+            run, _ = self._bound(timing, trace)
             return official_track(new, tr, self.sym["Nd"], run, timing, trace)
         t0 = time.perf_counter()
         probs = sigmoid(tr["cls_logits"][0] + self.settings.track_logit_offset)  # (Nq, C)
@@ -519,84 +512,6 @@ class Runtime:
         sdc_box = decode_boxes(tr["sdc_box_code"][0])  # (1, 9)
         return Tracked(tr["sdc_query"], sdc_box, tu["agent_queries"][0])
 
-    def _forecast(
-        self,
-        bev: np.ndarray,
-        tracked: Tracked,
-        agents: Agents,
-        mp: MapDecoded,
-        p: Prepared,
-        timing: Timing,
-        trace: Trace | None,
-    ) -> tuple[dict[str, np.ndarray], np.ndarray, Callable[[], dict[str, np.ndarray]]]:
-        """MotionFormer, then the planner (started beside OccFormer) and OccFormer, merged.
-
-        Returns the motion outputs, the occupancy (T_o, H, W) bool (a cell of step t is
-        occupied when some agent's logit passes that step's threshold) and the planner's job.
-        """
-        na = self.sym["Na"]
-        mo = self._run(
-            "motion",
-            {
-                "bev": bev,
-                "agent_queries": agents.queries[None],
-                "agent_boxes": agents.boxes[None],
-                "agent_labels": agents.labels[None],
-                "agent_mask": agents.mask[None],
-                "sdc_query": tracked.sdc_query,
-                "sdc_box": tracked.sdc_box[None].astype(F32),
-                "map_queries": mp.outputs["map_queries"],
-                "map_boxes": mp.outputs["map_boxes"],
-                "map_mask": mp.attend[None].astype(F32),
-            },
-            timing,
-            trace,
-        )
-        plan_job = self._submit(
-            "planner",
-            {
-                "bev": bev,
-                "sdc_query": tracked.sdc_query,
-                "sdc_motion_queries": np.ascontiguousarray(mo["motion_queries"][:, na]),
-                "command": np.array([p.command], np.int64),
-            },
-            timing,
-            trace,
-        )
-        oc = self._run(
-            "occ",
-            {
-                "bev": bev,
-                "agent_queries": agents.queries[None],
-                "motion_queries": np.ascontiguousarray(mo["motion_queries"][:, :na]),
-                "agent_boxes": agents.boxes[None],
-                "agent_mask": agents.mask[None],
-            },
-            timing,
-            trace,
-        )
-        t0 = time.perf_counter()
-        occupancy = merge_occupancy(oc["occ_logits"][0], agents.n, self.settings)  # (To, H, W)
-        timing["occ_merge"] = _ms(t0)
-        return mo, occupancy, plan_job
-
-    def _plan(
-        self, pl: dict[str, np.ndarray], occupancy: np.ndarray, timing: Timing
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(raw plan, optimized plan), each (Tp, 2) float64: the collision optimizer (paper
-        Eq. 9) on the merged occupancy."""
-        t0 = time.perf_counter()
-        plan_raw = pl["plan"][0].astype(np.float64)  # (Tp, 2)
-        c = self.settings.optimizer
-        kwargs = {
-            k: c[k]
-            for k in ("lambda_coord", "lambda_obs", "sigma", "radius_m", "iterations")
-            if k in c
-        }
-        plan = np.asarray(optimize_plan(plan_raw, occupancy, self.grid, **kwargs), np.float64)
-        timing["optimizer"] = _ms(t0)
-        return plan_raw, plan
-
     def _advance(self, p: Prepared, bev: np.ndarray) -> int:
         """The state for the next frame (previous BEV, pose, time, scene); returns this
         frame's index."""
@@ -611,49 +526,6 @@ class Runtime:
         new.frame_index += 1
         return int(frame_index)
 
-    def _result(
-        self,
-        p: Prepared,
-        frame_index: int,
-        agents: Agents,
-        mo: dict[str, np.ndarray],
-        occupancy: np.ndarray,
-        mp: MapDecoded,
-        plan_raw: np.ndarray,
-        plan: np.ndarray,
-        timing: Timing,
-        include_map: bool,
-        include_occupancy: bool,
-    ) -> dict[str, Any]:
-        """The result dict of docs/ARCHITECTURE.md (without ``stream_id``); ``timing`` is the
-        step's own timing dict, filled in until the step returns."""
-        new = p.state
-        n = agents.n
-        traj = mo["traj"][0]  # (Na + 1, K, T, 5)
-        mode_probs = softmax(mo["traj_logits"][0])  # (Na + 1, K)
-        ids = new.track_ids[agents.slots]
-        by_id = np.argsort(ids, kind="stable")
-        out = agents.reported
-        return {
-            **self._result_header(p, frame_index, timing),
-            "tracks": tracks_json(
-                new.track_ids[out],
-                new.track_labels[out],
-                new.track_scores[out],
-                new.track_boxes[out],
-            ),
-            "forecasts": forecasts_json(
-                ids[by_id], traj[:n, :, :, :2][by_id], mode_probs[:n][by_id]
-            ),
-            "occupancy": occupancy_json(occupancy, self.grid) if include_occupancy else None,
-            "map": self._map_json(mp) if include_map else None,
-            "plan": {
-                "command": COMMANDS[p.command],
-                "trajectory": plan.tolist(),
-                "trajectory_raw": plan_raw.tolist(),
-            },
-        }
-
     # --- helpers -----------------------------------------------------------------------------
     def _result_header(self, p: Prepared, frame_index: int, timing: Timing) -> dict[str, Any]:
         """The result's keys before ``tracks`` (docs/ARCHITECTURE.md), for every model."""
@@ -665,6 +537,13 @@ class Runtime:
             "reset_reason": p.reset_reason,
             "timing_ms": timing,
         }
+
+    def _bound(self, timing: Timing, trace: Trace | None) -> tuple[RunGraph, SubmitGraph]:
+        """``_run`` and ``_submit`` bound to one step's ``timing`` and ``trace``."""
+        return (
+            lambda g, inputs: self._run(g, inputs, timing, trace),
+            lambda g, inputs: self._submit(g, inputs, timing, trace),
+        )
 
     def _submit(
         self,
@@ -714,12 +593,6 @@ class Runtime:
                 "outputs": {k: np.array(v, copy=True) for k, v in out.items()},
             }
         return out
-
-    def _map_json(self, mp: MapDecoded) -> dict[str, Any]:
-        things, stuff = map_masks(mp, self.settings)
-        keep = mp.keep
-        boxes = mp.outputs["map_boxes"][0][keep]
-        return map_json(things, mp.labels[keep], mp.scores[keep], boxes, stuff, self.grid)
 
 
 def _finish_timing(
