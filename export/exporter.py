@@ -279,7 +279,7 @@ def export_model(
 
 #: The graphs each config's export names for bf16 (``runtime.graph_precision``), which the
 #: runtime's default precision ``auto`` runs in bf16 on OpenVINO with AMX bf16 (fp32 elsewhere).
-#: Measured on the build machine (session 10, docs/RUNTIME.md and docs/BENCHMARKS.md): on the
+#: Measured on the Intel Xeon build machine (AMX bf16; docs/RUNTIME.md, docs/BENCHMARKS.md): on the
 #: trained nano every graph in bf16 moves the held-out metrics about as far as one grey level of
 #: image noise does (motion minADE 0.846 in bf16, 0.811-0.856 with noise, 0.792 in fp32), so a
 #: graph is named where bf16 is faster: nano's occ and planner (its other graphs are bound by

@@ -204,7 +204,7 @@ def test_the_manifest_says_whether_side_by_side_graphs_split_the_threads(nano_ex
 
 def test_each_config_names_its_bf16_graphs_and_the_flag_overrides_them() -> None:
     """nano: occ + planner (its other graphs are no faster in bf16); tiny and base: every
-    graph (docs/BENCHMARKS.md, session 10); a config without an entry: none."""
+    graph (docs/BENCHMARKS.md); a config without an entry: none."""
     from uniad.export.exporter import default_bf16_graphs, parse_bf16_graphs
 
     assert default_bf16_graphs("nano") == ("occ", "planner")

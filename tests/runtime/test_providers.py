@@ -145,7 +145,7 @@ def test_bf16_takes_effect_and_stays_near_fp32_on_the_trained_model(small_world)
     """Every graph in bf16: the hint reaches OpenVINO (the numbers change), the results stay
     well-formed and finite, and the trained nano's tracks and plans stay near fp32's. Before
     the BEV encoder ranked and counted its visible queries in integers, bf16 gathered them to
-    the wrong cells and moved the tracks a median 6-7 m (docs/BENCHMARKS.md, session 10); now
+    the wrong cells and moved the tracks a median 6-7 m (docs/BENCHMARKS.md); now
     ~0.2-0.4 m, as little as one grey level of image noise moves them."""
     from uniad.runtime.providers import cpu_has_amx_bf16
 
