@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from uniad.conventions import CAMERAS, COMMANDS, KEYFRAME_HZ
-from uniad.frame import pose_json, sample_calibration
+from uniad.frame import sample_calibration, sample_pose_json
 
 
 class StreamClient(Protocol):
@@ -74,7 +74,7 @@ def replay_frames(
             meta = {
                 "timestamp": int(s.timestamp_us),
                 "command": COMMANDS[int(s.command)],
-                "ego_pose": pose_json(s.ego2global),
+                "ego_pose": sample_pose_json(s),
                 "scene": scene,
             }
             yield ReplayFrame(i, token, images, meta)

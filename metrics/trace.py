@@ -98,7 +98,7 @@ def official_frames(
             timestamp_us=int(s.timestamp_us),
             command=COMMANDS[cmd],
             ego_translation=e2g_ref[:3, 3].copy(),
-            ego_rotation=matrix_to_quat(e2g_ref[:3, :3]),
+            ego_rotation=ds.ego_rotation(tok),  # as stored: the official can_bus carries it
             scene=scene,
             calibration=calib,
         )

@@ -171,6 +171,9 @@ class Sample:
     image_paths: list[str] = field(default_factory=list)  # (6,) absolute JPEG paths
     location: str = ""
     grid: BEVGrid = field(default_factory=BEVGrid)
+    #: (4,) float64 w x y z rotation of ``ego2global`` as ``ego_pose.json`` stores it (its sign
+    #: included); None where the sample was not read from a dataroot
+    ego_rotation: np.ndarray | None = None
 
     @property
     def num_boxes(self) -> int:
@@ -428,13 +431,24 @@ class NuScenesDataset:
 
     def ego_pose(self, sample_token: str) -> np.ndarray:
         """(4, 4) reference ego-to-global pose of a keyframe (LIDAR_TOP, else CAM_FRONT)."""
-        if sample_token in self._pose_cache:
-            return self._pose_cache[sample_token].copy()
+        if sample_token not in self._pose_cache:
+            self._pose_cache[sample_token] = self._pose_of(self._reference_data(sample_token))
+        return self._pose_cache[sample_token].copy()
+
+    def ego_rotation(self, sample_token: str) -> np.ndarray:
+        """(4,) w x y z quaternion of the reference ego pose of a keyframe, as ``ego_pose.json``
+        stores it (q and -q are the same rotation, but the official ``can_bus`` carries the
+        stored values, so a frame built from a sample sends these)."""
+        ep = self._get("ego_pose", self._reference_data(sample_token)["ego_pose_token"])
+        return np.asarray(ep["rotation"], dtype=np.float64)
+
+    def _reference_data(self, sample_token: str) -> dict[str, Any]:
+        """The keyframe sample_data a keyframe's reference pose comes from: LIDAR_TOP, else
+        CAM_FRONT, else the first camera that has one."""
         data = self._sd.get(sample_token, {})
         for ch in ("LIDAR_TOP", "CAM_FRONT", *CAMERAS):
             if ch in data:
-                self._pose_cache[sample_token] = self._pose_of(data[ch])
-                return self._pose_cache[sample_token].copy()
+                return data[ch]
         self.scene_of(sample_token)
         raise DatasetError(f"sample {sample_token} has no keyframe sample_data to take a pose from")
 
@@ -659,6 +673,7 @@ class NuScenesDataset:
             sensor2ego=s2e_arr,
             ego2img=np.stack([ego2img(k, s) for k, s in zip(ks_arr, s2e_arr, strict=True)]),
             ego2global=e2g,
+            ego_rotation=self.ego_rotation(sample_token),
             prev2curr=p2c,
             can_bus=can,
             command=command,

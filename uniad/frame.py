@@ -52,6 +52,13 @@ def pose_json(m: np.ndarray) -> dict[str, list[float]]:
     return {"translation": m[:3, 3].tolist(), "rotation": matrix_to_quat(m[:3, :3]).tolist()}
 
 
+def sample_pose_json(sample: Any) -> dict[str, list[float]]:
+    """The ``ego_pose`` of a sample's frame (``pose_json``), with the rotation as its dataroot
+    stores it (sign included: an official model's ``can_bus`` carries the values)."""
+    e2g = np.asarray(sample.ego2global, dtype=np.float64)
+    return {"translation": e2g[:3, 3].tolist(), "rotation": _stored_rotation(sample, e2g).tolist()}
+
+
 def sample_calibration(sample: Any) -> dict[str, dict[str, Any]]:
     """camera -> ``{intrinsic, translation, rotation}`` of a sample (``uniad.dataset.Sample``,
     with or without images): the registration JSON of docs/ARCHITECTURE.md, intrinsics for the
@@ -78,7 +85,7 @@ def sample_frame(
         timestamp_us=int(sample.timestamp_us),
         command=COMMANDS[int(sample.command)],
         ego_translation=e2g[:3, 3].copy(),
-        ego_rotation=matrix_to_quat(e2g[:3, :3]),
+        ego_rotation=_stored_rotation(sample, e2g),
         scene=sample.scene_name if scene else None,
     )
 
@@ -118,3 +125,10 @@ def scene_frames(
             frames.append(frame)
         rig_now = rig
     return cal, frames
+
+
+def _stored_rotation(sample: Any, e2g: np.ndarray) -> np.ndarray:
+    """The sample's ego rotation as its dataroot stores it (an official model's ``can_bus``
+    carries the quaternion's values, sign included), else the one of ``e2g``."""
+    q = getattr(sample, "ego_rotation", None)
+    return np.array(q, dtype=np.float64) if q is not None else matrix_to_quat(e2g[:3, :3])

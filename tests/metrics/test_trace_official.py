@@ -50,6 +50,7 @@ def test_traced_inputs_follow_the_official_formulas(traced, small_world):
 
     ds = NuScenesDataset(small_world)
     tokens = ds.scene_samples("scene-0000")[1:4]
+    stored = _stored_rotations(small_world)
     l2e = transform([0.9, 0.0, 1.8], [0.7071067811865476, 0.0, 0.0, -0.7071067811865476])
     prev_pose = prev_vel = None
     prev_ts = 0
@@ -65,18 +66,55 @@ def test_traced_inputs_follow_the_official_formulas(traced, small_world):
         e2g = np.asarray(s.ego2global)
         dt = (s.timestamp_us - prev_ts) / 1e6
         sig = motion_signals_step(e2g, prev_pose, dt, prev_vel)
-        from uniad.geometry import matrix_to_quat
-
         raw = can_bus_raw(
-            e2g[:3, 3], matrix_to_quat(e2g[:3, :3]), sig["velocity"], sig["acceleration"],
-            sig["rotation_rate"],
-        )  # fmt: skip
+            e2g[:3, 3], stored[tok], sig["velocity"], sig["acceleration"], sig["rotation_rate"]
+        )  # the pose's quaternion as ego_pose.json stores it, sign included
         can, prev_pos, prev_ang = can_bus_delta(raw, prev_pos, prev_ang)
         assert np.allclose(traced[f"f{k}/in/can_bus_model"], can, atol=1e-9)
         if k == 0:  # the stream's first frame keeps the absolute position (official quirk)
             assert np.allclose(traced["f0/in/can_bus_model"][0:3], e2g[:3, 3])
         prev_vel = sig["velocity"] if prev_pose is not None else None
         prev_pose, prev_ts = e2g, s.timestamp_us
+
+
+def _stored_rotations(root) -> dict[str, list[float]]:
+    """sample token -> the LIDAR_TOP (else CAM_FRONT) ego pose rotation as the json stores it."""
+    import json
+    from pathlib import Path
+
+    tables = {
+        n: json.loads(next(Path(root).glob(f"v1.0-*/{n}.json")).read_text())
+        for n in ("sample_data", "ego_pose")
+    }
+    poses = {e["token"]: e["rotation"] for e in tables["ego_pose"]}
+    out: dict[str, list[float]] = {}
+    for channel in ("CAM_FRONT", "LIDAR_TOP"):  # LIDAR_TOP wins where a sample has one
+        for sd in tables["sample_data"]:
+            if sd["is_key_frame"] and sd.get("channel", sd["filename"].split("/")[1]) == channel:
+                out[sd["sample_token"]] = poses[sd["ego_pose_token"]]
+    return out
+
+
+def test_can_bus_carries_the_quaternion_as_sent_sign_included(official_small, small_world):
+    """The official ``can_bus`` holds the pose's quaternion values (``can_bus[3:7]``), so q and
+    -q (one rotation) give different inputs: a frame's ``ego_pose.rotation`` goes in as sent, and
+    a frame built from a dataroot sends the stored one (official ``ego_pose`` record)."""
+    from uniad.dataset import NuScenesDataset
+    from uniad.frame import sample_frame
+    from uniad.metrics.trace import official_frames
+    from uniad.runtime.orchestrator import Runtime
+
+    rt = Runtime(official_small[0], provider="cpu", precision="fp32")
+    ds = NuScenesDataset(small_world)
+    ((tok, frame, calib, _),) = official_frames(ds, "scene-0000", 0, 1, rt.lidar2ego)
+    q = np.asarray(_stored_rotations(small_world)[tok], np.float64)
+    assert np.array_equal(frame.ego_rotation, q)
+    assert np.array_equal(sample_frame(ds.load(tok, with_rasters=False)).ego_rotation, q)
+    state = rt.new_state(calib)
+    for sign in (1.0, -1.0):
+        frame.ego_rotation = sign * q
+        p = rt.prepare(state, frame)
+        assert np.array_equal(p.can_bus[3:7], sign * q)
 
 
 def test_served_bev_equals_torch_eager(official_small, traced, small_world):

@@ -341,3 +341,33 @@ def test_footprints_match_geometry_box_footprint():
     ]
     np.testing.assert_allclose(footprints(boxes), np.stack([box_footprint(b) for b in boxes]))
     assert footprints(np.zeros((0, 9))).shape == (0, 4, 2)
+
+
+def test_a_sample_keeps_the_stored_ego_quaternion_sign(handmade_root, tmp_path):
+    """q and -q are one rotation, but the official ``can_bus`` carries the quaternion's values:
+    the sample and the frame built from it keep ``ego_pose.json``'s, here all with w < 0."""
+    from uniad.frame import sample_frame, sample_pose_json
+    from uniad.geometry import quat_to_matrix
+
+    root = tmp_path / "root"
+    shutil.copytree(handmade_root, root)
+    path = root / "v1.0-handmade" / "ego_pose.json"
+    poses = json.loads(path.read_text())
+    for p in poses:
+        w, x, y, z = p["rotation"]
+        p["rotation"] = [-abs(w), *(-v if w > 0 else v for v in (x, y, z))]
+    path.write_text(json.dumps(poses))
+    d = NuScenesDataset(root)
+    stored = {p["token"]: p["rotation"] for p in poses}
+    for tok in d.scene_samples("scene-0001"):
+        s = d.load(tok, with_images=False, with_rasters=False)
+        ref = d.keyframe_data(tok, "LIDAR_TOP") if "LIDAR_TOP" in d._sd[tok] else None  # noqa: SLF001
+        ref = ref or d.keyframe_data(tok, "CAM_FRONT")
+        q = np.asarray(stored[ref["ego_pose_token"]])
+        assert q[0] < 0
+        assert np.array_equal(s.ego_rotation, q)
+        assert sample_pose_json(s)["rotation"] == q.tolist()  # what uniad replay sends
+        assert np.allclose(quat_to_matrix(q), s.ego2global[:3, :3])
+        assert np.array_equal(
+            sample_frame(s, images=[np.zeros((2, 2, 3), np.uint8)] * 6).ego_rotation, q
+        )
